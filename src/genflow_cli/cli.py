@@ -220,6 +220,41 @@ def synth(
     typer.echo(f"wrote {out_dir} ({scenes * images_per_scene} images, {len(targets)} targets)")
 
 
+train_app = typer.Typer(help="Train genflow's networks on synthetic data it makes itself.", no_args_is_help=True)
+app.add_typer(train_app, name="train")
+
+
+@train_app.command("refiner")
+def train_refiner_command(
+    out: Path = typer.Option(..., "--out", help="Checkpoint to write (NAME.pt; NAME.train.pt and NAME.log.jsonl beside it)."),
+    steps: int = typer.Option(20000, "--steps", help="Total optimizer steps (a resumed run goes on to this many)."),
+    batch: int = typer.Option(8, "--batch", help="Samples per step and process."),
+    lr: float = typer.Option(4e-4, "--lr", help="Peak learning rate (AdamW)."),
+    preset: str = typer.Option("small", "--preset", help="Network size: small (128 px crops, for CPUs) or default (256 px)."),
+    resume: bool = typer.Option(False, "--resume", help="Go on from NAME.train.pt."),
+    device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
+    workers: int = typer.Option(1, "--workers", help="Processes making samples."),
+    objects: int = typer.Option(256, "--objects", help="Procedural training objects."),
+    seed: int = typer.Option(0, "--seed"),
+    val_every: int = typer.Option(500, "--val-every", help="Steps between validations (and checkpoints)."),
+    val_size: int = typer.Option(32, "--val-size", help="Validation samples (held-out procedural objects)."),
+    checkpoint_every: int = typer.Option(100, "--checkpoint-every"),
+    pose_start: int = typer.Option(2000, "--pose-start", help="Steps before the pose loss ramps in (over as many again)."),
+) -> None:
+    """Train the GenFlow refiner; runs under torchrun for several processes or GPUs.
+
+    Example: genflow train refiner --out out/genflow.pt --steps 20000
+    """
+    from .train.refiner import TrainConfig, train_refiner
+
+    if min(steps, batch, val_size, val_every, checkpoint_every) < 1 or workers < 0:
+        raise InputError(None, "--steps, --batch, --val-size, --val-every and --checkpoint-every must be at least 1, --workers at least 0")
+    config = TrainConfig(steps=steps, batch=batch, lr=lr, preset=preset, objects=objects, seed=seed, workers=workers,
+                         val_every=val_every, val_size=val_size, checkpoint_every=checkpoint_every, pose_start=pose_start)
+    scores = train_refiner(out, config, resume=resume, device=device, console=stderr)
+    typer.echo(f"wrote {out}: " + "  ".join(f"{k} {v:.3f}" for k, v in scores.items()))
+
+
 def main() -> None:
     """Console-script entry point: bad input becomes one line and exit code 2."""
     try:

@@ -47,6 +47,7 @@ class RefinerSample:
     mask_visib: np.ndarray  # (S, S) bool, the target's visible pixels in the observed crop
     mask: np.ndarray  # (S, S) bool, the target's full silhouette at the GT pose
     K: np.ndarray  # (3, 3) intrinsics of the crop (observed and rendered alike)
+    image_K: np.ndarray  # (3, 3) intrinsics of the full image the crop was cut from (for MSPD)
     pose_gt: np.ndarray  # (4, 4) model-to-camera, mm
     pose_init: np.ndarray  # (4, 4) perturbed pose, the refiner's starting point
     render_rgb: np.ndarray  # (S, S, 3) uint8, the target rendered at pose_init (default light)
@@ -140,6 +141,7 @@ class SampleGenerator:
             mask_visib=mask_visib,
             mask=mask,
             K=K,
+            image_K=view.K,
             pose_gt=pose_gt,
             pose_init=pose_init,
             render_rgb=rendered.rgb[0],

@@ -118,9 +118,12 @@ def refiner_loss(
     alpha: float = ALPHA,
     beta: float = BETA,
     depth_threshold: float = DEPTH_THRESHOLD_MM,
+    pose_scale: torch.Tensor | None = None,
 ) -> RefinerLoss:
     """The weighted sum over the network's updates for one batch. gt_pose (B, 4, 4); rendered and
-    observed depth (B, S, S) mm, 0 = none; K_crop (B, 3, 3); model_points (B, M, 3) mm."""
+    observed depth (B, S, S) mm, 0 = none; K_crop (B, 3, 3); model_points (B, M, 3) mm.
+    `pose_scale` (B,): a factor on each item's pose loss (a trainer's 1 / diameter, so that objects
+    of every size weigh alike); the logged pose loss stays in mm."""
     render_pose = outputs.render_pose
     K = K_crop.to(torch.float64)
     gt = gt_pose.to(torch.float64)
@@ -133,8 +136,10 @@ def refiner_loss(
     for j, update in enumerate(outputs.updates, start=1):
         f = flow_loss(update.flow, flow_gt, mask).mean()
         c = certainty_loss(update.certainty, label, valid).mean()
-        p = pose_loss(update.pose, gt, model_points).mean()
-        total = total + gamma ** (N - j) * (f + alpha * c + beta * p)
+        p_items = pose_loss(update.pose, gt, model_points)
+        p = p_items.mean()
+        scaled = p if pose_scale is None else (p_items * pose_scale.to(p_items.dtype)).mean()
+        total = total + gamma ** (N - j) * (f + alpha * c + beta * scaled)
         terms.append(torch.stack([f.detach(), c.detach(), p.detach().float()]))
     terms = torch.stack(terms)
     return RefinerLoss(total, terms[:, 0], terms[:, 1], terms[:, 2])

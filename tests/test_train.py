@@ -1,0 +1,114 @@
+"""Refiner training: validation scores, the command (checkpoints, resume, errors), DDP with gloo."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from cli_helpers import assert_one_line_error, genflow
+from genflow_cli.refine.network import load_checkpoint, read_checkpoint
+from genflow_cli.train.data import ValidationSet
+from genflow_cli.train.refiner import TrainConfig, learning_rate, pose_weight
+from genflow_cli.train.validation import pose_scores
+
+TINY = ["--steps", "2", "--batch", "1", "--objects", "2", "--workers", "0", "--val-every", "2", "--val-size", "2"]
+
+
+@pytest.fixture(scope="module")
+def validation_set() -> ValidationSet:
+    return ValidationSet.make(size=6, crop_size=64, seed=0, batch=4, objects=2)
+
+
+def test_validation_scores_truth_as_perfect_and_the_initial_noise_as_not(validation_set):
+    batches = validation_set.batches
+    truth = np.concatenate([b["pose_gt"].numpy() for b in batches])
+    initial = np.concatenate([b["pose_init"].numpy() for b in batches])
+    perfect = pose_scores(truth, batches)
+    assert perfect["ar_mspd"] == perfect["ar_mssd"] == 1.0
+    assert perfect["rot_deg"] < 1e-3 and perfect["trans_mm"] < 1e-6
+    noisy = pose_scores(initial, batches)
+    assert noisy["ar_mssd"] < 0.8 and noisy["rot_deg"] > 3.0
+
+
+def test_validation_objects_are_not_training_objects(validation_set):
+    from genflow_cli.synth.samples import SampleGenerator
+
+    train = SampleGenerator(n_procedural=2, seed=0).objects
+    held_out = validation_set.generator.objects
+    assert all(not np.array_equal(a.vertices, b.vertices) for a in train for b in held_out)
+
+
+def test_schedules_warm_up_decay_and_ramp_the_pose_term_in():
+    c = TrainConfig(steps=1000, lr=1e-3, warmup=100, decay_fraction=0.2, pose_start=200, pose_weight=10.0)
+    assert learning_rate(c, 0) == pytest.approx(1e-5)
+    assert learning_rate(c, 500) == pytest.approx(1e-3)
+    assert learning_rate(c, 999) == pytest.approx(1e-4, rel=0.05)
+    assert pose_weight(c, 100) == 0.0 and pose_weight(c, 300) == pytest.approx(5.0) and pose_weight(c, 900) == 10.0
+
+
+def test_train_command_writes_a_loadable_checkpoint_and_resumes(tmp_path):
+    out = tmp_path / "g.pt"
+    result = genflow("train", "refiner", "--out", out, *TINY)
+    assert result.returncode == 0, result.stderr
+    first = read_checkpoint(out)
+    assert first["step"] == 2 and set(first["validation"]) >= {"ar_mspd", "ar_mssd", "init_ar_mspd"}
+    assert "optimizer" not in first and "optimizer" in read_checkpoint(tmp_path / "g.train.pt")
+    net = load_checkpoint(out)
+    assert net.config.crop_size == 128  # the small preset
+
+    result = genflow("train", "refiner", "--out", out, "--resume", *TINY[2:], "--steps", "3")
+    assert result.returncode == 0, result.stderr
+    second = read_checkpoint(out)
+    assert second["step"] == 3
+    changed = [not torch.equal(first["state_dict"][k], second["state_dict"][k]) for k in first["state_dict"]]
+    assert any(changed)
+    steps = [json.loads(line)["step"] for line in (tmp_path / "g.log.jsonl").read_text().splitlines()]
+    assert steps[-1] == 3
+
+
+def test_train_command_bad_input_is_one_line(tmp_path):
+    assert_one_line_error(genflow("train", "refiner", "--out", tmp_path / "g.pt", "--resume"), "g.train.pt")
+    assert_one_line_error(genflow("train", "refiner", "--out", tmp_path / "g.pt", "--preset", "huge"), "preset")
+    assert_one_line_error(genflow("train", "refiner", "--out", tmp_path / "g.pt", "--steps", "0"), "--steps")
+
+
+DDP_WORKER = """
+import sys, torch
+from genflow_cli.train.refiner import TrainConfig, _Distributed, _Run
+from rich.console import Console
+out = Path(sys.argv[1])
+place = _Distributed("cpu")
+run = _Run(out / "g.pt", TrainConfig(steps=2, batch=1, objects=2, workers=0, val_every=2, val_size=2), False, place, Console(stderr=True))
+initial = {k: v.clone() for k, v in run.net.state_dict().items()}
+run.run()
+assert any(not torch.equal(initial[k], v) for k, v in run.net.state_dict().items()), "no training happened"
+torch.save(run.net.state_dict(), out / f"rank{place.rank}.pt")
+place.close()
+"""
+
+
+def test_two_gloo_processes_under_torchrun_train_one_network(tmp_path):
+    """Each rank draws its own samples; DDP averages the gradients, so both end with the same weights."""
+    script = tmp_path / "worker.py"
+    script.write_text(DDP_WORKER)
+    env = os.environ | {"OMP_NUM_THREADS": "1"}
+    result = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                             str(script), str(tmp_path)], capture_output=True, text=True, env=env, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    ranks = [torch.load(tmp_path / f"rank{r}.pt") for r in (0, 1)]
+    assert all(torch.equal(ranks[0][k], ranks[1][k]) for k in ranks[0])
+    assert read_checkpoint(tmp_path / "g.pt")["step"] == 2
+
+
+def test_ranks_draw_different_samples():
+    from genflow_cli.train.data import DataConfig, SampleStream
+
+    config = DataConfig(batch=1, objects=2, crop_size=64)
+    a, b = (next(iter(SampleStream(config, rank=r))) for r in (0, 1))
+    assert not np.array_equal(a["pose_gt"].numpy(), b["pose_gt"].numpy())
