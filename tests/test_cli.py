@@ -9,12 +9,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from genflow_cli import __version__
 from cli_helpers import assert_one_line_error, genflow
+from genflow_cli import __version__
+from genflow_cli.io.results import read_results
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "lmo"
-
-
 
 
 def estimate(tmp_path, images=EXAMPLE / "rgb", meshes=EXAMPLE / "models", camera=EXAMPLE / "camera.json",
@@ -32,15 +31,16 @@ def test_help_lists_commands_and_version():
     assert version.returncode == 0 and version.stdout.strip() == f"genflow {__version__}"
 
 
-def test_unfinished_commands_say_so_and_write_nothing(tmp_path):
-    result = estimate(tmp_path)
-    assert result.returncode == 3
-    assert "inputs checked (1 images, 8 detections)" in result.stderr
-    assert "not ready" in result.stderr
-    assert not (tmp_path / "poses.csv").exists()
-    result = genflow("bop-csv", tmp_path, "--detections", EXAMPLE / "detections.json", "--out-dir", tmp_path / "sub")
-    assert result.returncode == 3 and "not ready" in result.stderr
-    assert not (tmp_path / "sub").exists()
+def test_estimate_writes_one_timed_pose_per_detection_and_overlays(tmp_path):
+    result = genflow("estimate", EXAMPLE / "rgb", "--meshes", EXAMPLE / "models", "--camera", EXAMPLE / "camera.json",
+                     "--detections", EXAMPLE / "detections.json", "--out", tmp_path / "poses.csv", "--viz", tmp_path / "viz",
+                     "--hypotheses", "1", "--iterations", "1")
+    assert result.returncode == 0, result.stderr
+    rows = read_results(tmp_path / "poses.csv")
+    assert sorted(r.obj_id for r in rows) == [1, 5, 6, 8, 9, 10, 11, 12]
+    assert len({r.time for r in rows}) == 1 and rows[0].time > 0
+    assert all(0 <= r.score <= 1 for r in rows)
+    assert (tmp_path / "viz" / "000002_000003.png").is_file()
 
 
 def test_render_overlay_and_alone(tmp_path):

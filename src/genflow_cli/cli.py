@@ -23,7 +23,6 @@ from .pipeline import prepare_jobs
 from .viz import draw_poses
 
 EXIT_INPUT_ERROR = 2
-EXIT_NOT_READY = 3
 
 app = typer.Typer(
     name="genflow",
@@ -53,15 +52,28 @@ def _main(
     )
 
 
-def _not_ready(command: str, issue: str) -> None:
-    typer.echo(f"genflow {command}: not ready yet ({issue}); nothing was written.", err=True)
-    raise typer.Exit(EXIT_NOT_READY)
-
-
 ImagesArg = typer.Argument(..., help="An image file, or a folder of images (png, jpg, tif).")
 MeshesOpt = typer.Option(..., "--meshes", help="Folder of meshes: BOP names obj_NNNNNN.ply or an objects.json mapping.")
 CameraOpt = typer.Option(..., "--camera", help="camera.json (one K for all images) or a BOP scene_camera.json.")
 UnitsOpt = typer.Option("mm", "--mesh-units", help="Unit of the mesh files: mm (BOP), cm or m.")
+
+
+BackendOpt = typer.Option("classical", "--backend", help="Flow backend: classical; genflow (the learned network); oracle (ground-truth flow; benchmarks, needs --dataset).")
+CheckpointOpt = typer.Option(None, "--checkpoint", help="GenFlow checkpoint for --backend genflow (default: the shipped one).")
+HypothesesOpt = typer.Option(10, "--hypotheses", help="Coarse hypotheses refined per detection; the best refined one is kept (1 = winner takes all).")
+IterationsOpt = typer.Option(5, "--iterations", help="Outer refinement iterations.")
+
+
+def _pose_estimator(backend: str, iterations: int, checkpoint: Optional[Path], hypotheses: int):
+    from .coarse.estimator import CoarseEstimator
+    from .estimate import PoseEstimator
+    from .refine.refiner import make_refiner
+
+    if hypotheses < 1:
+        raise InputError(None, "--hypotheses must be at least 1")
+    if backend == "oracle":
+        raise InputError(None, "the oracle backend is for `genflow refine --dataset` only")
+    return PoseEstimator(CoarseEstimator(), make_refiner(backend, iterations, checkpoint), hypotheses)
 
 
 @app.command()
@@ -73,18 +85,25 @@ def estimate(
     out: Path = typer.Option(..., "--out", help="BOP results CSV to write."),
     depth: Optional[Path] = typer.Option(None, "--depth", help="Folder of depth PNGs (same names as the images) for RGB-D."),
     viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for overlays of the estimated poses."),
-    hypotheses: int = typer.Option(10, "--hypotheses", help="Coarse hypotheses refined per detection (1 = winner takes all)."),
-    iterations: int = typer.Option(5, "--iterations", help="Outer refinement iterations."),
+    hypotheses: int = HypothesesOpt,
+    iterations: int = IterationsOpt,
+    backend: str = BackendOpt,
+    checkpoint: Optional[Path] = CheckpointOpt,
     mesh_units: str = UnitsOpt,
 ) -> None:
-    """Estimate the 6D pose of every detected object: coarse hypotheses, GenFlow refinement, BOP CSV.
+    """Estimate the 6D pose of every detected object: coarse hypotheses, refinement, BOP CSV.
 
     Example: genflow estimate examples/lmo/rgb --meshes examples/lmo/models --camera examples/lmo/camera.json --detections examples/lmo/detections.json --out poses.csv --viz overlays/
     """
-    jobs = prepare_jobs(images, camera, detections, MeshLibrary(meshes, mesh_units), depth)
-    n_det = sum(len(j.detections) for j in jobs)
-    typer.echo(f"genflow estimate: inputs checked ({len(jobs)} images, {n_det} detections).", err=True)
-    _not_ready("estimate", "coarse estimation and refinement are still being built")
+    from .pipeline import run_estimate
+
+    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses)
+    library = MeshLibrary(meshes, mesh_units)
+    jobs = prepare_jobs(images, camera, detections, library, depth)
+    written = run_estimate([j for j in jobs if j.detections], library, estimator, out, viz)
+    typer.echo(f"wrote {out}: {written} of {sum(bool(j.detections) for j in jobs)} images with detections", err=True)
+    if written < sum(bool(j.detections) for j in jobs):
+        raise typer.Exit(1)
 
 
 @app.command()
@@ -98,8 +117,9 @@ def refine(
     split: str = typer.Option("test", "--split", help="Dataset split folder (with --dataset)."),
     depth: Optional[Path] = typer.Option(None, "--depth", help="Folder of depth PNGs, same names as the images (RGB-D)."),
     no_depth: bool = typer.Option(False, "--no-depth", help="With --dataset: ignore the dataset's depth."),
-    backend: str = typer.Option("classical", "--backend", help="Flow backend: classical; genflow (the learned network, once its checkpoint ships); oracle (ground-truth flow; benchmarks, needs --dataset)."),
-    iterations: int = typer.Option(5, "--iterations", help="Outer refinement iterations."),
+    backend: str = BackendOpt,
+    iterations: int = IterationsOpt,
+    checkpoint: Optional[Path] = CheckpointOpt,
     viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for per-image pictures: initial (red) and refined (green) contours."),
     mesh_units: str = UnitsOpt,
 ) -> None:
@@ -113,7 +133,7 @@ def refine(
 
     if (images is None) == (dataset is None):
         raise InputError(None, "give either IMAGES (with --meshes and --camera) or --dataset")
-    refiner = make_refiner(backend, iterations)
+    refiner = make_refiner(backend, iterations, checkpoint)
     if dataset is not None:
         bop = BopDataset(dataset, split)
         library = MeshLibrary(meshes or bop.models_dir(), mesh_units)
@@ -137,15 +157,33 @@ def bop_csv(
     detections: Path = typer.Option(..., "--detections", help="BOP/CNOS default-detection JSON."),
     out_dir: Path = typer.Option(..., "--out-dir", help="Folder for METHOD_DATASET-SPLIT.csv."),
     split: str = typer.Option("test", "--split", help="Dataset split folder."),
-    targets: Optional[Path] = typer.Option(None, "--targets", help="Targets file (default test_targets_bop19.json)."),
+    targets: Optional[Path] = typer.Option(None, "--targets", help="Targets file (default test_targets_bop19.json, or bop24 with --bop24)."),
     method: str = typer.Option("genflow", "--method", help="Method name in the file name (no underscores)."),
+    dataset_name: Optional[str] = typer.Option(None, "--dataset-name", help="DATASET in the file name [default: the folder's name]."),
     bop24: bool = typer.Option(False, "--bop24", help="BOP'24 mode: keep every detection's estimate."),
+    depth: bool = typer.Option(True, "--depth/--no-depth", help="Use the dataset's depth where it has it."),
+    hypotheses: int = HypothesesOpt,
+    iterations: int = IterationsOpt,
+    backend: str = BackendOpt,
+    checkpoint: Optional[Path] = CheckpointOpt,
 ) -> None:
-    """Run over every target image of a BOP dataset and write a challenge submission CSV.
+    """Run over every target image of a BOP dataset and write a challenge submission CSV (resumable).
 
     Example: genflow bop-csv ../lmo --detections cnos_lmo.json --out-dir submissions/
     """
-    _not_ready("bop-csv", "it needs the estimate pipeline")
+    from .io.results import results_filename
+    from .pipeline import prepare_bop_jobs, run_estimate
+
+    bop = BopDataset(dataset_dir, split)
+    name = results_filename(method, str(dataset_name or Path(dataset_dir).resolve().name), split)
+    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses)
+    library = MeshLibrary(bop.models_dir())
+    jobs = prepare_bop_jobs(bop, detections, library, targets, bop24, use_depth=depth)
+    out = out_dir / name
+    written = run_estimate(jobs, library, estimator, out, resume=True)
+    typer.echo(f"wrote {out}: {written} of {len(jobs)} images", err=True)
+    if written < len(jobs):
+        raise typer.Exit(1)
 
 
 @app.command()

@@ -7,7 +7,7 @@ an object without a mesh, fails here instead, in a second, with one line naming 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +34,7 @@ class ImageJob:
     detections: list[Detection] = field(default_factory=list)
     initial: list[PoseEstimate] = field(default_factory=list)  # refine: the poses to start from
     truth: list[np.ndarray | None] = field(default_factory=list)  # refine: GT pose per initial pose, if known
+    inst_counts: dict[int, int] | None = None  # bop-csv, BOP'19: estimates to keep per object
 
     @property
     def K(self) -> np.ndarray:
@@ -182,44 +183,126 @@ def prepare_refine_dataset(dataset: BopDataset, init: str | Path, meshes: MeshLi
     return jobs
 
 
-def run_refine(jobs: list[ImageJob], meshes: MeshLibrary, refiner, out: str | Path, viz: str | Path | None = None) -> int:
-    """Refine every job's poses and write them as they come; one image that fails is reported and
-    skipped. Returns the number of images written."""
+def prepare_bop_jobs(dataset: BopDataset, detections: str | Path, meshes: MeshLibrary, targets: str | Path | None = None,
+                     bop24: bool = False, use_depth: bool = True) -> list[ImageJob]:
+    """One job per target image of a BOP dataset that has detections. BOP'19 (default): the targets'
+    objects only, and per object the inst_count best estimates; BOP'24: every detection's estimate."""
+    from .io.bop import read_targets
+
+    detections_path = Path(detections)
+    if targets is not None:
+        target_list = read_targets(targets)
+    else:
+        path = dataset.targets_path("bop24" if bop24 else "bop19")
+        if not path.is_file():
+            raise InputError(path, "targets file not found (give --targets)")
+        target_list = dataset.targets("bop24" if bop24 else "bop19")
+    by_image: dict[tuple[int, int], dict[int, int]] = {}
+    for t in target_list:
+        counts = by_image.setdefault((t.scene_id, t.im_id), {})
+        if t.obj_id is not None:
+            counts[t.obj_id] = t.inst_count or 1
+    found: dict[tuple[int, int], list[Detection]] = {}
+    for d in load_detections(detections_path):
+        if d.scene_id is None or d.im_id is None:
+            raise InputError(detections_path, "bop-csv needs BOP detections (scene_id and image_id per entry)")
+        found.setdefault((d.scene_id, d.im_id), []).append(d)
+    jobs = []
+    for (scene_id, im_id), counts in sorted(by_image.items()):
+        dets = found.get((scene_id, im_id), [])
+        if not bop24:
+            dets = [d for d in dets if d.obj_id in counts]
+        if not dets:
+            continue
+        check_meshes({d.obj_id for d in dets}, meshes, detections_path)
+        image, camera = dataset.image_path(scene_id, im_id), dataset.image_camera(scene_id, im_id)
+        check_image_size(image, image_size(image), camera, dataset.scene_dir(scene_id) / "scene_camera.json")
+        depth_path = dataset.depth_path(scene_id, im_id) if use_depth and dataset.has_depth(scene_id, im_id) else None
+        jobs.append(ImageJob(image, scene_id, im_id, camera, depth_path, detections=dets, inst_counts=None if bop24 else counts))
+    if not jobs:
+        raise InputError(detections_path, f"no detection matches any of the {len(by_image)} target images")
+    return jobs
+
+
+def run_jobs(jobs: list[ImageJob], label: str, work, out: str | Path, resume: bool = False) -> int:
+    """Run `work(job, image, depth) -> rows` over the jobs, writing each image's rows (time = its
+    wall seconds) as soon as they are made. One image that fails is reported and skipped; with
+    `resume`, images that the CSV already holds are skipped. Returns the number of images written."""
     import time
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from .viz import draw_refinement
-
     written = 0
-    with ResultsWriter(out, resume=False) as writer, Progress(
+    with ResultsWriter(out, resume=resume) as writer, Progress(
         TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
         TextColumn("{task.fields[last]}"), transient=False,
     ) as progress:
-        task = progress.add_task("refine", total=len(jobs), last="")
+        done = writer.done_images if resume else set()
+        task = progress.add_task(label, total=len(jobs), last="")
         for job in jobs:
+            if (job.scene_id, job.im_id) in done:
+                progress.advance(task)
+                written += 1
+                continue
             start = time.perf_counter()
             try:
                 image = read_rgb(job.path)
                 depth = None if job.depth_path is None else read_depth(job.depth_path, job.camera.depth_scale)
-                models = [meshes.get(e.obj_id) for e in job.initial]
-                poses = np.stack([e.pose for e in job.initial])
-                truth = None
-                if refiner.backend.name == "oracle":
-                    if any(t is None for t in job.truth):
-                        raise InputError(job.path, "the oracle backend needs ground truth for every pose")
-                    truth = np.stack(job.truth)
-                result = refiner.refine(image, job.K, models, poses, depth, truth)
+                rows = work(job, image, depth)
             except Exception as exc:  # one bad image must not end a long run
                 log.error("scene %d image %d (%s) skipped: %s", job.scene_id, job.im_id, job.path.name, exc)
                 progress.advance(task)
                 continue
             seconds = time.perf_counter() - start
-            for e, pose, score in zip(job.initial, result.poses, result.scores):
-                writer.write(PoseEstimate(e.scene_id, e.im_id, e.obj_id, float(score), pose[:3, :3], pose[:3, 3], seconds))
-            if viz is not None:
-                draw_refinement(image, job.K, models, poses, result.poses, Path(viz) / f"{job.scene_id:06d}_{job.im_id:06d}.png")
+            writer.write_many(replace(row, time=seconds) for row in rows)
             written += 1
             progress.update(task, advance=1, last=f"{seconds:.2f} s/image")
     return written
 
+
+def run_refine(jobs: list[ImageJob], meshes: MeshLibrary, refiner, out: str | Path, viz: str | Path | None = None) -> int:
+    """Refine every job's poses; with `viz`, a picture of initial and refined contours per image."""
+    from .viz import draw_refinement
+
+    def work(job: ImageJob, image: np.ndarray, depth: np.ndarray | None) -> list[PoseEstimate]:
+        models = [meshes.get(e.obj_id) for e in job.initial]
+        poses = np.stack([e.pose for e in job.initial])
+        truth = None
+        if refiner.backend.name == "oracle":
+            if any(t is None for t in job.truth):
+                raise InputError(job.path, "the oracle backend needs ground truth for every pose")
+            truth = np.stack(job.truth)
+        result = refiner.refine(image, job.K, models, poses, depth, truth)
+        if viz is not None:
+            draw_refinement(image, job.K, models, poses, result.poses, Path(viz) / f"{job.scene_id:06d}_{job.im_id:06d}.png")
+        return [PoseEstimate(e.scene_id, e.im_id, e.obj_id, float(score), pose[:3, :3], pose[:3, 3])
+                for e, pose, score in zip(job.initial, result.poses, result.scores)]
+
+    return run_jobs(jobs, "refine", work, out)
+
+
+def keep_top_instances(rows: list[PoseEstimate], inst_counts: dict[int, int]) -> list[PoseEstimate]:
+    """BOP'19: per object, the inst_count best-scored estimates of an image (objects not targeted: none)."""
+    kept = []
+    for obj_id, count in inst_counts.items():
+        mine = sorted((r for r in rows if r.obj_id == obj_id), key=lambda r: -r.score)
+        kept += mine[:count]
+    return kept
+
+
+def run_estimate(jobs: list[ImageJob], meshes: MeshLibrary, estimator, out: str | Path, viz: str | Path | None = None,
+                 resume: bool = False) -> int:
+    """Estimate a pose per detection of every job; jobs with `inst_counts` keep only that many per object."""
+    from .viz import draw_estimates
+
+    def work(job: ImageJob, image: np.ndarray, depth: np.ndarray | None) -> list[PoseEstimate]:
+        found = estimator.estimate(image, job.K, job.detections, meshes, depth)
+        rows = [PoseEstimate(job.scene_id, job.im_id, f.detection.obj_id, f.score, f.pose[:3, :3], f.pose[:3, 3]) for f in found]
+        if job.inst_counts is not None:
+            rows = keep_top_instances(rows, job.inst_counts)
+        if viz is not None:
+            draw_estimates(image, job.K, [meshes.get(r.obj_id) for r in rows], [r.pose for r in rows],
+                           Path(viz) / f"{job.scene_id:06d}_{job.im_id:06d}.png")
+        return rows
+
+    return run_jobs(jobs, "estimate", work, out, resume)

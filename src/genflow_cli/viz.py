@@ -62,6 +62,17 @@ def draw_refinement(image: np.ndarray, K: np.ndarray, models: list, initial: np.
     return _write_png(out, picture)
 
 
+def draw_estimates(image: np.ndarray, K: np.ndarray, models: list, poses: list, out: Path) -> Path:
+    """Estimated poses' contours in green over the image."""
+    from .render import get_renderer
+
+    picture = image
+    if models:
+        scene = get_renderer().render_scene(models, np.stack(poses), K, image.shape[1], image.shape[0])
+        picture = draw_contours(image, [scene.instance == i for i in range(len(models))], 2, 0.0, (60, 255, 60))
+    return _write_png(out, picture)
+
+
 def _poses_to_draw(
     poses_csv: Path | None, im_id: int | None, obj_id: int | None, pose: str | None
 ) -> list[tuple[int, np.ndarray]]:

@@ -33,6 +33,7 @@ class GenFlowBackend:
             if checkpoint is None and not path.is_file():
                 raise InputError(path, "no trained GenFlow checkpoint is installed: pass one, or use --backend classical")
             self.net = load_checkpoint(path, self.device)
+        self.crop_size = self.net.config.crop_size  # the refiner crops at what the network was trained on
 
     @torch.no_grad()
     def estimate(self, batch: CropBatch) -> FlowEstimate:

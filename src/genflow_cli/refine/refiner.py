@@ -195,8 +195,9 @@ class Refiner:
         return RefineResult(poses, scores, status, accepted)
 
 
-def make_refiner(backend: str, iterations: int = ITERATIONS) -> Refiner:
-    """The refiner for a backend name, as the CLI offers them."""
+def make_refiner(backend: str, iterations: int = ITERATIONS, checkpoint=None) -> Refiner:
+    """The refiner for a backend name, as the CLI offers them; `checkpoint` for genflow (default: the
+    shipped one). The crop is the size the backend asks for (a network's training crop), else 256."""
     from ..errors import InputError
     from .classical import ClassicalBackend
     from .depth import DepthRefiner
@@ -208,4 +209,7 @@ def make_refiner(backend: str, iterations: int = ITERATIONS) -> Refiner:
         raise InputError(None, f"unknown backend {backend!r}: use one of {', '.join(backends)}")
     if iterations < 1:
         raise InputError(None, "--iterations must be at least 1")
-    return Refiner(backends[backend](), iterations, depth_refiner=DepthRefiner())
+    if checkpoint is not None and backend != "genflow":
+        raise InputError(checkpoint, "--checkpoint is for --backend genflow")
+    flow = GenFlowBackend(checkpoint) if backend == "genflow" else backends[backend]()
+    return Refiner(flow, iterations, getattr(flow, "crop_size", CROP_SIZE), depth_refiner=DepthRefiner())

@@ -1,0 +1,122 @@
+"""Coarse estimation on a BOP dataset (default lmo-dev) from ground-truth boxes: how good is the best
+hypothesis before refinement, per sampling strategy and scorer mix, and what it costs.
+
+Detections are each target's visible box (scene_gt_info's bbox_visib) and, with --masks, its visible
+mask (the GT render z-buffered against the other annotated objects), as a perfect detector would give.
+For each variant it prints the share of instances with a hypothesis "close" to the truth (within 15
+degrees, symmetry-aware, and 0.1 d): the top-scored one, any of the top n (what the refiner gets), any
+of all; AR_MSSD and AR_MSPD of the top hypothesis (BOP'19), renders and seconds per detection.
+
+    .venv/bin/python benchmarks/coarse_benchmark.py                 # boxes only
+    .venv/bin/python benchmarks/coarse_benchmark.py --masks         # boxes and visible masks
+    .venv/bin/python benchmarks/coarse_benchmark.py --variants gmm grid576 --masks
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from genflow_cli.coarse.estimator import CoarseConfig, CoarseEstimator
+from genflow_cli.coarse.scorer import ClassicalScorer
+from genflow_cli.eval import evaluate
+from genflow_cli.eval.symmetries import symmetry_transformations
+from genflow_cli.geometry.se3 import rotation_error_deg
+from genflow_cli.io.bop import BopDataset
+from genflow_cli.io.images import read_rgb
+from genflow_cli.io.meshes import MeshLibrary
+from genflow_cli.io.results import PoseEstimate
+from genflow_cli.render import get_renderer
+from machine import cpu_model
+
+ROOT = Path(__file__).resolve().parents[1]
+LMO_DEV = ROOT.parent / "shared" / "data" / "lmo-dev"
+
+VARIANTS = {
+    "gmm": (CoarseConfig(), ClassicalScorer()),
+    "grid576": (CoarseConfig(rotations=576, gmm=False), ClassicalScorer()),
+    "grid208": (CoarseConfig(rotations=208, gmm=False), ClassicalScorer()),
+    "gmm-sigma0.25": (CoarseConfig(sigma_fraction=0.25), ClassicalScorer()),
+    "gmm-sigma1": (CoarseConfig(sigma_fraction=1.0), ClassicalScorer()),
+    "edges": (CoarseConfig(), ClassicalScorer(mask_weight=0, edge_weight=1, colour_weight=0)),
+    "mask": (CoarseConfig(), ClassicalScorer(mask_weight=1, edge_weight=0, colour_weight=0)),
+    "colour": (CoarseConfig(), ClassicalScorer(mask_weight=0, edge_weight=0, colour_weight=1)),
+    "mask+edges": (CoarseConfig(), ClassicalScorer(mask_weight=1, edge_weight=1, colour_weight=0)),
+    "edges+colour": (CoarseConfig(), ClassicalScorer(mask_weight=0, edge_weight=1, colour_weight=0.5)),
+}
+
+
+def detections(dataset: BopDataset, meshes: MeshLibrary, with_masks: bool):
+    """(scene_id, im_id, image, K, gt instance, box, mask or None) per BOP'19 target instance."""
+    out = []
+    targets = {(t.scene_id, t.im_id) for t in dataset.targets()}
+    for scene_id, im_id in sorted(targets):
+        camera = dataset.image_camera(scene_id, im_id)
+        gts, infos = dataset.gt(scene_id, im_id), dataset.scene_gt_info(scene_id)[im_id]
+        image = read_rgb(dataset.image_path(scene_id, im_id))
+        instance = None
+        if with_masks:
+            models = [meshes.get(g.obj_id) for g in gts]
+            scene = get_renderer().render_scene(models, np.stack([g.pose for g in gts]), camera.K, image.shape[1], image.shape[0])
+            instance = scene.instance
+        for i, (g, info) in enumerate(zip(gts, infos)):
+            if info.visib_fract < 0.1:
+                continue
+            out.append((scene_id, im_id, image, camera.K, g, info.bbox_visib, None if instance is None else instance == i))
+    return out
+
+
+def run_variant(name, config, scorer, dets, meshes, dataset, symmetries):
+    estimator = CoarseEstimator(scorer, config)
+    results, good, top_n, any_good, renders = [], [], [], [], 0
+    start = time.perf_counter()
+    for scene_id, im_id, image, K, g, box, mask in dets:
+        model = meshes.get(g.obj_id)
+        hyps = estimator.hypotheses(image, K, model, box, mask)
+        renders = len(hyps.poses)
+        best = hyps.poses[0]
+        rot = np.min([rotation_error_deg(hyps.poses[:, :3, :3], g.R @ s[:3, :3]) for s in symmetries[g.obj_id]], 0)
+        trans = np.linalg.norm(hyps.poses[:, :3, 3] - g.t, axis=1) / model.diameter
+        close = (rot < 15) & (trans < 0.1)
+        good.append(close[0])
+        top_n.append(close[: config.hypotheses].any())
+        any_good.append(close.any())
+        results.append(PoseEstimate(scene_id, im_id, g.obj_id, float(hyps.scores[0]), best[:3, :3], best[:3, 3]))
+    seconds = (time.perf_counter() - start) / len(dets)
+    done = {(d[0], d[1], d[4].obj_id) for d in dets}
+    targets = [t for t in dataset.targets() if (t.scene_id, t.im_id, t.obj_id) in done]
+    report = evaluate(results, dataset, targets, vsd=False)
+    return name, *(float(np.mean(x)) for x in (good, top_n, any_good)), report.ar_mssd, report.ar_mspd, renders, seconds
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--dataset", type=Path, default=LMO_DEV)
+    parser.add_argument("--masks", action="store_true", help="give the detections visible masks")
+    parser.add_argument("--variants", nargs="+", default=["gmm", "grid576"], choices=sorted(VARIANTS))
+    parser.add_argument("--limit", type=int, default=None, help="only the first N instances")
+    args = parser.parse_args()
+    dataset = BopDataset(args.dataset)
+    meshes = MeshLibrary(dataset.models_dir())
+    symmetries = {obj_id: symmetry_transformations(info) for obj_id, info in dataset.models_info().items()}
+    dets = detections(dataset, meshes, args.masks)[: args.limit]
+    table = Table(title=f"coarse estimation, {args.dataset.name}, {len(dets)} detections from GT boxes"
+                        f"{' and masks' if args.masks else ''} ({cpu_model()}, {datetime.date.today()})")
+    for col in ("variant", "top-1 close", "any of top n close", "any close", "AR_MSSD top-1", "AR_MSPD top-1", "renders/det", "s/det"):
+        table.add_column(col, justify="right")
+    for name in args.variants:
+        config, scorer = VARIANTS[name]
+        row = run_variant(name, config, scorer, dets, meshes, dataset, symmetries)
+        table.add_row(row[0], *(f"{v:.3f}" for v in row[1:6]), str(row[6]), f"{row[7]:.2f}")
+        Console().print(table)
+
+
+if __name__ == "__main__":
+    main()

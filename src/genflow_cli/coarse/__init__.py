@@ -1,0 +1,1 @@
+"""Coarse pose estimation (paper 3.1): rotation hypotheses, GMM resampling, scoring, translation from the box."""

@@ -1,0 +1,98 @@
+"""Coarse estimation for one detection (paper 3.1): 2M rendered hypotheses, scored, the best n kept.
+
+    M rotations (super-Fibonacci) ─► translation from the box ─► render in the box's crop ─► score
+    top k ─► M more rotations from the GMM around them ─► translation, render, score
+    all 2M by score ─► the top n go to the refiner
+
+Every hypothesis of a detection is rendered in one batch, in one crop around the detection's box, and
+scored in one call.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..eval.errors import extreme_points
+from ..geometry.camera import crop_around_box
+from ..io.meshes import ObjectModel
+from ..render import get_renderer
+from .gmm import K_DEFAULT, gmm_rotations
+from .rotations import M_DEFAULT, spacing_deg, super_fibonacci
+from .scorer import ClassicalScorer, CoarseView, Renders, Scorer
+from .translation import translations_from_box
+
+HYPOTHESES = 10  # the paper's n
+CROP_SIZE = 128  # scoring resolution: edges and masks need no more, and renders cost per pixel
+SIGMA_FRACTION = 0.5  # GMM std per Euler angle, as a share of the grid's spacing
+
+
+@dataclass(frozen=True)
+class CoarseConfig:
+    rotations: int = M_DEFAULT  # M
+    top_k: int = K_DEFAULT  # k
+    hypotheses: int = HYPOTHESES  # n
+    sigma_fraction: float = SIGMA_FRACTION
+    gmm: bool = True  # False: score the M grid rotations only (the paper's naive sampling)
+    crop_size: int = CROP_SIZE
+    seed: int = 0
+
+
+@dataclass
+class Hypotheses:
+    """Every scored hypothesis of one detection, best first."""
+
+    poses: np.ndarray  # (H, 4, 4)
+    scores: np.ndarray  # (H,)
+
+    def top(self, n: int) -> "Hypotheses":
+        return Hypotheses(self.poses[:n], self.scores[:n])
+
+
+@dataclass
+class CoarseEstimator:
+    scorer: Scorer = field(default_factory=ClassicalScorer)
+    config: CoarseConfig = field(default_factory=CoarseConfig)
+
+    def __post_init__(self):
+        self.grid = super_fibonacci(self.config.rotations)
+        self.sigma_deg = self.config.sigma_fraction * spacing_deg(self.grid)
+        self._extremes: dict[int, np.ndarray] = {}
+
+    def _view(self, image: np.ndarray, K: np.ndarray, bbox_xywh, mask: np.ndarray | None):
+        crop = crop_around_box(bbox_xywh, self.config.crop_size)
+        mask_crop = None if mask is None else crop.apply(mask.astype(np.uint8), nearest=True) > 0
+        return CoarseView(crop.apply(image), mask_crop), crop.K(K)
+
+    def hypotheses(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None = None) -> Hypotheses:
+        """All 2M (or M without the GMM) hypotheses for a detection (box, optional full-image mask)."""
+        c = self.config
+        view, K_crop = self._view(image, K, bbox_xywh, mask)
+        poses = self._poses(model, self.grid, bbox_xywh, K)
+        scores = self._score(view, model, poses, K_crop)
+        if c.gmm:
+            best = np.argsort(-scores, kind="stable")[: c.top_k]
+            sampled = gmm_rotations(poses[best, :3, :3], c.rotations, self.sigma_deg, np.random.default_rng(c.seed))
+            more = self._poses(model, sampled, bbox_xywh, K)
+            poses, scores = np.concatenate([poses, more]), np.concatenate([scores, self._score(view, model, more, K_crop)])
+        order = np.argsort(-scores, kind="stable")
+        return Hypotheses(poses[order], scores[order])
+
+    def score_poses(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None, poses: np.ndarray) -> np.ndarray:
+        """(P,) the scorer's scores of given poses (refined hypotheses) in the detection's crop."""
+        view, K_crop = self._view(image, K, bbox_xywh, mask)
+        return self._score(view, model, poses, K_crop)
+
+    def _poses(self, model: ObjectModel, rotations: np.ndarray, bbox, K) -> np.ndarray:
+        if id(model) not in self._extremes:
+            self._extremes[id(model)] = extreme_points(model.vertices)
+        poses = np.tile(np.eye(4), (len(rotations), 1, 1))
+        poses[:, :3, :3] = rotations
+        poses[:, :3, 3] = translations_from_box(self._extremes[id(model)], rotations, bbox, K, model.diameter)
+        return poses
+
+    def _score(self, view: CoarseView, model: ObjectModel, poses: np.ndarray, K_crop) -> np.ndarray:
+        S = self.config.crop_size
+        out = get_renderer().render(model, poses, K_crop, S, S)
+        return self.scorer.score(view, Renders(out.rgb, out.mask))

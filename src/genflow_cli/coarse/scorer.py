@@ -1,0 +1,84 @@
+"""Scoring rendered pose hypotheses against the observed crop (paper 3.1: the coarse model's job).
+
+`Scorer.score(view, renders)` gives one number per hypothesis, higher = closer to the truth; every
+hypothesis of a detection is scored in one call. The learned coarse model is its own issue; this is
+the weights-free scorer, a weighted mean of the cues a detection offers:
+  mask    IoU of the rendered silhouette with the detection's mask (when the detection has one);
+  edges   agreement of rendered edges with observed edges of the same orientation (`refine/score.py`);
+  colour  agreement of the render's chroma with the photo's inside the silhouette: CAD colours are
+          rarely exact, but hue survives lighting better than brightness does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from ..refine.score import EdgeField
+
+CHROMA_SIGMA = 12.0  # Lab a*b* units: the spread of a CAD colour against its photo
+
+
+@dataclass
+class CoarseView:
+    """What a detection shows, cut to the hypotheses' crop: RGB, and the mask when the detector gave one."""
+
+    rgb: np.ndarray  # (S, S, 3) uint8
+    mask: np.ndarray | None = None  # (S, S) bool
+
+
+@dataclass
+class Renders:
+    rgb: np.ndarray  # (H, S, S, 3) uint8
+    mask: np.ndarray  # (H, S, S) bool
+
+
+class Scorer(Protocol):
+    def score(self, view: CoarseView, renders: Renders) -> np.ndarray: ...
+
+
+def mask_iou(masks: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """(H,) IoU of each mask (H, S, S) with one reference mask (S, S)."""
+    inter = (masks & reference).sum((1, 2))
+    union = (masks | reference).sum((1, 2))
+    return inter / np.maximum(union, 1)
+
+
+def _chroma(rgb: np.ndarray) -> np.ndarray:
+    lab = cv2.cvtColor(rgb.reshape(-1, rgb.shape[-2], 3), cv2.COLOR_RGB2LAB).reshape(rgb.shape).astype(np.float32)
+    return lab[..., 1:]
+
+
+def colour_agreement(observed_rgb: np.ndarray, renders: Renders) -> np.ndarray:
+    """(H,) mean over each silhouette of exp(-|chroma difference|^2 / 2 sigma^2), in [0, 1]."""
+    diff = _chroma(renders.rgb) - _chroma(observed_rgb)[None]
+    agree = np.exp(-(diff**2).sum(-1) / (2 * CHROMA_SIGMA**2))
+    return (agree * renders.mask).sum((1, 2)) / np.maximum(renders.mask.sum((1, 2)), 1)
+
+
+@dataclass
+class ClassicalScorer:
+    """Weights of the three cues; a cue the view lacks (no mask) drops out of the mean."""
+
+    mask_weight: float = 1.0
+    edge_weight: float = 1.0
+    colour_weight: float = 0.5
+
+    def terms(self, view: CoarseView, renders: Renders) -> dict[str, np.ndarray]:
+        field = EdgeField(view.rgb)
+        out = {
+            "edges": np.array([field.score(rgb, mask) for rgb, mask in zip(renders.rgb, renders.mask)]),
+            "colour": colour_agreement(view.rgb, renders),
+        }
+        if view.mask is not None:
+            out["mask"] = mask_iou(renders.mask, view.mask)
+        return out
+
+    def score(self, view: CoarseView, renders: Renders) -> np.ndarray:
+        weights = {"mask": self.mask_weight, "edges": self.edge_weight, "colour": self.colour_weight}
+        terms = self.terms(view, renders)
+        total = sum(weights[k] for k in terms)
+        return sum(weights[k] * v for k, v in terms.items()) / total

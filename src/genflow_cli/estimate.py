@@ -1,0 +1,60 @@
+"""From detections to poses, the tool's main job (paper 3.1): for every detection of an image the
+coarse stage's top n hypotheses, all of them refined together in one batch, each refined pose scored
+again by the coarse scorer in the detection's crop, the best kept (n = 1: winner takes all).
+
+The score written with a pose is the detection's score times the scorer's score of the kept pose,
+so that a doubtful detection ranks low however well its pose aligns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .coarse.estimator import CoarseEstimator
+from .errors import InputError
+from .io.detections import Detection
+from .io.meshes import MeshLibrary
+from .refine.refiner import Refiner
+
+
+@dataclass
+class DetectionPose:
+    detection: Detection
+    pose: np.ndarray  # (4, 4)
+    score: float
+    coarse_pose: np.ndarray  # (4, 4) the kept hypothesis before refinement
+
+
+@dataclass
+class PoseEstimator:
+    coarse: CoarseEstimator
+    refiner: Refiner
+    hypotheses: int = 10
+
+    def estimate(self, image: np.ndarray, K: np.ndarray, detections: list[Detection], meshes: MeshLibrary,
+                 depth: np.ndarray | None = None) -> list[DetectionPose]:
+        models, starts, owners, masks = [], [], [], []
+        for i, det in enumerate(detections):
+            model = meshes.get(det.obj_id)
+            mask = det.mask()
+            if mask is not None and mask.shape != image.shape[:2]:
+                raise InputError(det.source[0], f"{det.source[1]}: mask is {mask.shape[1]}x{mask.shape[0]}, image {image.shape[1]}x{image.shape[0]}")
+            masks.append(mask)
+            top = self.coarse.hypotheses(image, K, model, det.bbox, mask).top(self.hypotheses)
+            models += [model] * len(top.poses)
+            starts.append(top.poses)
+            owners += [i] * len(top.poses)
+        if not models:
+            return []
+        initial = np.concatenate(starts)
+        refined = self.refiner.refine(image, K, models, initial, depth).poses
+        owners = np.array(owners)
+        out = []
+        for i, det in enumerate(detections):
+            mine = np.flatnonzero(owners == i)
+            scores = self.coarse.score_poses(image, K, models[mine[0]], det.bbox, masks[i], refined[mine])
+            best = mine[int(np.argmax(scores))]
+            out.append(DetectionPose(det, refined[best], float(det.score * scores.max()), initial[best]))
+        return out
