@@ -1,0 +1,74 @@
+"""`genflow bop-csv` on a small generated BOP dataset: file name, BOP'19 instance filtering, BOP'24
+mode, resume, and one unreadable image skipped while the rest is written."""
+
+from __future__ import annotations
+
+import shutil
+
+import cv2
+import pytest
+
+from cli_helpers import assert_one_line_error, genflow
+from genflow_cli.io.bop import BopDataset
+from genflow_cli.io.detections import Detection, write_detections
+from genflow_cli.io.results import read_results
+
+FAST = ["--hypotheses", "1", "--iterations", "1"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """Two images of two procedural objects, and detections from their visible masks plus, for each
+    image, a second weaker detection of the first object (a BOP'19 run keeps one of the two)."""
+    root = tmp_path_factory.mktemp("bop") / "synthset"
+    result = genflow("synth", root, "--procedural", "2", "--scenes", "1", "--images-per-scene", "2",
+                     "--objects-per-scene", "2", "--distractors", "0", "--seed", "7")
+    assert result.returncode == 0, result.stderr
+    bop = BopDataset(root)
+    detections = []
+    for im_id in bop.im_ids(0):
+        for k, gt in enumerate(bop.gt(0, im_id)):
+            mask = cv2.imread(str(bop.scene_dir(0) / "mask_visib" / f"{im_id:06d}_{k:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
+            detections.append(Detection.from_mask(mask, gt.obj_id, 0, im_id, score=0.9))
+            if k == 0:
+                detections.append(Detection.from_mask(mask, gt.obj_id, 0, im_id, score=0.2))
+    write_detections(root / "detections.json", detections)
+    return root
+
+
+def test_bop19_submission_keeps_inst_count_estimates_per_object(dataset, tmp_path):
+    result = genflow("bop-csv", dataset, "--detections", dataset / "detections.json", "--out-dir", tmp_path, *FAST)
+    assert result.returncode == 0, result.stderr
+    out = tmp_path / "genflow_synthset-test.csv"
+    rows = read_results(out)
+    targets = BopDataset(dataset).targets()
+    assert sorted((r.im_id, r.obj_id) for r in rows) == sorted((t.im_id, t.obj_id) for t in targets)
+    for im_id in {r.im_id for r in rows}:
+        assert len({r.time for r in rows if r.im_id == im_id}) == 1
+
+    before = out.read_bytes()
+    again = genflow("bop-csv", dataset, "--detections", dataset / "detections.json", "--out-dir", tmp_path, *FAST)
+    assert again.returncode == 0 and out.read_bytes() == before  # resumed: nothing left to do
+
+
+def test_bop24_mode_keeps_every_detection_and_names_the_dataset(dataset, tmp_path):
+    result = genflow("bop-csv", dataset, "--detections", dataset / "detections.json", "--out-dir", tmp_path,
+                     "--bop24", "--targets", dataset / "test_targets_bop19.json", "--dataset-name", "mine", *FAST)
+    assert result.returncode == 0, result.stderr
+    assert len(read_results(tmp_path / "genflow_mine-test.csv")) == 6
+
+
+def test_an_unreadable_image_is_reported_and_skipped(dataset, tmp_path):
+    broken = tmp_path / "synthset"
+    shutil.copytree(dataset, broken)
+    image = next((broken / "test" / "000000" / "rgb").iterdir())
+    image.write_bytes(image.read_bytes()[:100])  # header intact (size checks pass), pixels gone
+    result = genflow("bop-csv", broken, "--detections", broken / "detections.json", "--out-dir", tmp_path / "out", *FAST)
+    assert result.returncode == 1
+    assert "skipped" in result.stderr and image.name in result.stderr
+    assert len({r.im_id for r in read_results(tmp_path / "out" / "genflow_synthset-test.csv")}) == 1
+
+
+def test_bad_method_name_is_one_line(dataset, tmp_path):
+    assert_one_line_error(genflow("bop-csv", dataset, "--detections", dataset / "detections.json", "--out-dir", tmp_path,
+                                  "--method", "gen_flow"), "underscores")

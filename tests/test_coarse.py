@@ -1,0 +1,109 @@
+"""Coarse estimation: rotation sets, GMM resampling, translation from a box, the scorer, and the whole
+detection -> pose pipeline on a rendered scene with a known pose."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from genflow_cli.coarse.estimator import CoarseEstimator
+from genflow_cli.coarse.gmm import gmm_rotations
+from genflow_cli.coarse.rotations import geodesic_deg, spacing_deg, super_fibonacci
+from genflow_cli.coarse.scorer import ClassicalScorer, CoarseView, Renders
+from genflow_cli.coarse.translation import translations_from_box
+from genflow_cli.estimate import PoseEstimator
+from genflow_cli.eval.errors import extreme_points
+from genflow_cli.geometry.camera import crop_around_box
+from genflow_cli.geometry.se3 import perturb_pose, rotation_error_deg
+from genflow_cli.io.detections import Detection
+from genflow_cli.refine.refiner import make_refiner
+from genflow_cli.render import get_renderer
+from genflow_cli.synth.objects import procedural_object
+from genflow_cli.synth.textures import background_image
+
+K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+W, H = 640, 480
+
+
+class _Library:
+    """The one-object mesh library the pipeline asks for models."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def get(self, obj_id):
+        return self.model
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """A procedural textured object at a known pose over a photo-like background: RGB, depth, mask."""
+    rng = np.random.default_rng(3)
+    model = procedural_object(rng, 1)
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_euler("xyz", [40, -25, 70], degrees=True).as_matrix()
+    pose[:3, 3] = [30.0, -20.0, 5 * model.diameter]
+    out = get_renderer().render(model, pose, K, W, H)
+    mask = out.mask[0]
+    rgb = np.where(mask[..., None], out.rgb[0], background_image(rng, W, H))
+    return model, pose, rgb, out.depth[0], mask
+
+
+def test_super_fibonacci_rotations_cover_so3_better_than_random_ones():
+    R = super_fibonacci(104)
+    assert R.shape == (104, 3, 3)
+    assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-12) and np.allclose(np.linalg.det(R), 1)
+    probes = Rotation.random(2000, random_state=0).as_matrix()
+    covering = geodesic_deg(probes, R).min(1).max()
+    random_covering = geodesic_deg(probes, Rotation.random(104, random_state=1).as_matrix()).min(1).max()
+    assert covering < 0.85 * random_covering
+    assert spacing_deg(super_fibonacci(576)) < spacing_deg(R)  # more rotations, finer
+
+
+def test_gmm_samples_stay_next_to_their_centres_across_the_angle_wrap():
+    centres = Rotation.from_euler("xyz", [[179, 10, -179], [0, 0, 0]], degrees=True).as_matrix()
+    samples = gmm_rotations(centres, 400, 5.0, np.random.default_rng(0))
+    nearest = geodesic_deg(samples, centres).min(1)
+    assert nearest.max() < 30.0  # 5 deg per angle: a sample a turn away would be ~180
+    share_first = (geodesic_deg(samples, centres).argmin(1) == 0).mean()
+    assert 0.4 < share_first < 0.6  # equal weights
+
+
+def test_translation_from_the_box_recovers_the_true_one_for_the_true_rotation(scene):
+    model, pose, _, _, mask = scene
+    box = Detection.from_mask(mask, 1).bbox
+    t = translations_from_box(extreme_points(model.vertices), pose[None, :3, :3], box, K, model.diameter)[0]
+    assert np.linalg.norm(t - pose[:3, 3]) < 0.05 * model.diameter  # a pixel of box is 1% of the depth here
+
+
+def test_scorer_ranks_the_true_pose_above_perturbed_ones(scene):
+    model, pose, rgb, _, mask = scene
+    rng = np.random.default_rng(1)
+    poses = np.stack([pose] + [perturb_pose(pose, rng, 15.0, (0.0, 0.0, 0.0)) for _ in range(12)])
+    crop = crop_around_box(Detection.from_mask(mask, 1).bbox, 128)
+    out = get_renderer().render(model, poses, crop.K(K), 128, 128)
+    renders = Renders(out.rgb, out.mask)
+    for view in (CoarseView(crop.apply(rgb), crop.apply(mask.astype(np.uint8), nearest=True) > 0), CoarseView(crop.apply(rgb))):
+        scores = ClassicalScorer().score(view, renders)
+        assert np.argmax(scores) == 0
+
+
+def test_coarse_hypotheses_hold_a_close_one_among_the_top_n(scene):
+    model, pose, rgb, _, mask = scene
+    det = Detection.from_mask(mask, 1)
+    hyps = CoarseEstimator().hypotheses(rgb, K, model, det.bbox, mask)
+    assert len(hyps.poses) == 208 and np.all(np.diff(hyps.scores) <= 0)
+    errors = rotation_error_deg(hyps.poses[:10, :3, :3], np.broadcast_to(pose[:3, :3], (10, 3, 3)))
+    assert errors.min() < 20.0
+
+
+def test_estimate_from_a_detection_to_the_pose_with_depth(scene):
+    model, pose, rgb, depth, mask = scene
+    estimator = PoseEstimator(CoarseEstimator(), make_refiner("classical", 3), hypotheses=3)
+    found = estimator.estimate(rgb, K, [Detection.from_mask(mask, 1, score=0.5)], _Library(model), depth)
+    assert len(found) == 1
+    result = found[0]
+    assert rotation_error_deg(result.pose[:3, :3], pose[:3, :3]) < 5.0
+    assert np.linalg.norm(result.pose[:3, 3] - pose[:3, 3]) < 0.05 * model.diameter
+    assert 0 < result.score <= 0.5  # the detection's score times the pose's
