@@ -18,6 +18,7 @@ from ..eval.errors import extreme_points
 from ..geometry.camera import crop_around_box
 from ..io.meshes import ObjectModel
 from ..render import get_renderer
+from .proxy import coarse_proxy
 from .gmm import K_DEFAULT, gmm_rotations
 from .rotations import M_DEFAULT, spacing_deg, super_fibonacci
 from .scorer import ClassicalScorer, CoarseView, Renders, Scorer
@@ -58,7 +59,7 @@ class CoarseEstimator:
     def __post_init__(self):
         self.grid = super_fibonacci(self.config.rotations)
         self.sigma_deg = self.config.sigma_fraction * spacing_deg(self.grid)
-        self._extremes: dict[int, np.ndarray] = {}
+        self._prepared: dict[int, tuple[np.ndarray, ObjectModel]] = {}  # per model: extreme points, render proxy
 
     def _view(self, image: np.ndarray, K: np.ndarray, bbox_xywh, mask: np.ndarray | None):
         crop = crop_around_box(bbox_xywh, self.config.crop_size)
@@ -84,15 +85,18 @@ class CoarseEstimator:
         view, K_crop = self._view(image, K, bbox_xywh, mask)
         return self._score(view, model, poses, K_crop)
 
+    def _prepare(self, model: ObjectModel) -> tuple[np.ndarray, ObjectModel]:
+        if id(model) not in self._prepared:
+            self._prepared[id(model)] = (extreme_points(model.vertices), coarse_proxy(model))
+        return self._prepared[id(model)]
+
     def _poses(self, model: ObjectModel, rotations: np.ndarray, bbox, K) -> np.ndarray:
-        if id(model) not in self._extremes:
-            self._extremes[id(model)] = extreme_points(model.vertices)
         poses = np.tile(np.eye(4), (len(rotations), 1, 1))
         poses[:, :3, :3] = rotations
-        poses[:, :3, 3] = translations_from_box(self._extremes[id(model)], rotations, bbox, K, model.diameter)
+        poses[:, :3, 3] = translations_from_box(self._prepare(model)[0], rotations, bbox, K, model.diameter)
         return poses
 
     def _score(self, view: CoarseView, model: ObjectModel, poses: np.ndarray, K_crop) -> np.ndarray:
         S = self.config.crop_size
-        out = get_renderer().render(model, poses, K_crop, S, S)
+        out = get_renderer().render(self._prepare(model)[1], poses, K_crop, S, S)
         return self.scorer.score(view, Renders(out.rgb, out.mask))

@@ -22,9 +22,9 @@ ITERATIONS = 3
 
 def _projected_boxes(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(M, 4) boxes (x0, y0, x1, y1) of points (P, 3) under rotations R (M, 3, 3), translations t (M, 3)."""
-    cam = np.einsum("mij,pj->mpi", R, points) + t[:, None]
-    uv = cam[..., :2] / np.maximum(cam[..., 2:], 1e-6) * K[[0, 1], [0, 1]] + K[:2, 2]
-    return np.concatenate([uv.min(1), uv.max(1)], 1)
+    cam = R @ points.T + t[:, :, None]  # (M, 3, P)
+    uv = cam[:, :2] / np.maximum(cam[:, 2:], 1e-6) * K[[0, 1], [0, 1], None] + K[:2, 2, None]
+    return np.concatenate([uv.min(2), uv.max(2)], 1)
 
 
 def translations_from_box(points: np.ndarray, rotations: np.ndarray, bbox_xywh, K: np.ndarray, diameter: float) -> np.ndarray:

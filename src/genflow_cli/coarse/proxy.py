@@ -1,0 +1,36 @@
+"""A light stand-in of an object for the coarse stage's renders.
+
+The coarse stage renders 2M = 208 hypotheses per detection at 128 x 128, where the CPU rasteriser's
+cost grows with the triangles (LM-O's scanned models have up to 45k); silhouettes and edges at that
+size look the same with a few thousand. Quadric decimation (trimesh + fast-simplification) keeps the
+shape; colours and texture coordinates come from each new vertex's nearest original vertex.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from ..io.meshes import ObjectModel
+
+PROXY_FACES = 4000
+
+
+def coarse_proxy(model: ObjectModel, max_faces: int = PROXY_FACES) -> ObjectModel:
+    """The model with at most `max_faces` triangles (the model itself when it has no more)."""
+    if len(model.faces) <= max_faces:
+        return model
+    mesh = trimesh.Trimesh(model.vertices, model.faces, process=False).simplify_quadric_decimation(face_count=max_faces)
+    vertices = np.asarray(mesh.vertices, np.float32)
+    _, nearest = cKDTree(model.vertices).query(vertices)
+    return replace(
+        model,
+        vertices=vertices,
+        faces=np.asarray(mesh.faces, np.int32),
+        normals=np.asarray(mesh.vertex_normals, np.float32),
+        colors=model.colors[nearest],
+        uv=None if model.uv is None else model.uv[nearest],
+    )
