@@ -107,3 +107,22 @@ def test_estimate_from_a_detection_to_the_pose_with_depth(scene):
     assert rotation_error_deg(result.pose[:3, :3], pose[:3, :3]) < 5.0
     assert np.linalg.norm(result.pose[:3, 3] - pose[:3, 3]) < 0.05 * model.diameter
     assert 0 < result.score <= 0.5  # the detection's score times the pose's
+
+
+def test_render_proxy_is_light_and_looks_the_same(scene):
+    from pathlib import Path
+
+    from genflow_cli.coarse.proxy import coarse_proxy
+    from genflow_cli.io.meshes import MeshLibrary
+
+    model = MeshLibrary(Path(__file__).resolve().parents[1] / "examples" / "lmo" / "models").get(5)
+    proxy = coarse_proxy(model, 4000)
+    assert len(model.faces) > 40000 and len(proxy.faces) <= 4000
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_euler("xyz", [30, 60, -20], degrees=True).as_matrix()
+    pose[:3, 3] = [0, 0, 4 * model.diameter]
+    Kc = np.array([[500.0, 0, 64], [0, 500.0, 64], [0, 0, 1]])
+    full, light = (get_renderer().render(m, pose, Kc, 128, 128) for m in (model, proxy))
+    assert (full.mask & light.mask).sum() / (full.mask | light.mask).sum() > 0.97
+    assert np.abs(full.rgb[full.mask & light.mask].astype(int) - light.rgb[full.mask & light.mask]).mean() < 10
+    assert coarse_proxy(scene[0], 1000) is scene[0]  # textured: left whole
