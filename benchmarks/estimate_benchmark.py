@@ -1,0 +1,80 @@
+"""The whole pipeline on a BOP dataset (default lmo-dev) from ground-truth boxes: `genflow bop-csv`
+on a detection file made from the ground truth, scored with `genflow eval`.
+
+Detections: each BOP'19 target's visible box (scene_gt_info's bbox_visib), score 1, and with --masks
+its visible mask (the GT render z-buffered against the other annotated objects), as CNOS-style
+detectors give. Prints AR_MSSD, AR_MSPD (and AR_VSD / AR where the images have depth) and the
+seconds per image, for each --hypotheses value asked for.
+
+    .venv/bin/python benchmarks/estimate_benchmark.py --masks
+    .venv/bin/python benchmarks/estimate_benchmark.py --masks --hypotheses 1 10 --backend classical
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import subprocess
+import sys
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from coarse_benchmark import LMO_DEV, detections
+from genflow_cli.eval import evaluate
+from genflow_cli.io.bop import BopDataset
+from genflow_cli.io.detections import Detection, write_detections
+from genflow_cli.io.meshes import MeshLibrary
+from genflow_cli.io.results import read_results
+from machine import cpu_model
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def write_gt_detections(dataset: BopDataset, out: Path, with_masks: bool) -> int:
+    found = []
+    for scene_id, im_id, _, _, g, box, mask in detections(dataset, MeshLibrary(dataset.models_dir()), with_masks):
+        if mask is not None and mask.any():
+            found.append(Detection.from_mask(mask, g.obj_id, scene_id, im_id))
+        else:
+            found.append(Detection(scene_id, im_id, g.obj_id, tuple(float(v) for v in box)))
+    write_detections(out, found)
+    return len(found)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--dataset", type=Path, default=LMO_DEV)
+    parser.add_argument("--masks", action="store_true", help="give the detections visible masks")
+    parser.add_argument("--hypotheses", type=int, nargs="+", default=[10])
+    parser.add_argument("--backend", default="classical")
+    parser.add_argument("--iterations", type=int, default=5)
+    parser.add_argument("--out", type=Path, default=ROOT / "out" / "estimate_benchmark")
+    args = parser.parse_args()
+    dataset = BopDataset(args.dataset)
+    args.out.mkdir(parents=True, exist_ok=True)
+    dets = args.out / f"gt_detections{'_masks' if args.masks else ''}.json"
+    n = write_gt_detections(dataset, dets, args.masks)
+    table = Table(title=f"genflow bop-csv on {args.dataset.name}, {n} detections from GT boxes{' and masks' if args.masks else ''}, "
+                        f"backend {args.backend} ({cpu_model()}, {datetime.date.today()})")
+    for col in ("hypotheses", "AR_MSSD", "AR_MSPD", "AR_VSD", "AR", "s/image"):
+        table.add_column(col, justify="right")
+    for hyps in args.hypotheses:
+        out_dir = args.out / f"h{hyps}{'_masks' if args.masks else ''}_{args.backend}"
+        csv = out_dir / "genflow_bench-test.csv"
+        if csv.exists():
+            csv.unlink()
+        cmd = [sys.executable, "-m", "genflow_cli", "bop-csv", str(args.dataset), "--detections", str(dets), "--out-dir", str(out_dir),
+               "--dataset-name", "bench", "--hypotheses", str(hyps), "--iterations", str(args.iterations), "--backend", args.backend]
+        subprocess.run(cmd, check=True)
+        results = read_results(csv)
+        report = evaluate(results, dataset, dataset.targets())
+        fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
+        seconds = sum({(r.scene_id, r.im_id): r.time for r in results}.values()) / len({(r.scene_id, r.im_id) for r in results})
+        table.add_row(str(hyps), fmt(report.ar_mssd), fmt(report.ar_mspd), fmt(report.ar_vsd), fmt(report.ar), f"{seconds:.1f}")
+        Console().print(table)
+
+
+if __name__ == "__main__":
+    main()
