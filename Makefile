@@ -21,9 +21,12 @@ setup: $(STAMP)
 demo: setup
 	$(BIN)/genflow render examples/lmo/rgb/000003.png --meshes examples/lmo/models \
 		--camera examples/lmo/camera.json --poses examples/lmo/poses_gt.csv --out out/demo/overlay_gt.png
+	$(BIN)/genflow estimate examples/lmo/rgb --meshes examples/lmo/models --camera examples/lmo/camera.json \
+		--detections examples/lmo/detections.json --depth examples/lmo/depth --out out/demo/estimated.csv --viz out/demo/estimate
 	$(BIN)/genflow refine examples/lmo/rgb --meshes examples/lmo/models --camera examples/lmo/camera.json \
 		--init examples/lmo/poses_init.csv --depth examples/lmo/depth --out out/demo/refined.csv --viz out/demo/refine
-	@echo "demo: out/demo/overlay_gt.png (ground truth as contours); out/demo/refined.csv and"
+	@echo "demo: out/demo/overlay_gt.png (ground truth as contours); out/demo/estimated.csv and"
+	@echo "      out/demo/estimate/*.png (poses estimated from the detections, RGB-D); out/demo/refined.csv and"
 	@echo "      out/demo/refine/*.png (RGB-D refinement from noisy poses: initial red, refined green)"
 
 test: setup

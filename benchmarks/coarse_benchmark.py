@@ -9,7 +9,8 @@ of all; AR_MSSD and AR_MSPD of the top hypothesis (BOP'19), renders and seconds 
 
     .venv/bin/python benchmarks/coarse_benchmark.py                 # boxes only
     .venv/bin/python benchmarks/coarse_benchmark.py --masks         # boxes and visible masks
-    .venv/bin/python benchmarks/coarse_benchmark.py --variants gmm grid576 --masks
+    .venv/bin/python benchmarks/coarse_benchmark.py --variants gmm grid576 mask+edges --masks
+Variants "gmm", "grid*" use the default scorer; the others name the cues the scorer weighs.
 """
 
 from __future__ import annotations
@@ -38,17 +39,20 @@ from machine import cpu_model
 ROOT = Path(__file__).resolve().parents[1]
 LMO_DEV = ROOT.parent / "shared" / "data" / "lmo-dev"
 
-VARIANTS = {
-    "gmm": (CoarseConfig(), ClassicalScorer()),
-    "grid576": (CoarseConfig(rotations=576, gmm=False), ClassicalScorer()),
-    "grid208": (CoarseConfig(rotations=208, gmm=False), ClassicalScorer()),
-    "gmm-sigma0.25": (CoarseConfig(sigma_fraction=0.25), ClassicalScorer()),
-    "gmm-sigma1": (CoarseConfig(sigma_fraction=1.0), ClassicalScorer()),
-    "edges": (CoarseConfig(), ClassicalScorer(mask_weight=0, edge_weight=1, colour_weight=0)),
-    "mask": (CoarseConfig(), ClassicalScorer(mask_weight=1, edge_weight=0, colour_weight=0)),
-    "colour": (CoarseConfig(), ClassicalScorer(mask_weight=0, edge_weight=0, colour_weight=1)),
-    "mask+edges": (CoarseConfig(), ClassicalScorer(mask_weight=1, edge_weight=1, colour_weight=0)),
-    "edges+colour": (CoarseConfig(), ClassicalScorer(mask_weight=0, edge_weight=1, colour_weight=0.5)),
+VARIANTS = {  # (config, scorer weights with a mask, scorer weights with a box only)
+    "gmm": (CoarseConfig(), None),
+    "grid576": (CoarseConfig(rotations=576, gmm=False), None),
+    "grid208": (CoarseConfig(rotations=208, gmm=False), None),
+    "gmm-sigma0.25": (CoarseConfig(sigma_fraction=0.25), None),
+    "gmm-sigma1": (CoarseConfig(sigma_fraction=1.0), None),
+    "mask": (CoarseConfig(), {"mask": 1.0}),
+    "mask+edges": (CoarseConfig(), {"mask": 1.0, "edges": 1.0}),
+    "mask+edges0.25": (CoarseConfig(), {"mask": 1.0, "edges": 0.25}),
+    "mask+edges0.1": (CoarseConfig(), {"mask": 1.0, "edges": 0.1}),
+    "mask+edges+colour": (CoarseConfig(), {"mask": 1.0, "edges": 1.0, "colour": 0.5}),
+    "edges": (CoarseConfig(), {"edges": 1.0}),
+    "edges+colour": (CoarseConfig(), {"edges": 1.0, "colour": 0.5}),
+    "colour": (CoarseConfig(), {"colour": 1.0}),
 }
 
 
@@ -111,7 +115,8 @@ def main() -> None:
     for col in ("variant", "top-1 close", "any of top n close", "any close", "AR_MSSD top-1", "AR_MSPD top-1", "renders/det", "s/det"):
         table.add_column(col, justify="right")
     for name in args.variants:
-        config, scorer = VARIANTS[name]
+        config, weights = VARIANTS[name]
+        scorer = ClassicalScorer() if weights is None else ClassicalScorer(masked=weights, boxed=weights)
         row = run_variant(name, config, scorer, dets, meshes, dataset, symmetries)
         table.add_row(row[0], *(f"{v:.3f}" for v in row[1:6]), str(row[6]), f"{row[7]:.2f}")
         Console().print(table)

@@ -95,7 +95,7 @@ def test_coarse_hypotheses_hold_a_close_one_among_the_top_n(scene):
     hyps = CoarseEstimator().hypotheses(rgb, K, model, det.bbox, mask)
     assert len(hyps.poses) == 208 and np.all(np.diff(hyps.scores) <= 0)
     errors = rotation_error_deg(hyps.poses[:10, :3, :3], np.broadcast_to(pose[:3, :3], (10, 3, 3)))
-    assert errors.min() < 20.0
+    assert errors.min() < 25.0  # within the refiner's reach (the paper's training noise is ~25 deg)
 
 
 def test_estimate_from_a_detection_to_the_pose_with_depth(scene):

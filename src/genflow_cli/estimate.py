@@ -1,6 +1,8 @@
 """From detections to poses, the tool's main job (paper 3.1): for every detection of an image the
-coarse stage's top n hypotheses, all of them refined together in one batch, each refined pose scored
-again by the coarse scorer in the detection's crop, the best kept (n = 1: winner takes all).
+coarse stage's top n hypotheses, all of them refined together in one batch, the best refined pose
+kept (n = 1: winner takes all). "Best" is the mean of two scores: the coarse scorer's in the
+detection's crop (which sees the detection's mask) and the refiner's alignment score (edges, and the
+sensor's depth when there is depth, which tells apart poses that share a silhouette).
 
 The score written with a pose is the detection's score times the scorer's score of the kept pose,
 so that a doubtful detection ranks low however well its pose aligns.
@@ -49,12 +51,14 @@ class PoseEstimator:
         if not models:
             return []
         initial = np.concatenate(starts)
-        refined = self.refiner.refine(image, K, models, initial, depth).poses
+        result = self.refiner.refine(image, K, models, initial, depth)
+        refined = result.poses
         owners = np.array(owners)
         out = []
         for i, det in enumerate(detections):
             mine = np.flatnonzero(owners == i)
-            scores = self.coarse.score_poses(image, K, models[mine[0]], det.bbox, masks[i], refined[mine])
+            coarse = self.coarse.score_poses(image, K, models[mine[0]], det.bbox, masks[i], refined[mine])
+            scores = (coarse + np.clip(result.scores[mine], 0, 1)) / 2
             best = mine[int(np.argmax(scores))]
             out.append(DetectionPose(det, refined[best], float(det.score * scores.max()), initial[best]))
         return out

@@ -2,7 +2,7 @@
 
 `Scorer.score(view, renders)` gives one number per hypothesis, higher = closer to the truth; every
 hypothesis of a detection is scored in one call. The learned coarse model is its own issue; this is
-the weights-free scorer, a weighted mean of the cues a detection offers:
+the weights-free scorer, a weighted mean of some of the cues a detection offers:
   mask    IoU of the rendered silhouette with the detection's mask (when the detection has one);
   edges   agreement of rendered edges with observed edges of the same orientation (`refine/score.py`);
   colour  agreement of the render's chroma with the photo's inside the silhouette: CAD colours are
@@ -11,7 +11,7 @@ the weights-free scorer, a weighted mean of the cues a detection offers:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import cv2
@@ -59,26 +59,33 @@ def colour_agreement(observed_rgb: np.ndarray, renders: Renders) -> np.ndarray:
     return (agree * renders.mask).sum((1, 2)) / np.maximum(renders.mask.sum((1, 2)), 1)
 
 
+MASKED = {"mask": 1.0, "edges": 0.25}
+BOXED = {"edges": 1.0, "colour": 0.5}
+
+
 @dataclass
 class ClassicalScorer:
-    """Weights of the three cues; a cue the view lacks (no mask) drops out of the mean."""
+    """A weighted mean of the cues, one set of weights for detections with a mask and one for boxes.
+    Measured on lmo-dev with masked detections (benchmarks/coarse_benchmark.py): the mask alone ranks
+    best; adding edges or colour, which real clutter and CAD colours make noisy, ranks worse."""
 
-    mask_weight: float = 1.0
-    edge_weight: float = 1.0
-    colour_weight: float = 0.5
+    masked: dict[str, float] = field(default_factory=lambda: dict(MASKED))
+    boxed: dict[str, float] = field(default_factory=lambda: dict(BOXED))
 
     def terms(self, view: CoarseView, renders: Renders) -> dict[str, np.ndarray]:
-        field = EdgeField(view.rgb)
-        out = {
-            "edges": np.array([field.score(rgb, mask) for rgb, mask in zip(renders.rgb, renders.mask)]),
-            "colour": colour_agreement(view.rgb, renders),
-        }
-        if view.mask is not None:
+        """The cues that carry weight for this view, each (H,) in [0, 1]."""
+        weights = self.masked if view.mask is not None else self.boxed
+        out = {}
+        if weights.get("mask"):
             out["mask"] = mask_iou(renders.mask, view.mask)
+        if weights.get("edges"):
+            edges = EdgeField(view.rgb)
+            out["edges"] = np.array([edges.score(rgb, mask) for rgb, mask in zip(renders.rgb, renders.mask)])
+        if weights.get("colour"):
+            out["colour"] = colour_agreement(view.rgb, renders)
         return out
 
     def score(self, view: CoarseView, renders: Renders) -> np.ndarray:
-        weights = {"mask": self.mask_weight, "edges": self.edge_weight, "colour": self.colour_weight}
+        weights = self.masked if view.mask is not None else self.boxed
         terms = self.terms(view, renders)
-        total = sum(weights[k] for k in terms)
-        return sum(weights[k] * v for k, v in terms.items()) / total
+        return sum(weights[k] * v for k, v in terms.items()) / sum(weights[k] for k in terms)
