@@ -59,15 +59,17 @@ def colour_agreement(observed_rgb: np.ndarray, renders: Renders) -> np.ndarray:
     return (agree * renders.mask).sum((1, 2)) / np.maximum(renders.mask.sum((1, 2)), 1)
 
 
-MASKED = {"mask": 1.0, "edges": 0.25}
+MASKED = {"mask": 1.0, "edges": 0.1}
 BOXED = {"edges": 1.0, "colour": 0.5}
 
 
 @dataclass
 class ClassicalScorer:
     """A weighted mean of the cues, one set of weights for detections with a mask and one for boxes.
-    Measured on lmo-dev with masked detections (benchmarks/coarse_benchmark.py): the mask alone ranks
-    best; adding edges or colour, which real clutter and CAD colours make noisy, ranks worse."""
+    Measured on lmo-dev with masked detections (benchmarks/coarse_benchmark.py): the mask ranks best;
+    edges at a tenth of its weight break its ties (poses that share a silhouette) and put a close
+    hypothesis among the top 10 more often; more edge weight, or colour, ranks worse (real clutter,
+    CAD colours)."""
 
     masked: dict[str, float] = field(default_factory=lambda: dict(MASKED))
     boxed: dict[str, float] = field(default_factory=lambda: dict(BOXED))
