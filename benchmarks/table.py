@@ -5,8 +5,10 @@
 Accuracy: refinement from the paper's training noise (see refine_benchmark.py), AR_MSSD and AR_MSPD,
 and AR_VSD where every image has depth (the synthetic set). Speed: ms per 256x256 render with
 read-back, ms per outer refinement iteration and object, s per image end to end (reading, every
-object, 5 iterations, writing). The coarse stage's ms per detection joins when `genflow estimate`
-lands. Prints the machine and the date.
+object, 5 iterations, writing). Then the whole pipeline (`genflow bop-csv`, coarse stage + 10
+refined hypotheses per detection) from ground-truth detections (visible boxes and masks, see
+estimate_benchmark.py) on both sets, and the coarse stage's ms per detection (2 x 104 renders and
+scores). Prints the machine and the date.
 """
 
 from __future__ import annotations
@@ -27,8 +29,11 @@ from genflow_cli.io.meshes import MeshLibrary
 from genflow_cli.io.results import read_results, write_results
 from genflow_cli.render import get_renderer
 
-from refine_benchmark import LMO_DEV, perturbed_truth
+from coarse_benchmark import detections
+from estimate_benchmark import write_gt_detections
+from genflow_cli.coarse.estimator import CoarseEstimator
 from machine import cpu_model
+from refine_benchmark import LMO_DEV, perturbed_truth
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "out" / "table"
@@ -70,6 +75,33 @@ def run(dataset_dir: Path, name: str, backends: list[str], depth: bool) -> list[
     return rows
 
 
+def estimate(dataset_dir: Path, name: str, depth: bool) -> tuple:
+    """The whole pipeline from GT detections with masks: (name, report, s/image)."""
+    dataset = BopDataset(dataset_dir)
+    dets = OUT / f"{dataset_dir.name}_gt_detections.json"
+    write_gt_detections(dataset, dets, with_masks=True)
+    out_dir = OUT / f"{dataset_dir.name}_estimate"
+    csv = out_dir / "genflow_bench-test.csv"
+    csv.unlink(missing_ok=True)
+    genflow("bop-csv", str(dataset_dir), "--detections", str(dets), "--out-dir", str(out_dir), "--dataset-name", "bench",
+            *([] if depth else ["--no-depth"]))
+    results = read_results(csv)
+    times = {(e.scene_id, e.im_id): e.time for e in results}
+    return name, evaluate(results, dataset, vsd=depth), sum(times.values()) / len(times)
+
+
+def coarse_ms_per_detection(dataset_dir: Path, n: int = 20) -> float:
+    dataset = BopDataset(dataset_dir)
+    meshes = MeshLibrary(dataset.models_dir())
+    dets = detections(dataset, meshes, with_masks=True)[:n]
+    estimator = CoarseEstimator()
+    estimator.hypotheses(*dets[0][2:4], meshes.get(dets[0][4].obj_id), dets[0][5], dets[0][6])  # warm-up
+    start = time.perf_counter()
+    for _, _, image, K, gt, box, mask in dets:
+        estimator.hypotheses(image, K, meshes.get(gt.obj_id), box, mask)
+    return (time.perf_counter() - start) / len(dets) * 1000
+
+
 def main() -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     synth = OUT / "synth"
@@ -89,9 +121,19 @@ def main() -> None:
         table.add_row(data, poses, vsd, f"{report.ar_mssd:.3f}", f"{report.ar_mspd:.3f}", f"{report.ar:.3f}", iteration, image)
     console = Console(width=150)
     console.print(table)
+
+    pipeline = Table(title="genflow: pose estimation from ground-truth detections (boxes + visible masks), bop-csv defaults")
+    for column in ("data", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR", "s/image"):
+        pipeline.add_column(column, justify="right")
+    runs = ([estimate(LMO_DEV, "lmo-dev (RGB)", depth=False)] if LMO_DEV.is_dir() else []) + [estimate(synth, "synthetic (RGB-D)", depth=True)]
+    for data, report, seconds in runs:
+        vsd = "n/a" if report.ar_vsd is None else f"{report.ar_vsd:.3f}"
+        pipeline.add_row(data, vsd, f"{report.ar_mssd:.3f}", f"{report.ar_mspd:.3f}", f"{report.ar:.3f}", f"{seconds:.1f}")
+    console.print(pipeline)
     models = LMO_DEV / "models" if LMO_DEV.is_dir() else ROOT / "examples" / "lmo" / "models"
+    coarse_data = LMO_DEV if LMO_DEV.is_dir() else synth
     console.print(f"render 256x256 (LM-O obj 5, RGB + depth + mask read back): {ms_per_render(models):.1f} ms; "
-                  "coarse stage: not built yet (genflow estimate)")
+                  f"coarse stage ({coarse_data.name}, 208 renders and scores): {coarse_ms_per_detection(coarse_data):.0f} ms/detection")
     console.print(f"{cpu_model()}, {get_renderer().gl_renderer}, {datetime.date.today()}")
 
 
