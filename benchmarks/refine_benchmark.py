@@ -82,6 +82,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--iterations", type=int, default=5)
     parser.add_argument("--no-depth", action="store_true", help="ignore the dataset's depth")
+    parser.add_argument("--checkpoint", type=Path, default=None, help="GenFlow checkpoint for the genflow backend")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "refine_benchmark")
     args = parser.parse_args()
 
@@ -94,6 +95,8 @@ def main() -> None:
         out = args.out / f"{backend}.csv"
         command = [sys.executable, "-m", "genflow_cli", "refine", "--dataset", str(args.dataset), "--init", str(init),
                    "--out", str(out), "--backend", backend, "--iterations", str(args.iterations)]
+        if backend == "genflow" and args.checkpoint is not None:
+            command += ["--checkpoint", str(args.checkpoint)]
         subprocess.run(command + (["--no-depth"] if args.no_depth else []), check=True)
         files[backend] = out
 

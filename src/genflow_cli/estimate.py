@@ -1,8 +1,9 @@
 """From detections to poses, the tool's main job (paper 3.1): for every detection of an image the
 coarse stage's top n hypotheses, all of them refined together in one batch, the best refined pose
-kept (n = 1: winner takes all). "Best" is the mean of two scores: the coarse scorer's in the
-detection's crop (which sees the detection's mask) and the refiner's alignment score (edges, and the
-sensor's depth when there is depth, which tells apart poses that share a silhouette).
+kept (n = 1: winner takes all). "Best" is the coarse scorer's score in the detection's crop (which
+sees the detection's mask); with depth it is averaged with the refiner's alignment score, whose
+depth agreement tells apart poses that share a silhouette. (Without depth that score is edges only,
+and on lmo-dev adding it picked worse poses: AR_MSPD 0.332 with 10 hypotheses against 0.384 with 1.)
 
 The score written with a pose is the detection's score times the scorer's score of the kept pose,
 so that a doubtful detection ranks low however well its pose aligns.
@@ -58,7 +59,7 @@ class PoseEstimator:
         for i, det in enumerate(detections):
             mine = np.flatnonzero(owners == i)
             coarse = self.coarse.score_poses(image, K, models[mine[0]], det.bbox, masks[i], refined[mine])
-            scores = (coarse + np.clip(result.scores[mine], 0, 1)) / 2
+            scores = coarse if depth is None else (coarse + np.clip(result.scores[mine], 0, 1)) / 2
             best = mine[int(np.argmax(scores))]
             out.append(DetectionPose(det, refined[best], float(det.score * scores.max()), initial[best]))
         return out
