@@ -71,6 +71,13 @@ def test_train_command_writes_a_loadable_checkpoint_and_resumes(tmp_path):
     steps = [json.loads(line)["step"] for line in (tmp_path / "g.log.jsonl").read_text().splitlines()]
     assert steps[-1] == 3
 
+    result = genflow("train", "refiner", "--out", tmp_path / "h.pt", "--from", out, *TINY[2:], "--steps", "1")
+    assert result.returncode == 0, result.stderr
+    started = read_checkpoint(tmp_path / "h.pt")
+    assert started["step"] == 1
+    gap = max((second["state_dict"][k].float() - started["state_dict"][k].float()).abs().max() for k in second["state_dict"])
+    assert 0 < gap < 1e-3  # one warm-up step away from the weights it started from, not a new network
+
 
 def test_train_command_bad_input_is_one_line(tmp_path):
     assert_one_line_error(genflow("train", "refiner", "--out", tmp_path / "g.pt", "--resume"), "g.train.pt")

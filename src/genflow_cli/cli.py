@@ -270,6 +270,7 @@ def train_refiner_command(
     lr: float = typer.Option(4e-4, "--lr", help="Peak learning rate (AdamW)."),
     preset: str = typer.Option("small", "--preset", help="Network size: small (128 px crops, for CPUs) or default (256 px)."),
     resume: bool = typer.Option(False, "--resume", help="Go on from NAME.train.pt."),
+    start_from: Optional[Path] = typer.Option(None, "--from", help="Start from this network checkpoint (e.g. the shipped one) instead of ImageNet."),
     device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
     workers: int = typer.Option(1, "--workers", help="Processes making samples."),
     objects: int = typer.Option(256, "--objects", help="Procedural training objects."),
@@ -289,7 +290,9 @@ def train_refiner_command(
         raise InputError(None, "--steps, --batch, --val-size, --val-every and --checkpoint-every must be at least 1, --workers at least 0")
     config = TrainConfig(steps=steps, batch=batch, lr=lr, preset=preset, objects=objects, seed=seed, workers=workers,
                          val_every=val_every, val_size=val_size, checkpoint_every=checkpoint_every, pose_start=pose_start)
-    scores = train_refiner(out, config, resume=resume, device=device, console=stderr)
+    if resume and start_from is not None:
+        raise InputError(start_from, "--from starts a new run; --resume goes on with one: give one of them")
+    scores = train_refiner(out, config, resume=resume, device=device, console=stderr, start_from=start_from)
     typer.echo(f"wrote {out}: " + "  ".join(f"{k} {v:.3f}" for k, v in scores.items()))
 
 

@@ -110,28 +110,35 @@ class _Distributed:
 
 
 def train_refiner(out: Path, config: TrainConfig, resume: bool = False, device: str = "auto",
-                  console: Console | None = None) -> dict:
-    """Train (or resume) and return the last validation scores."""
+                  console: Console | None = None, start_from: Path | None = None) -> dict:
+    """Train (or resume) and return the last validation scores. `start_from`: a network checkpoint
+    (e.g. the shipped one) to start from instead of ImageNet, with a fresh optimizer and step 0."""
     console = console or Console(stderr=True)
     if config.preset not in PRESETS:
         raise InputError(None, f"unknown preset {config.preset!r}: use one of {', '.join(PRESETS)}")
     place = _Distributed(device)
     try:
-        return _Run(out, config, resume, place, console).run()
+        return _Run(out, config, resume, place, console, start_from).run()
     finally:
         place.close()
 
 
 class _Run:
-    def __init__(self, out: Path, config: TrainConfig, resume: bool, place: _Distributed, console: Console):
+    def __init__(self, out: Path, config: TrainConfig, resume: bool, place: _Distributed, console: Console,
+                 start_from: Path | None = None):
         self.out, self.config, self.place, self.console = Path(out), config, place, console
         self.state_path = companion(self.out, ".train.pt")
         self.log_path = companion(self.out, ".log.jsonl")
-        net_config, state = PRESETS[config.preset], None
+        net_config, state, start = PRESETS[config.preset], None, None
         if resume:
             state = read_checkpoint(self.state_path)
             net_config = GenFlowConfig(**state["config"])
-        self.net = GenFlowNet(net_config, imagenet=state is None).to(place.device)
+        elif start_from is not None:
+            start = read_checkpoint(start_from)
+            net_config = GenFlowConfig(**start["config"])
+        self.net = GenFlowNet(net_config, imagenet=state is None and start is None).to(place.device)
+        if start is not None:
+            self.net.load_state_dict(start["state_dict"])
         self.optimizer = torch.optim.AdamW(self.net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         self.step, self.scores = 0, {}
         if state is not None:
