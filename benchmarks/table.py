@@ -38,6 +38,7 @@ from refine_benchmark import LMO_DEV, perturbed_truth
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "out" / "table"
 ITERATIONS = 5
+BACKENDS = ["classical", "genflow", "oracle"]  # genflow: the shipped checkpoint
 SYNTH = ["--procedural", "8", "--scenes", "3", "--images-per-scene", "3", "--objects-per-scene", "5", "--seed", "101", "--sensor-effects"]
 
 
@@ -109,8 +110,8 @@ def main() -> None:
         genflow("synth", str(synth), *SYNTH)
     rows = []
     if LMO_DEV.is_dir():
-        rows += run(LMO_DEV, "lmo-dev (RGB)", ["classical", "oracle"], depth=False)
-    rows += run(synth, "synthetic (RGB-D)", ["classical", "oracle"], depth=True)
+        rows += run(LMO_DEV, "lmo-dev (RGB)", BACKENDS, depth=False)
+    rows += run(synth, "synthetic (RGB-D)", BACKENDS, depth=True)
 
     table = Table(title="genflow: refinement from the paper's noise (15 deg, 10/10/50 mm)")
     for column in ("data", "poses", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR", "ms/object/iteration", "s/image"):
