@@ -97,7 +97,7 @@ def test_refine_command_on_dataset_and_folder(tmp_path, scene):
 
     out = tmp_path / "classical.csv"
     result = genflow("refine", EXAMPLE / "rgb", "--meshes", EXAMPLE / "models", "--camera", EXAMPLE / "camera.json",
-                     "--init", init, "--out", out, "--iterations", 2, "--viz", tmp_path / "viz")
+                     "--init", init, "--out", out, "--iterations", 2, "--viz", tmp_path / "viz", "--backend", "classical")
     assert result.returncode == 0, result.stderr
     assert len(read_results(out)) == 3
     assert (tmp_path / "viz" / "000002_000003.png").is_file()

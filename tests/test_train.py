@@ -119,3 +119,14 @@ def test_ranks_draw_different_samples():
     config = DataConfig(batch=1, objects=2, crop_size=64)
     a, b = (next(iter(SampleStream(config, rank=r))) for r in (0, 1))
     assert not np.array_equal(a["pose_gt"].numpy(), b["pose_gt"].numpy())
+
+
+def test_the_shipped_checkpoint_loads_and_was_validated_better_than_its_start():
+    from genflow_cli.refine.genflow_backend import DEFAULT_CHECKPOINT, GenFlowBackend
+
+    assert DEFAULT_CHECKPOINT.is_file() and DEFAULT_CHECKPOINT.stat().st_size < 30e6
+    checkpoint = read_checkpoint(DEFAULT_CHECKPOINT)
+    scores = checkpoint["validation"]
+    assert scores["ar_mspd"] > scores["init_ar_mspd"] + 0.2 and scores["rot_deg"] < scores["init_rot_deg"] / 2
+    backend = GenFlowBackend()  # no argument: the shipped one
+    assert backend.crop_size == checkpoint["config"]["crop_size"]

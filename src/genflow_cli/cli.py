@@ -58,7 +58,7 @@ CameraOpt = typer.Option(..., "--camera", help="camera.json (one K for all image
 UnitsOpt = typer.Option("mm", "--mesh-units", help="Unit of the mesh files: mm (BOP), cm or m.")
 
 
-BackendOpt = typer.Option("classical", "--backend", help="Flow backend: classical; genflow (the learned network); oracle (ground-truth flow; benchmarks, needs --dataset).")
+BackendOpt = typer.Option("genflow", "--backend", help="Flow backend: genflow (the learned network; the default, it measures better on lmo-dev); classical (weights-free); oracle (ground-truth flow; benchmarks, needs --dataset).")
 CheckpointOpt = typer.Option(None, "--checkpoint", help="GenFlow checkpoint for --backend genflow (default: the shipped one).")
 HypothesesOpt = typer.Option(10, "--hypotheses", help="Coarse hypotheses refined per detection; the best refined one is kept (1 = winner takes all).")
 IterationsOpt = typer.Option(5, "--iterations", help="Outer refinement iterations.")
