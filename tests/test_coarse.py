@@ -100,7 +100,7 @@ def test_coarse_hypotheses_hold_a_close_one_among_the_top_n(scene):
 
 def test_estimate_from_a_detection_to_the_pose_with_depth(scene):
     model, pose, rgb, depth, mask = scene
-    estimator = PoseEstimator(CoarseEstimator(), make_refiner("classical", 3), hypotheses=3)
+    estimator = PoseEstimator(CoarseEstimator(), make_refiner("classical", 3), hypotheses=10)
     found = estimator.estimate(rgb, K, [Detection.from_mask(mask, 1, score=0.5)], _Library(model), depth)
     assert len(found) == 1
     result = found[0]

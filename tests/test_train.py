@@ -87,6 +87,7 @@ def test_train_command_bad_input_is_one_line(tmp_path):
 
 DDP_WORKER = """
 import sys, torch
+from pathlib import Path
 from genflow_cli.train.refiner import TrainConfig, _Distributed, _Run
 from rich.console import Console
 out = Path(sys.argv[1])
