@@ -107,32 +107,89 @@ def test_refine_command_on_dataset_and_folder(tmp_path, scene):
     assert result.returncode == 2 and "needs ground truth" in result.stderr
 
 
-def test_depth_alignment_recovers_a_rendered_rgbd_scene(scene, tmp_path):
-    """A rendered RGB-D image with a known pose: the classical backend's flow is poor, but the depth
-    step (ICP against the sensor's depth, chosen by depth agreement) brings the pose home."""
+def render_over_floor(model, floor_gap_mm: float, folder: Path):
+    """RGB-D of `model` 800 mm away, over a floor `floor_gap_mm` behind it, and its true pose."""
     import trimesh
 
     from genflow_cli.io.meshes import load_mesh
-    from genflow_cli.refine.refiner import make_refiner
     from genflow_cli.render import get_renderer
 
-    _, K, models, _, _ = scene
-    drill = next(m for m in models if m.obj_id == 5)
-    trimesh.creation.box(extents=(800, 800, 10)).export(tmp_path / "floor.ply")
-    floor = load_mesh(tmp_path / "floor.ply", 99)
+    trimesh.creation.box(extents=(800, 800, 10)).export(folder / "floor.ply")
+    floor = load_mesh(folder / "floor.ply", 99)
     truth = np.eye(4)
     truth[:3, :3] = np.array([[1, 0, 0], [0, -1, 0], [0, 0, -1]]) @ np.array([[0.8, -0.6, 0], [0.6, 0.8, 0], [0, 0, 1]])
     truth[:3, 3] = (20, -10, 800)
     floor_pose = np.eye(4)
-    floor_pose[:3, 3] = (0, 0, 1000)
-    rendered = get_renderer().render_scene([drill, floor], np.stack([truth, floor_pose]), K, 640, 480)
-    rng = np.random.default_rng(3)
-    initial = perturb_pose(truth, rng, rot_std_deg=5.0, trans_std_mm=(5.0, 5.0, 20.0))
-    result = make_refiner("classical", 5).refine(rendered.rgb, K, [drill], initial[None], rendered.depth)
+    floor_pose[:3, 3] = (0, 0, 800 + floor_gap_mm)
+    K = read_camera(EXAMPLE / "camera.json").K
+    rendered = get_renderer().render_scene([model, floor], np.stack([truth, floor_pose]), K, 640, 480)
+    return rendered.rgb, rendered.depth, K, truth
+
+
+def test_depth_alignment_recovers_a_rendered_rgbd_scene(scene, tmp_path):
+    """A rendered RGB-D image with a known pose: the classical backend's flow is poor, but the depth
+    step (ICP against the sensor's depth) brings the pose home."""
+    from genflow_cli.refine.refiner import make_refiner
+
+    drill = next(m for m in scene[2] if m.obj_id == 5)
+    rgb, depth, K, truth = render_over_floor(drill, 200, tmp_path)
+    initial = perturb_pose(truth, np.random.default_rng(3), rot_std_deg=5.0, trans_std_mm=(5.0, 5.0, 20.0))
+    result = make_refiner("classical", 5).refine(rgb, K, [drill], initial[None], depth)
     before = np.linalg.norm(initial[:3, 3] - truth[:3, 3])
     after = np.linalg.norm(result.poses[0][:3, 3] - truth[:3, 3])
     assert after < 2.0 < before
     assert rotation_error_deg(result.poses[0][:3, :3], truth[:3, :3]) < 1.5
+
+
+def test_depth_alignment_recovers_the_papers_noise(scene, tmp_path):
+    """A start as far off as the paper's noise often is (25 degrees, 50 mm too near, 14 mm aside)
+    for a small object close to the floor, where a plain ICP slides off (to 66 degrees): the depth
+    fix, mean shift and turned starts bring it home."""
+    from scipy.spatial.transform import Rotation
+
+    from genflow_cli.refine.refiner import make_refiner
+
+    ape = next(m for m in scene[2] if m.obj_id == 1)
+    rgb, depth, K, truth = render_over_floor(ape, 0.8 * ape.diameter, tmp_path)
+    initial = truth.copy()
+    axis = np.array([0.3, 0.9, 0.3]) / np.linalg.norm([0.3, 0.9, 0.3])
+    initial[:3, :3] = truth[:3, :3] @ Rotation.from_rotvec(np.radians(25) * axis).as_matrix()
+    initial[:3, 3] += (10, 10, -50)
+    result = make_refiner("classical", 5).refine(rgb, K, [ape], initial[None], depth)
+    assert np.linalg.norm(result.poses[0][:3, 3] - truth[:3, 3]) < 2.0
+    assert rotation_error_deg(result.poses[0][:3, :3], truth[:3, :3]) < 2.0
+
+
+def test_depth_alignment_does_not_turn_what_the_depth_cannot_see(scene):
+    """A cylinder turned about its own axis looks the same to the depth: the translation is fixed,
+    and the turn is left about as it was (not traded for another that the depth likes as much)."""
+    import trimesh
+    from scipy.spatial.transform import Rotation
+
+    from genflow_cli.io.meshes import ObjectModel
+    from genflow_cli.refine.depth import DepthRefiner
+    from genflow_cli.refine.refiner import make_refiner
+    from genflow_cli.render import get_renderer
+
+    _, K, _, _, _ = scene
+    mesh = trimesh.creation.cylinder(radius=40, height=120, sections=64)
+    points = trimesh.sample.sample_surface(mesh, 2048, seed=0)[0]
+    grey = np.full((len(mesh.vertices), 3), 0.6, np.float32)
+    cylinder = ObjectModel(0, None, mesh.vertices.astype(np.float32), mesh.faces.astype(np.int32),
+                           mesh.vertex_normals.astype(np.float32), grey, diameter=float(np.hypot(80, 120)),
+                           points=points.astype(np.float32))
+    truth = np.eye(4)
+    truth[:3, :3] = Rotation.from_euler("x", 60, degrees=True).as_matrix()
+    truth[:3, 3] = (0, 0, 700)
+    rendered = get_renderer().render(cylinder, truth[None], K[None], 640, 480)
+    initial = truth.copy()
+    initial[:3, :3] = truth[:3, :3] @ Rotation.from_euler("z", 35, degrees=True).as_matrix()  # about its axis
+    initial[:3, 3] += (5, -5, 30)
+    refiner = make_refiner("classical", 5)
+    assert isinstance(refiner.depth_refiner, DepthRefiner)
+    result = refiner.refine(rendered.rgb[0], K, [cylinder], initial[None], rendered.depth[0])
+    assert np.linalg.norm(result.poses[0][:3, 3] - truth[:3, 3]) < 2.0
+    assert rotation_error_deg(result.poses[0][:3, :3], truth[:3, :3]) < 42.0  # free to wander, it went to 60
 
 
 def test_one_bad_image_is_reported_and_skipped(tmp_path, scene):

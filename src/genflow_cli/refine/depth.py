@@ -1,131 +1,256 @@
-"""RGB-D refinement after each outer iteration (paper 3.3), and a depth-only fallback.
+"""RGB-D refinement after each outer iteration (paper 3.3): RANSAC-Kabsch from the flow, and a
+depth-only alignment that needs no flow at all.
 
 1. RANSAC-Kabsch: each certain rendered pixel is a known object point; the flow says where it is in
    the observed crop, and the sensor's depth there makes it a camera-frame point: 3D-3D pairs, with
    outliers, solved by RANSAC-Kabsch. Certainty (not W = c s) filters them, as the paper argues: the
    sensitivity-weighted pixels are too few and sensor depth too noisy.
-2. Since the flow may be poor, a trimmed point-to-plane ICP of the rendered surface against the
-   observed depth inside the object's region, which needs no flow at all.
-The pose kept is whichever of (the flow's PnP pose, the Kabsch pose, the ICP pose) the sensor's depth
-confirms best (`score.depth_agreement`, which lets occluders judge nothing).
+2. The depth alignment. The paper's noise (15 deg per axis, 50 mm in depth) is beyond the basin of
+   a plain ICP, so the basin is widened:
+   - depth first: the highest modes of (observed - rendered) depth over the render's pixels are
+     the object's own surface and, often, a background or occluder; the pose slides along its
+     line of sight onto each, and mean shift then centres it on the blob of observed points there;
+   - trimmed point-to-plane ICP runs from all these starts at once (and from the current, the
+     flow's and the Kabsch pose), coarse to fine: few points and large correspondence radii, then
+     the best start turned by START_ANGLE_DEG about 6 axes, then the best two with many points and
+     small radii;
+   - starts are ranked without rendering: the depth agreement of the model's camera-facing points
+     (soft, with a tolerance that grows with the sensor's noise), less priors against moving and
+     turning far from the current pose, so that where the depth cannot tell (a symmetric shape, a
+     heavily occluded object next to a background) the pose stays where it was.
+The depth pose is kept when it improves on the current pose and the flow's PnP pose is not clearly
+better (then the flow's pose goes to the loop's guards). A pose that a full search found is, the
+next iteration, only searched around in rotation: its depth was fixed already.
 """
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
-import torch
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
-from ..geometry.flow import backproject, lift, pixel_grid
 from ..geometry.kabsch import ransac_kabsch
 from ..io.meshes import ObjectModel
 from .backend import CropBatch, FlowEstimate
-from .rendering import render_crops
-from .score import depth_agreement
+from .icp import CLOUD_STRIDE, ObservedSurface, icp
 
 CERTAINTY_THRESHOLD = 0.5
 RANSAC_THRESHOLD = 0.05  # of the object's diameter
-ICP_ITERATIONS = 10
-ICP_TRIM = 0.8  # keep this share of the closest pairs
-ICP_MAX_POINTS = 2000
-KABSCH_MAX_PAIRS = 2000
-PREFER_FLOW_MARGIN = 0.02  # a depth-only pose must beat the flow's by this much agreement to be kept
-REGION_DILATION_PX = 15  # the observed points considered are those near the render's silhouette
+RANSAC_ITERATIONS = 50  # minimal samples: all-inlier with probability 0.999 at 50% outliers
+KABSCH_MAX_PAIRS = 500
+FLOW_MARGIN = 0.02  # a depth pose is kept unless the flow's PnP pose scores this much better,
+CONVERGED_MARGIN = 0.005  # if it scores this much better than the current pose
+SAME_DEG, SAME_SIZE = 3.0, 0.05  # and moves more than this (degrees, share of the diameter): else converged
+DEPTH_MODES = 2  # depth fixes tried: the highest modes of the depth gaps
+MEAN_SHIFT_STEPS = 5
+START_ANGLE_DEG = 30.0
+START_AXES = 6
+COARSE_POINTS, COARSE_RADII = 200, np.geomspace(0.3, 0.05, 8)  # radii as shares of the diameter
+FINE_POINTS, FINE_RADII = 800, np.geomspace(0.08, 0.015, 6)
+FINE_STARTS = 2
+MIN_RADIUS_MM = 4.0  # about the sensor's noise: a smaller radius only drops good pairs
+REGION_DILATION = 0.1  # of the crop: the observed points considered are those near the render
+SCORE_POINTS = 1024  # model points that score a pose
+TOLERANCE_MM = 15.0  # a reading this close confirms a point fully at 0 mm, not at all at the tolerance,
+NOISE_MM_PER_M2 = 5.0  # which grows with the sensor's noise, as z^2 for stereo and structured light
+MOVE_PRIOR = 0.1  # score lost per squared tenth of the distance that the object's centre moves
+TURN_PRIOR = 0.05  # and per squared START_ANGLE_DEG that it turns
 
 
-def observed_cloud(depth: np.ndarray, K: np.ndarray, region: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-frame points and normals of observed depth pixels inside `region`."""
-    cam = backproject(torch.as_tensor(depth[None], dtype=torch.float64), torch.as_tensor(K[None]))[0].numpy()
-    dx = np.zeros_like(cam)
-    dy = np.zeros_like(cam)
-    dx[:, 1:-1] = cam[:, 2:] - cam[:, :-2]
-    dy[1:-1] = cam[2:] - cam[:-2]
-    normals = np.cross(dx, dy)
-    norm = np.linalg.norm(normals, axis=-1, keepdims=True)
-    valid = region & (depth > 0) & (norm[..., 0] > 0)
-    return cam[valid], normals[valid] / norm[valid]
+def surface_sample(model: ObjectModel) -> tuple[np.ndarray, np.ndarray]:
+    """The model's surface samples, the first COARSE_POINTS in farthest-point order (spread evenly
+    over the surface, so that the coarse ICP sees all of the shape, the same points every call),
+    and their normals (of the nearest vertex), model frame."""
+    points = model.points.astype(np.float64)
+    order = [0]
+    nearest = np.full(len(points), np.inf)
+    for _ in range(min(COARSE_POINTS, len(points)) - 1):
+        nearest = np.minimum(nearest, ((points - points[order[-1]]) ** 2).sum(1))
+        order.append(int(np.argmax(nearest)))
+    order += sorted(set(range(len(points))) - set(order))
+    _, vertex = cKDTree(model.vertices).query(points[order])
+    return points[order], model.normals[vertex].astype(np.float64)
 
 
-def _point_to_plane_step(src: np.ndarray, dst: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """The small rigid motion (4x4) that best moves src onto the planes through dst (linearised)."""
-    A = np.concatenate([np.cross(src, normals), normals], axis=1)
-    b = ((dst - src) * normals).sum(1)
-    x, *_ = np.linalg.lstsq(A, b, rcond=None)
-    step = np.eye(4)
-    step[:3, :3] = cv2.Rodrigues(x[:3])[0]
-    step[:3, 3] = x[3:]
-    return step
+def depth_offsets(rendered: np.ndarray, observed: np.ndarray, diameter: float, reach: float, count: int) -> list[float]:
+    """How far (mm) observed surfaces lie behind the render: the `count` highest modes of their
+    depth gaps within `reach`, at least half a diameter apart, highest first."""
+    both = (rendered > 0) & (observed > 0)
+    gap = (observed[both] - rendered[both]).astype(np.float64)
+    gap = gap[np.abs(gap) < reach]
+    if len(gap) < 10:
+        return [0.0]
+    width = float(np.clip(diameter / 20, 2.0, 20.0))
+    counts, edges = np.histogram(gap, bins=max(1, int(np.ceil(2 * reach / width))), range=(-reach, reach))
+    smooth = np.convolve(counts, [1, 2, 1], "same").astype(np.float64)
+    centres = (edges[:-1] + edges[1:]) / 2
+    out = []
+    while len(out) < count and smooth.max() > 0.1 * len(gap):
+        peak = centres[int(np.argmax(smooth))]
+        out.append(float(np.median(gap[np.abs(gap - peak) < 1.5 * width])))
+        smooth[np.abs(centres - peak) < diameter / 2] = 0
+    return out or [0.0]
 
 
-def icp(model_points: np.ndarray, pose: np.ndarray, cloud: np.ndarray, normals: np.ndarray, diameter: float) -> np.ndarray:
-    """Trimmed point-to-plane ICP of object points (visible surface) against an observed cloud."""
-    if len(cloud) < 10 or len(model_points) < 10:
-        return pose
-    tree = cKDTree(cloud)
-    pose = pose.copy()
-    for radius in np.geomspace(0.2 * diameter, 0.02 * diameter, ICP_ITERATIONS):
-        src = model_points @ pose[:3, :3].T + pose[:3, 3]
-        dist, nearest = tree.query(src, distance_upper_bound=radius)
-        close = np.isfinite(dist)
-        if close.sum() < 10:
-            break
-        keep = np.flatnonzero(close)
-        keep = keep[np.argsort(dist[keep])[: max(10, int(ICP_TRIM * len(keep)))]]
-        pose = _point_to_plane_step(src[keep], cloud[nearest[keep]], normals[nearest[keep]]) @ pose
-    return pose
+def slide(pose: np.ndarray, dz: float) -> np.ndarray:
+    """The pose moved along its line of sight until its centre is dz mm deeper (same projection)."""
+    out = pose.copy()
+    out[:3, 3] *= (pose[2, 3] + dz) / pose[2, 3]
+    return out
 
 
-def flow_pairs(batch: CropBatch, estimate: FlowEstimate, surface: np.ndarray, b: int) -> tuple[np.ndarray, np.ndarray]:
-    """(object points, observed camera points) of the certain rendered pixels of item b, whose
-    lifted object points (S, S, 3) are `surface`."""
-    size = surface.shape[0]
-    target = (pixel_grid(size, size, torch.float64) + estimate.flow[b].double()).numpy()
-    q = np.rint(target).astype(np.int64)
-    inside = (q >= 0).all(-1) & (q < size).all(-1)
-    use = inside & (batch.rendered_depth[b] > 0) & (estimate.certainty[b].numpy() > CERTAINTY_THRESHOLD)
-    observed = batch.observed_depth[b]
-    d = np.where(use, observed[q[..., 1].clip(0, size - 1), q[..., 0].clip(0, size - 1)], 0)
-    use &= d > 0
-    fx, fy, cx, cy = batch.K[b][0, 0], batch.K[b][1, 1], batch.K[b][0, 2], batch.K[b][1, 2]
-    u, v, z = target[use][:, 0], target[use][:, 1], d[use]
-    return surface[use], np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], -1)
+def recentred(pose: np.ndarray, points: np.ndarray, cloud: np.ndarray, diameter: float) -> np.ndarray:
+    """The pose moved onto the blob of observed points nearest its surface: mean shift (a ball of
+    the object's radius) from the centroid of the surface the camera sees (in front of the centre)."""
+    centre = pose[:3, :3] @ points.mean(0) + pose[:3, 3]
+    ray = centre / np.linalg.norm(centre)
+    front = np.abs((points - points.mean(0)) @ pose[:3, :3].T @ ray).mean()
+    seen = centre - front * ray
+    for _ in range(MEAN_SHIFT_STEPS):
+        near = cloud[((cloud - seen) ** 2).sum(1) < (diameter / 2) ** 2]
+        if len(near) < 10:
+            return pose
+        seen = near.mean(0)
+    out = pose.copy()
+    out[:3, 3] += seen + front * ray - centre
+    return out
+
+
+def turned(pose: np.ndarray, centre: np.ndarray, angle_deg: float, count: int) -> np.ndarray:
+    """(count, 4, 4): the pose turned by angle about `count` axes spread evenly over the sphere (a
+    Fibonacci lattice), through `centre` (camera frame)."""
+    k = np.arange(count) + 0.5
+    z, phi = 1 - 2 * k / count, np.pi * (1 + 5**0.5) * k
+    axes = np.stack([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z], -1)
+    R = Rotation.from_rotvec(axes * np.radians(angle_deg)).as_matrix()
+    out = np.repeat(pose[None], count, 0)
+    out[:, :3, :3] = R @ pose[:3, :3]
+    out[:, :3, 3] = R @ (pose[:3, 3] - centre) + centre
+    return out
+
+
+def point_agreement(poses: np.ndarray, points: np.ndarray, normals: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H,) `score.depth_agreement` without a render, softened: over the camera-facing surface
+    points (each weighted by its projected area, the cosine of its normal to the line of sight), a
+    reading within the tolerance confirms by 1 - (gap / tolerance)^2, one behind it contradicts
+    (-1), one in front is an occluder and says nothing; a point with no reading confirms nothing."""
+    cam = points @ poses[:, :3, :3].transpose(0, 2, 1) + poses[:, None, :3, 3]
+    n = normals @ poses[:, :3, :3].transpose(0, 2, 1)
+    weight = np.maximum(-(n * cam).sum(-1) / np.linalg.norm(cam, axis=-1), 0.0)
+    h, w = depth.shape
+    z = np.maximum(cam[..., 2], 1e-6)
+    u = np.rint(K[0, 0] * cam[..., 0] / z + K[0, 2]).astype(np.int64)
+    v = np.rint(K[1, 1] * cam[..., 1] / z + K[1, 2]).astype(np.int64)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    observed = np.where(inside, depth[v.clip(0, h - 1), u.clip(0, w - 1)], 0)
+    gap = observed - z
+    tolerance = np.maximum(TOLERANCE_MM, NOISE_MM_PER_M2 * (z / 1000) ** 2)
+    vote = np.where(np.abs(gap) < tolerance, 1 - (gap / tolerance) ** 2, 0.0) - (gap >= tolerance)
+    return (weight * (observed > 0) * vote).sum(1) / np.maximum(weight.sum(1), 1e-12)
+
+
+def flow_pairs(batch: CropBatch, estimate: FlowEstimate, b: int) -> tuple[np.ndarray, np.ndarray]:
+    """(object points, observed camera points) of the certain rendered pixels of item b: where
+    the flow carries each, the sensor's depth makes it a camera-frame point."""
+    rendered, observed = batch.rendered_depth[b], batch.observed_depth[b]
+    size = rendered.shape[0]
+    v, u = np.nonzero((rendered > 0) & (estimate.certainty[b].numpy() > CERTAINTY_THRESHOLD))
+    flow = estimate.flow[b].numpy()[v, u].astype(np.float64)
+    tu, tv = u + flow[:, 0], v + flow[:, 1]
+    qu, qv = np.rint(tu).astype(np.int64), np.rint(tv).astype(np.int64)
+    inside = (qu >= 0) & (qu < size) & (qv >= 0) & (qv < size)
+    z = np.zeros(len(u))
+    z[inside] = observed[qv[inside], qu[inside]]
+    seen = z > 0
+    v, u, tu, tv, z = v[seen], u[seen], tu[seen], tv[seen], z[seen]
+    K, pose = batch.K[b], batch.poses[b]
+    zr = rendered[v, u].astype(np.float64)
+    cam = np.stack([(u - K[0, 2]) / K[0, 0] * zr, (v - K[1, 2]) / K[1, 1] * zr, zr], -1)
+    surface = (cam - pose[:3, 3]) @ pose[:3, :3]
+    return surface, np.stack([(tu - K[0, 2]) / K[0, 0] * z, (tv - K[1, 2]) / K[1, 1] * z, z], -1)
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rotation angles between the rotations of poses a (..., 4, 4) and b (4, 4), degrees."""
+    cos = (np.trace(a[..., :3, :3] @ b[:3, :3].T, axis1=-2, axis2=-1) - 1) / 2
+    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+def _same(a: np.ndarray, b: np.ndarray, diameter: float) -> bool:
+    """Whether two poses differ by less than SAME_DEG and SAME_SIZE of the diameter."""
+    return bool(_angle_deg(a, b) < SAME_DEG and np.linalg.norm(a[:3, 3] - b[:3, 3]) < SAME_SIZE * diameter)
 
 
 class DepthRefiner:
     def __init__(self, seed: int = 0):
         self.rng = np.random.default_rng(seed)
+        self._surfaces: dict[int, tuple] = {}
+        self._searched: set[bytes] = set()  # the poses the last call's full searches returned
+
+    def _surface(self, model: ObjectModel) -> tuple[np.ndarray, np.ndarray]:
+        cached = self._surfaces.get(id(model))
+        if cached is None or cached[0] is not model:
+            cached = self._surfaces[id(model)] = (model, *surface_sample(model))
+        return cached[1], cached[2]
+
+    def score(self, poses: np.ndarray, current: np.ndarray, model: ObjectModel, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """(H,) the render-free depth agreement of each pose, less the priors against moving its
+        centre (in tenths of its distance) and turning it (in START_ANGLE_DEG) from `current`."""
+        points, normals = self._surface(model)
+        centres = poses[:, :3, :3] @ points.mean(0) + poses[:, :3, 3]
+        start = current[:3, :3] @ points.mean(0) + current[:3, 3]
+        move = np.linalg.norm(centres - start, axis=1) / (0.1 * start[2])
+        turn = _angle_deg(poses, current) / START_ANGLE_DEG
+        agreement = point_agreement(poses, points[:SCORE_POINTS], normals[:SCORE_POINTS], depth, K)
+        return agreement - MOVE_PRIOR * move**2 - TURN_PRIOR * turn**2
+
+    def align(self, batch: CropBatch, b: int, model: ObjectModel, extra: np.ndarray) -> np.ndarray:
+        """The depth-only pose of item b, from its current pose and `extra` poses (the flow's)."""
+        depth, K, pose, mask = batch.observed_depth[b], batch.K[b], batch.poses[b], batch.rendered_mask[b]
+        d = model.diameter
+        r = max(1, int(REGION_DILATION * mask.shape[0] / CLOUD_STRIDE))
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
+        observed = ObservedSurface(depth, K, cv2.dilate(mask[::CLOUD_STRIDE, ::CLOUD_STRIDE].astype(np.uint8), kernel) > 0)
+        if observed.count < 10:
+            return pose
+        points, normals = self._surface(model)
+        score = lambda poses: self.score(poses, pose, model, depth, K)
+        coarse = (points[:COARSE_POINTS], normals[:COARSE_POINTS], observed, np.maximum(COARSE_RADII * d, MIN_RADIUS_MM))
+        starts = [pose, *extra.reshape(-1, 4, 4)]
+        if pose.tobytes() not in self._searched:  # else its depth was fixed last iteration
+            reach = max(d, 0.3 * pose[2, 3])
+            slid = [slide(pose, dz) for dz in depth_offsets(batch.rendered_depth[b], depth, d, reach, DEPTH_MODES)]
+            starts += slid + [recentred(p, points, observed.cloud[::4], d) for p in slid]
+        poses = icp(np.stack(starts), *coarse)
+        base = poses[int(np.argmax(score(poses)))]
+        centre = base[:3, :3] @ points.mean(0) + base[:3, 3]
+        poses = np.concatenate([poses, icp(turned(base, centre, START_ANGLE_DEG, START_AXES), *coarse)])
+        best = np.argsort(-score(poses), kind="stable")[:FINE_STARTS]
+        fine = np.maximum(FINE_RADII * d, MIN_RADIUS_MM)
+        poses = icp(poses[best], points[:FINE_POINTS], normals[:FINE_POINTS], observed, fine, projective=True)
+        return poses[int(np.argmax(score(poses)))]
 
     def refine(
         self, batch: CropBatch, estimate: FlowEstimate, candidates: np.ndarray, models: list[ObjectModel]
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Per item the best-confirmed pose, and whether it came from the depth (not the flow's PnP)."""
+        """Per item the pose to take, and whether the depth chose it (else it is the flow's PnP pose)."""
         out = candidates.copy()
         from_depth = np.zeros(len(models), bool)
-        surfaces = lift(
-            torch.as_tensor(batch.rendered_depth, dtype=torch.float64), torch.as_tensor(batch.K), torch.as_tensor(batch.poses)
-        ).numpy()
         for b, model in enumerate(models):
-            options = [candidates[b]]
-            src, dst = flow_pairs(batch, estimate, surfaces[b], b)
+            starts = [candidates[b]]
+            src, dst = flow_pairs(batch, estimate, b)
             if len(src) > KABSCH_MAX_PAIRS:
                 pick = self.rng.choice(len(src), KABSCH_MAX_PAIRS, replace=False)
                 src, dst = src[pick], dst[pick]
             if len(src) >= 3:
-                pose, _ = ransac_kabsch(src, dst, RANSAC_THRESHOLD * model.diameter, rng=self.rng)
+                pose, _ = ransac_kabsch(src, dst, RANSAC_THRESHOLD * model.diameter, RANSAC_ITERATIONS, self.rng)
                 if pose is not None:
-                    options.append(pose)
-            mask = batch.rendered_mask[b]
-            region = cv2.dilate(mask.astype(np.uint8), np.ones((2 * REGION_DILATION_PX + 1,) * 2, np.uint8)) > 0
-            cloud, normals = observed_cloud(batch.observed_depth[b], batch.K[b], region)
-            surface = surfaces[b][mask]
-            if len(surface) > ICP_MAX_POINTS:
-                surface = surface[self.rng.choice(len(surface), ICP_MAX_POINTS, replace=False)]
-            options.append(icp(surface, candidates[b], cloud, normals, model.diameter))
-            poses = np.stack(options)
-            _, rendered = render_crops([model] * len(poses), poses, np.repeat(batch.K[b : b + 1], len(poses), 0), mask.shape[0])
-            agreement = np.array([depth_agreement(r, batch.observed_depth[b]) for r in rendered])
-            best = int(np.argmax(agreement))
-            if best > 0 and agreement[best] > agreement[0] + PREFER_FLOW_MARGIN:
-                out[b], from_depth[b] = poses[best], True
+                    starts.append(pose)
+            pose = self.align(batch, b, model, np.stack(starts))
+            current = batch.poses[b]
+            flow, now, new = self.score(np.stack([candidates[b], current, pose]), current, model, batch.observed_depth[b], batch.K[b])
+            if new > now + CONVERGED_MARGIN and new >= flow - FLOW_MARGIN and not _same(pose, current, model.diameter):
+                out[b], from_depth[b] = pose, True
+        self._searched = {p.tobytes() for p in out[from_depth]}
         return out, from_depth
