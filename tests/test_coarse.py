@@ -109,6 +109,30 @@ def test_estimate_from_a_detection_to_the_pose_with_depth(scene):
     assert 0 < result.score <= 0.5  # the detection's score times the pose's
 
 
+def test_multi_hypothesis_screens_all_then_refines_the_best(scene):
+    """All n hypotheses get the first outer iteration, only the best goes on: n + (K - 1) object
+    iterations for a detection instead of n K; the one that goes on is a screened pose, and the pose
+    kept is where it ended."""
+    from genflow_cli.estimate import SCREEN_ITERATIONS
+
+    model, pose, rgb, depth, mask = scene
+    refiner = make_refiner("classical", 3)
+    calls, starts, results = [], [], []
+    refine = refiner.refine
+
+    def counting(image, K, models, poses, depth=None, gt_poses=None, iterations=None):
+        calls.append((len(models), iterations))
+        starts.append(np.array(poses))
+        results.append(refine(image, K, models, poses, depth, gt_poses, iterations))
+        return results[-1]
+
+    refiner.refine = counting
+    found = PoseEstimator(CoarseEstimator(), refiner, hypotheses=6).estimate(
+        rgb, K, [Detection.from_mask(mask, 1)], _Library(model), depth)
+    assert calls == [(6, SCREEN_ITERATIONS), (1, 3 - SCREEN_ITERATIONS)]
+    assert any(np.array_equal(starts[1][0], screened) for screened in results[0].poses)
+    np.testing.assert_array_equal(found[0].pose, results[1].poses[0])
+
 def test_render_proxy_is_light_and_looks_the_same(scene):
     from pathlib import Path
 

@@ -1,9 +1,11 @@
 """From detections to poses, the tool's main job (paper 3.1): for every detection of an image the
-coarse stage's top n hypotheses, all of them refined together in one batch, the best refined pose
-kept (n = 1: winner takes all). "Best" is the coarse scorer's score in the detection's crop (which
-sees the detection's mask); with depth it is averaged with the refiner's alignment score, whose
-depth agreement tells apart poses that share a silhouette. (Without depth that score is edges only,
-and on lmo-dev adding it picked worse poses: AR_MSPD 0.332 with 10 hypotheses against 0.384 with 1.)
+coarse stage's top n hypotheses, refined together in one batch, the best refined pose kept (n = 1:
+winner takes all). To spend the refiner's time where it counts, all n get the first SCREEN_ITERATIONS
+outer iterations, and only each detection's best goes on for the rest. "Best" is the coarse
+scorer's score in the detection's crop (which sees the detection's mask); with depth it is averaged
+with the refiner's alignment score, whose depth agreement tells apart poses that share a silhouette.
+(Without depth that score is edges only, and on lmo-dev adding it picked worse poses: AR_MSPD 0.332
+with 10 hypotheses against 0.384 with 1.)
 
 The score written with a pose is the detection's score times the scorer's score of the kept pose,
 so that a doubtful detection ranks low however well its pose aligns.
@@ -20,6 +22,8 @@ from .errors import InputError
 from .io.detections import Detection
 from .io.meshes import MeshLibrary
 from .refine.refiner import Refiner
+
+SCREEN_ITERATIONS = 1
 
 
 @dataclass
@@ -52,14 +56,26 @@ class PoseEstimator:
         if not models:
             return []
         initial = np.concatenate(starts)
-        result = self.refiner.refine(image, K, models, initial, depth)
-        refined = result.poses
         owners = np.array(owners)
-        out = []
+        screen = min(SCREEN_ITERATIONS, self.refiner.iterations) if self.hypotheses > 1 else self.refiner.iterations
+        result = self.refiner.refine(image, K, models, initial, depth, iterations=screen)
+        best, _ = self._pick(image, K, detections, masks, models, owners, result, depth)
+        kept = [models[b] for b in best]
+        result = result.take(best)
+        if screen < self.refiner.iterations:
+            result = self.refiner.refine(image, K, kept, result.poses, depth, iterations=self.refiner.iterations - screen)
+        _, scores = self._pick(image, K, detections, masks, kept, np.arange(len(best)), result, depth)
+        return [DetectionPose(det, result.poses[i], float(det.score * scores[i]), initial[b])
+                for i, (det, b) in enumerate(zip(detections, best))]
+
+    def _pick(self, image, K, detections, masks, models, owners, result, depth) -> tuple[np.ndarray, np.ndarray]:
+        """Per detection, the index of its best refined pose (among those `owners` gives it) and that
+        pose's score."""
+        best, top = [], []
         for i, det in enumerate(detections):
             mine = np.flatnonzero(owners == i)
-            coarse = self.coarse.score_poses(image, K, models[mine[0]], det.bbox, masks[i], refined[mine])
+            coarse = self.coarse.score_poses(image, K, models[mine[0]], det.bbox, masks[i], result.poses[mine])
             scores = coarse if depth is None else (coarse + np.clip(result.scores[mine], 0, 1)) / 2
-            best = mine[int(np.argmax(scores))]
-            out.append(DetectionPose(det, refined[best], float(det.score * scores.max()), initial[best]))
-        return out
+            best.append(mine[int(np.argmax(scores))])
+            top.append(scores.max())
+        return np.array(best), np.array(top)

@@ -44,6 +44,10 @@ class RefineResult:
     status: list[str]  # per object: "ok", or "diverged" (the last good pose was kept)
     accepted: np.ndarray  # (B,) how many outer iterations changed the pose
 
+    def take(self, idx: np.ndarray) -> RefineResult:
+        """The results of the items `idx`, in that order."""
+        return RefineResult(self.poses[idx], self.scores[idx], [self.status[i] for i in idx], self.accepted[idx])
+
 
 def correspondences(batch: CropBatch, estimate: FlowEstimate, max_points: int = MAX_CORRESPONDENCES, seed: int = 0):
     """2D-3D correspondences for PnP: rendered pixels lifted to the object (eq. 3), their targets
@@ -171,14 +175,16 @@ class Refiner:
         poses: np.ndarray,
         depth: np.ndarray | None = None,
         gt_poses: np.ndarray | None = None,
+        iterations: int | None = None,
     ) -> RefineResult:
-        """Refine the poses (B, 4, 4) of `models` in one image (RGB, optional depth in mm)."""
+        """Refine the poses (B, 4, 4) of `models` in one image (RGB, optional depth in mm), for
+        `iterations` outer updates (default: the refiner's own)."""
         poses = np.array(poses, np.float64).reshape(-1, 4, 4)
         B = len(poses)
         status = [STATUS_OK] * B
         accepted = np.zeros(B, np.int64)
         active = np.ones(B, bool)  # an item stops when an update is dropped: the next would be the same
-        for _ in range(self.iterations):
+        for _ in range(self.iterations if iterations is None else iterations):
             idx = np.flatnonzero(active)
             if len(idx) == 0:
                 break
