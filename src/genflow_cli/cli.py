@@ -62,10 +62,14 @@ BackendOpt = typer.Option("genflow", "--backend", help="Flow backend: genflow (t
 CheckpointOpt = typer.Option(None, "--checkpoint", help="GenFlow checkpoint for --backend genflow (default: the shipped one).")
 HypothesesOpt = typer.Option(10, "--hypotheses", help="Coarse hypotheses refined per detection; the best refined one is kept (1 = winner takes all).")
 IterationsOpt = typer.Option(5, "--iterations", help="Outer refinement iterations.")
+ScorerOpt = typer.Option("classical", "--scorer", help="Coarse scorer of the hypotheses (and of the refined ones): classical (mask, edges, colour; weights-free) or learned (the coarse model, 224 px).")
+CoarseCheckpointOpt = typer.Option(None, "--coarse-checkpoint", help="Coarse-model checkpoint for --scorer learned (default: the shipped one).")
 
 
-def _pose_estimator(backend: str, iterations: int, checkpoint: Optional[Path], hypotheses: int):
+def _pose_estimator(backend: str, iterations: int, checkpoint: Optional[Path], hypotheses: int,
+                    scorer: str = "classical", coarse_checkpoint: Optional[Path] = None):
     from .coarse.estimator import CoarseEstimator
+    from .coarse.scorer import make_scorer
     from .estimate import PoseEstimator
     from .refine.refiner import make_refiner
 
@@ -73,7 +77,8 @@ def _pose_estimator(backend: str, iterations: int, checkpoint: Optional[Path], h
         raise InputError(None, "--hypotheses must be at least 1")
     if backend == "oracle":
         raise InputError(None, "the oracle backend is for `genflow refine --dataset` only")
-    return PoseEstimator(CoarseEstimator(), make_refiner(backend, iterations, checkpoint), hypotheses)
+    coarse = CoarseEstimator(scorer=make_scorer(scorer, coarse_checkpoint))
+    return PoseEstimator(coarse, make_refiner(backend, iterations, checkpoint), hypotheses)
 
 
 @app.command()
@@ -89,6 +94,8 @@ def estimate(
     iterations: int = IterationsOpt,
     backend: str = BackendOpt,
     checkpoint: Optional[Path] = CheckpointOpt,
+    scorer: str = ScorerOpt,
+    coarse_checkpoint: Optional[Path] = CoarseCheckpointOpt,
     mesh_units: str = UnitsOpt,
 ) -> None:
     """Estimate the 6D pose of every detected object: coarse hypotheses, refinement, BOP CSV.
@@ -97,7 +104,7 @@ def estimate(
     """
     from .pipeline import run_estimate
 
-    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses)
+    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint)
     library = MeshLibrary(meshes, mesh_units)
     jobs = prepare_jobs(images, camera, detections, library, depth)
     written = run_estimate([j for j in jobs if j.detections], library, estimator, out, viz)
@@ -166,6 +173,8 @@ def bop_csv(
     iterations: int = IterationsOpt,
     backend: str = BackendOpt,
     checkpoint: Optional[Path] = CheckpointOpt,
+    scorer: str = ScorerOpt,
+    coarse_checkpoint: Optional[Path] = CoarseCheckpointOpt,
 ) -> None:
     """Run over every target image of a BOP dataset and write a challenge submission CSV (resumable).
 
@@ -176,7 +185,7 @@ def bop_csv(
 
     bop = BopDataset(dataset_dir, split)
     name = results_filename(method, str(dataset_name or Path(dataset_dir).resolve().name), split)
-    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses)
+    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint)
     library = MeshLibrary(bop.models_dir())
     jobs = prepare_bop_jobs(bop, detections, library, targets, bop24, use_depth=depth)
     out = out_dir / name
@@ -293,6 +302,42 @@ def train_refiner_command(
     if resume and start_from is not None:
         raise InputError(start_from, "--from starts a new run; --resume goes on with one: give one of them")
     scores = train_refiner(out, config, resume=resume, device=device, console=stderr, start_from=start_from)
+    typer.echo(f"wrote {out}: " + "  ".join(f"{k} {v:.3f}" for k, v in scores.items()))
+
+
+@train_app.command("coarse")
+def train_coarse_command(
+    out: Path = typer.Option(..., "--out", help="Checkpoint to write (NAME.pt; NAME.train.pt and NAME.log.jsonl beside it)."),
+    steps: int = typer.Option(20000, "--steps", help="Total optimizer steps (a resumed run goes on to this many)."),
+    batch: int = typer.Option(8, "--batch", help="Detections per step and process."),
+    hypotheses: int = typer.Option(4, "--hypotheses", help="Labelled hypotheses per detection (half positive)."),
+    lr: float = typer.Option(3e-4, "--lr", help="Peak learning rate (AdamW)."),
+    blocks: int = typer.Option(16, "--blocks", help="EfficientNet-Lite0 blocks kept (16: all, the paper-size model; fewer: faster on CPUs)."),
+    input_size: int = typer.Option(224, "--input-size", help="Crop and render side in pixels (224: the paper's)."),
+    resume: bool = typer.Option(False, "--resume", help="Go on from NAME.train.pt."),
+    start_from: Optional[Path] = typer.Option(None, "--from", help="Start from this coarse checkpoint instead of ImageNet."),
+    device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
+    workers: int = typer.Option(1, "--workers", help="Processes making samples."),
+    objects: int = typer.Option(256, "--objects", help="Procedural training objects."),
+    seed: int = typer.Option(0, "--seed"),
+    val_every: int = typer.Option(500, "--val-every", help="Steps between validations (and checkpoints)."),
+    val_size: int = typer.Option(16, "--val-size", help="Validation detections (held-out procedural objects), each ranked over its 2M hypotheses."),
+    checkpoint_every: int = typer.Option(100, "--checkpoint-every"),
+) -> None:
+    """Train the coarse model (is this hypothesis within the refiner's reach?); runs under torchrun for several processes or GPUs.
+
+    Example: genflow train coarse --out out/coarse.pt --steps 20000
+    """
+    from .train.coarse import CoarseTrainConfig, train_coarse
+
+    if min(steps, batch, val_size, val_every, checkpoint_every) < 1 or workers < 0:
+        raise InputError(None, "--steps, --batch, --val-size, --val-every and --checkpoint-every must be at least 1, --workers at least 0")
+    if resume and start_from is not None:
+        raise InputError(start_from, "--from starts a new run; --resume goes on with one: give one of them")
+    config = CoarseTrainConfig(steps=steps, batch=batch, hypotheses=hypotheses, lr=lr, blocks=blocks, input_size=input_size,
+                               objects=objects, seed=seed, workers=workers, val_every=val_every, val_size=val_size,
+                               checkpoint_every=checkpoint_every)
+    scores = train_coarse(out, config, resume=resume, device=device, console=stderr, start_from=start_from)
     typer.echo(f"wrote {out}: " + "  ".join(f"{k} {v:.3f}" for k, v in scores.items()))
 
 

@@ -5,7 +5,8 @@
     all 2M by score ─► the top n go to the refiner
 
 Every hypothesis of a detection is rendered in one batch, in one crop around the detection's box, and
-scored in one call.
+scored in one call. The crop is the scorer's `crop_size` where it has one (the learned model's
+training size, 224), else the config's.
 """
 
 from __future__ import annotations
@@ -57,12 +58,13 @@ class CoarseEstimator:
     config: CoarseConfig = field(default_factory=CoarseConfig)
 
     def __post_init__(self):
+        self.crop_size = getattr(self.scorer, "crop_size", self.config.crop_size)  # a network's: what it was trained at
         self.grid = super_fibonacci(self.config.rotations)
         self.sigma_deg = self.config.sigma_fraction * spacing_deg(self.grid)
         self._prepared: dict[int, tuple[np.ndarray, ObjectModel]] = {}  # per model: extreme points, render proxy
 
     def _view(self, image: np.ndarray, K: np.ndarray, bbox_xywh, mask: np.ndarray | None):
-        crop = crop_around_box(bbox_xywh, self.config.crop_size)
+        crop = crop_around_box(bbox_xywh, self.crop_size)
         mask_crop = None if mask is None else crop.apply(mask.astype(np.uint8), nearest=True) > 0
         return CoarseView(crop.apply(image), mask_crop), crop.K(K)
 
@@ -97,6 +99,6 @@ class CoarseEstimator:
         return poses
 
     def _score(self, view: CoarseView, model: ObjectModel, poses: np.ndarray, K_crop) -> np.ndarray:
-        S = self.config.crop_size
+        S = self.crop_size
         out = get_renderer().render(self._prepare(model)[1], poses, K_crop, S, S)
         return self.scorer.score(view, Renders(out.rgb, out.mask))

@@ -1,7 +1,7 @@
 """Scoring rendered pose hypotheses against the observed crop (paper 3.1: the coarse model's job).
 
 `Scorer.score(view, renders)` gives one number per hypothesis, higher = closer to the truth; every
-hypothesis of a detection is scored in one call. The learned coarse model is its own issue; this is
+hypothesis of a detection is scored in one call. The learned coarse model is `learned.py`; this is
 the weights-free scorer, a weighted mean of some of the cues a detection offers:
   mask    IoU of the rendered silhouette with the detection's mask (when the detection has one);
   edges   agreement of rendered edges with observed edges of the same orientation (`refine/score.py`);
@@ -91,3 +91,21 @@ class ClassicalScorer:
         weights = self.masked if view.mask is not None else self.boxed
         terms = self.terms(view, renders)
         return sum(weights[k] * v for k, v in terms.items()) / sum(weights[k] for k in terms)
+
+
+SCORERS = ("classical", "learned")
+
+
+def make_scorer(kind: str, checkpoint=None) -> Scorer:
+    """The scorer for a name, as the CLI offers them; `checkpoint` for learned (default: the shipped one)."""
+    from ..errors import InputError
+
+    if kind not in SCORERS:
+        raise InputError(None, f"unknown scorer {kind!r}: use one of {', '.join(SCORERS)}")
+    if kind == "classical":
+        if checkpoint is not None:
+            raise InputError(checkpoint, "--coarse-checkpoint is for --scorer learned")
+        return ClassicalScorer()
+    from .learned import LearnedScorer
+
+    return LearnedScorer(checkpoint)

@@ -10,7 +10,7 @@ depth-only alignment that needs no flow at all.
    - depth first: the highest modes of (observed - rendered) depth over the render's pixels are
      the object's own surface and, often, a background or occluder; the pose slides along its
      line of sight onto each, and mean shift then centres it on the blob of observed points there;
-   - trimmed point-to-plane ICP runs from all these starts at once (and from the current, the
+   - trimmed point-to-plane ICP (`icp.py`) runs from all these starts at once (and from the current, the
      flow's and the Kabsch pose), coarse to fine: few points and large correspondence radii, then
      the best start turned by START_ANGLE_DEG about 6 axes, then the best two with many points and
      small radii;

@@ -31,7 +31,7 @@ Images are (B, 3, S, S) float in [0, 1] (`images_to_tensor`), S a multiple of 8;
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -39,9 +39,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import InputError
 from ..geometry.flow import lift, pixel_grid, project_points
 from ..geometry.pnp import solve_pnp_differentiable
+from ..io import checkpoints
 from .correlation import CorrelationPyramid
 from .encoder import (
     IMAGENET_MEAN,
@@ -225,36 +225,16 @@ class _PnPGrid:
 
 def save_checkpoint(path: str | Path, net: GenFlowNet, **extra) -> None:
     """{format_version, config, state_dict} plus whatever a trainer adds (step, optimizer, ...)."""
-    torch.save({"format_version": CHECKPOINT_FORMAT, "config": asdict(net.config), "state_dict": net.state_dict(), **extra}, path)
+    checkpoints.save_checkpoint(path, CHECKPOINT_FORMAT, net.config, net, **extra)
 
 
 def read_checkpoint(path: str | Path) -> dict:
     """The checkpoint dict, its format checked; InputError naming the file for anything else."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "no such GenFlow checkpoint")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - torch raises many kinds for a file that is not its own
-        raise InputError(path, f"not a GenFlow checkpoint ({type(e).__name__})") from None
-    if not isinstance(checkpoint, dict) or not {"format_version", "config", "state_dict"} <= checkpoint.keys():
-        raise InputError(path, "not a GenFlow checkpoint (needs format_version, config and state_dict)")
-    if checkpoint["format_version"] != CHECKPOINT_FORMAT:
-        raise InputError(path, f"checkpoint format {checkpoint['format_version']!r}, this genflow reads {CHECKPOINT_FORMAT}")
-    config, known = checkpoint["config"], {f.name for f in fields(GenFlowConfig)}
-    if not isinstance(config, dict):
-        raise InputError(path, "checkpoint config is not a dict")
-    if not config.keys() <= known:
-        raise InputError(path, f"checkpoint config has unknown keys: {sorted(set(config) - known)}")
-    return checkpoint
+    return checkpoints.read_checkpoint(path, GenFlowConfig, CHECKPOINT_FORMAT, "GenFlow")
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> GenFlowNet:
     """The network a checkpoint holds, on `device`, in eval mode."""
     checkpoint = read_checkpoint(path)
-    net = GenFlowNet(GenFlowConfig(**checkpoint["config"]))
-    try:
-        net.load_state_dict(checkpoint["state_dict"])
-    except (RuntimeError, TypeError) as e:
-        raise InputError(path, f"checkpoint weights do not fit its config: {str(e).splitlines()[0]}") from None
+    net = checkpoints.load_weights(GenFlowNet(GenFlowConfig(**checkpoint["config"])), checkpoint, path)
     return net.to(device).eval()

@@ -23,9 +23,9 @@ from ..geometry.camera import crop_around_pose
 from ..geometry.se3 import perturb_pose
 from ..io.meshes import ObjectModel
 from ..render import Light, get_renderer
-from .capture import capture
+from .capture import Capture, capture
 from .objects import procedural_object
-from .scenes import floor_model, make_scene, random_view
+from .scenes import Scene, View, floor_model, make_scene, random_view
 from .sensor import SensorEffects
 from .textures import background_image
 
@@ -54,6 +54,18 @@ class RefinerSample:
     render_depth: np.ndarray  # (S, S) float32 mm
     render_mask: np.ndarray  # (S, S) bool
     obj_index: int  # index into SampleGenerator.objects (for model points, symmetries)
+
+
+@dataclass
+class Staged:
+    """A scene set up around its target, before it is photographed: what every kind of sample starts from."""
+
+    index: int  # the target's index into SampleGenerator.objects
+    model: ObjectModel
+    scene: Scene
+    target: int  # the target's index into scene.placements (and the capture's instance map)
+    view: View
+    pose_gt: np.ndarray  # (4, 4) the target's model-to-camera pose, mm
 
 
 def stack_samples(samples: list[RefinerSample]) -> dict[str, np.ndarray]:
@@ -110,8 +122,9 @@ class SampleGenerator:
     def batch(self, n: int, rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
         return stack_samples([self.sample(rng) for _ in range(n)])
 
-    def _try(self, rng: np.random.Generator) -> RefinerSample | None:
-        objects, size = self.objects, self.crop_size
+    def stage(self, rng: np.random.Generator) -> Staged:
+        """A new scene around a random target and a camera on it (nothing rendered yet)."""
+        objects = self.objects
         index = int(rng.integers(len(objects)))
         model = objects[index]
         others = [objects[i] for i in rng.choice(len(objects), int(rng.integers(*self.occluders, endpoint=True)))]
@@ -119,18 +132,27 @@ class SampleGenerator:
         scene = make_scene(rng, [model], others, floor)
         target = next(i for i, p in enumerate(scene.placements) if p.annotated)
         view = self._view(rng, scene, target, model)
-        pose_gt = view.world_to_camera @ scene.placements[target].pose
+        return Staged(index, model, scene, target, view, view.world_to_camera @ scene.placements[target].pose)
+
+    def photograph(self, rng: np.random.Generator, staged: Staged, crop) -> Capture:
+        """The staged scene's image over a background, sensor effects spent only where `crop` reads."""
+        background = self._pooled(self._backgrounds, N_BACKGROUNDS,
+                                  lambda r: background_image(r, self.width, self.height), rng, STREAM_BACKGROUND)
+        sensor_rng = np.random.default_rng(rng.integers(2**63))  # drawn either way: the scenes stay the same
+        return capture(get_renderer(), staged.scene, staged.view, background, sensor_rng, self.sensor, window=self._window(crop))
+
+    def _try(self, rng: np.random.Generator) -> RefinerSample | None:
+        size = self.crop_size
+        staged = self.stage(rng)
+        model, view, pose_gt = staged.model, staged.view, staged.pose_gt
         pose_init = perturb_pose(pose_gt, rng, self.rot_std_deg, self.trans_std_mm)
         if pose_init[2, 3] < MIN_Z_MM:
             return None
         crop = crop_around_pose(model.points, pose_init, view.K, size)
         K = crop.K(view.K)
-        background = self._pooled(self._backgrounds, N_BACKGROUNDS,
-                                  lambda r: background_image(r, self.width, self.height), rng, STREAM_BACKGROUND)
+        shot = self.photograph(rng, staged, crop)
         renderer = get_renderer()
-        sensor_rng = np.random.default_rng(rng.integers(2**63))  # drawn either way: the scenes stay the same
-        shot = capture(renderer, scene, view, background, sensor_rng, self.sensor, window=self._window(crop))
-        mask_visib = crop.apply(shot.instance == target, nearest=True)
+        mask_visib = crop.apply(shot.instance == staged.target, nearest=True)
         mask = renderer.render(model, pose_gt, K, size, size).mask[0]
         if mask_visib.sum() < self.min_visib_fract * max(mask.sum(), 1):
             return None
@@ -147,7 +169,7 @@ class SampleGenerator:
             render_rgb=rendered.rgb[0],
             render_depth=rendered.depth[0],
             render_mask=rendered.mask[0],
-            obj_index=index,
+            obj_index=staged.index,
         )
 
     def _view(self, rng: np.random.Generator, scene, target: int, model: ObjectModel):

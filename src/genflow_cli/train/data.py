@@ -36,9 +36,12 @@ def to_tensors(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
 
 class SampleStream(IterableDataset):
     """Yields batches (dicts of tensors, as `stack_samples` names them) plus each item's model points
-    and diameter, which the pose loss needs."""
+    and diameter, which the pose loss needs. A subclass draws other batches (`drawer`) from its own
+    random `stream`."""
 
-    def __init__(self, config: DataConfig, rank: int = 0, start_step: int = 0):
+    stream = STREAM_TRAIN
+
+    def __init__(self, config, rank: int = 0, start_step: int = 0):
         super().__init__()
         self.config, self.rank, self.start_step = config, rank, start_step
 
@@ -46,10 +49,16 @@ class SampleStream(IterableDataset):
         info = get_worker_info()
         worker = 0 if info is None else info.id
         c = self.config
-        generator = SampleGenerator(n_procedural=c.objects, seed=c.seed, crop_size=c.crop_size)
-        rng = np.random.default_rng([c.seed, STREAM_TRAIN, self.rank, worker, self.start_step])
+        draw = self.drawer()
+        rng = np.random.default_rng([c.seed, self.stream, self.rank, worker, self.start_step])
         while True:
-            yield with_models(generator, generator.batch(c.batch, rng))
+            yield draw(rng)
+
+    def drawer(self):
+        """rng -> one batch; made in the process that draws (a worker), with everything it needs."""
+        c = self.config
+        generator = SampleGenerator(n_procedural=c.objects, seed=c.seed, crop_size=c.crop_size)
+        return lambda rng: with_models(generator, generator.batch(c.batch, rng))
 
 
 def with_models(generator: SampleGenerator, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
@@ -60,10 +69,14 @@ def with_models(generator: SampleGenerator, batch: dict[str, np.ndarray]) -> dic
     return out
 
 
-def sample_loader(config: DataConfig, workers: int, rank: int = 0, start_step: int = 0) -> DataLoader:
-    """Batches from `workers` spawned processes (0: drawn in this process, for tests)."""
+def stream_loader(stream: IterableDataset, workers: int) -> DataLoader:
+    """Batches of a stream from `workers` spawned processes (0: drawn in this process, for tests)."""
     extra = {"multiprocessing_context": "spawn", "prefetch_factor": 4, "persistent_workers": True} if workers else {}
-    return DataLoader(SampleStream(config, rank, start_step), batch_size=None, num_workers=workers, **extra)
+    return DataLoader(stream, batch_size=None, num_workers=workers, **extra)
+
+
+def sample_loader(config: DataConfig, workers: int, rank: int = 0, start_step: int = 0) -> DataLoader:
+    return stream_loader(SampleStream(config, rank, start_step), workers)
 
 
 @dataclass

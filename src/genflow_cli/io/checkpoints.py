@@ -1,0 +1,53 @@
+"""Network checkpoints on disk: {format_version, config, state_dict} plus whatever a trainer adds.
+
+Shared by the refiner (refine/network.py) and the coarse model (coarse/network.py), so that both
+validate a file the same way: every way a file can fail to be a checkpoint of the expected kind
+(missing, not torch's, keys absent, another format, a config with keys the network does not know,
+weights that do not fit) is an InputError naming the file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, fields
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from ..errors import InputError
+
+
+def save_checkpoint(path: str | Path, format_version: int, config, net: nn.Module, **extra) -> None:
+    """Write `net`'s weights with its config (a dataclass) and `extra` (step, optimizer, ...)."""
+    torch.save({"format_version": format_version, "config": asdict(config), "state_dict": net.state_dict(), **extra}, path)
+
+
+def read_checkpoint(path: str | Path, config_type: type, format_version: int, kind: str) -> dict:
+    """The checkpoint dict, its format and config keys checked against `config_type`; `kind` names
+    the network in messages ("GenFlow", "coarse model")."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, f"no such {kind} checkpoint")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - torch raises many kinds for a file that is not its own
+        raise InputError(path, f"not a {kind} checkpoint ({type(e).__name__})") from None
+    if not isinstance(checkpoint, dict) or not {"format_version", "config", "state_dict"} <= checkpoint.keys():
+        raise InputError(path, f"not a {kind} checkpoint (needs format_version, config and state_dict)")
+    if checkpoint["format_version"] != format_version:
+        raise InputError(path, f"checkpoint format {checkpoint['format_version']!r}, this genflow reads {format_version}")
+    config, known = checkpoint["config"], {f.name for f in fields(config_type)}
+    if not isinstance(config, dict):
+        raise InputError(path, "checkpoint config is not a dict")
+    if not config.keys() <= known:
+        raise InputError(path, f"checkpoint config has unknown keys: {sorted(set(config) - known)}")
+    return checkpoint
+
+
+def load_weights(net: nn.Module, checkpoint: dict, path: str | Path) -> nn.Module:
+    """`net` with the checkpoint's weights; InputError when they do not fit its config."""
+    try:
+        net.load_state_dict(checkpoint["state_dict"])
+    except (RuntimeError, TypeError) as e:
+        raise InputError(path, f"checkpoint weights do not fit its config: {str(e).splitlines()[0]}") from None
+    return net

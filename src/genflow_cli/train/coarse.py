@@ -1,0 +1,107 @@
+"""`genflow train coarse`: train the coarse model on synthetic detections made on the fly.
+
+One step: B detections with H labelled hypotheses each (`coarse_data.py`), each (observed crop,
+render) pair through the network, binary cross-entropy against the labels (the paper's loss),
+AdamW with the refiner's schedule and clipping. The loop, its files (`--out coarse.pt`: coarse.pt
+is what `--scorer learned --coarse-checkpoint` loads, coarse.train.pt adds the optimizer for
+`--resume`, coarse.log.jsonl the log) and torchrun are `loop.py`'s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch.nn.functional as F
+from rich.console import Console
+
+from ..coarse.network import ALL_BLOCKS, CoarseNet, CoarseNetConfig, read_checkpoint, save_checkpoint
+from ..errors import InputError
+from ..refine.network import images_to_tensor
+from .coarse_data import CoarseDataConfig, CoarseValidationSet, coarse_loader
+from .coarse_validation import validate_coarse
+from .loop import Distributed, TrainingRun, learning_rate
+
+
+@dataclass(frozen=True)
+class CoarseTrainConfig:
+    steps: int = 20000
+    batch: int = 8  # detections per step and process
+    hypotheses: int = 4  # per detection, half positive
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    warmup: int = 200
+    decay_fraction: float = 0.2
+    blocks: int = ALL_BLOCKS  # network size for a new run (a resumed one keeps its own)
+    input_size: int = 224
+    objects: int = 256
+    seed: int = 0
+    workers: int = 1
+    log_every: int = 10
+    checkpoint_every: int = 100
+    val_every: int = 500
+    val_size: int = 16
+
+
+def train_coarse(out: Path, config: CoarseTrainConfig, resume: bool = False, device: str = "auto",
+                 console: Console | None = None, start_from: Path | None = None) -> dict:
+    """Train (or resume) and return the last validation scores. `start_from`: a coarse checkpoint to
+    start from instead of ImageNet, with a fresh optimizer and step 0."""
+    console = console or Console(stderr=True)
+    if not 1 <= config.blocks <= ALL_BLOCKS:
+        raise InputError(None, f"--blocks must be 1 .. {ALL_BLOCKS}")
+    if config.input_size < 32 or config.input_size % 32:
+        raise InputError(None, "--input-size must be a multiple of 32 (Lite0's stride)")
+    if config.hypotheses < 2:
+        raise InputError(None, "--hypotheses must be at least 2 (a positive and a negative)")
+    place = Distributed(device)
+    try:
+        return _CoarseRun(out, config, resume, place, console, start_from).run()
+    finally:
+        place.close()
+
+
+class _CoarseRun(TrainingRun):
+    label = "train coarse"
+
+    def __init__(self, out: Path, config: CoarseTrainConfig, resume: bool, place: Distributed, console: Console,
+                 start_from: Path | None = None):
+        super().__init__(out, config, place, console)
+        net_config, state, start = CoarseNetConfig(blocks=config.blocks, input_size=config.input_size), None, None
+        if resume:
+            state = read_checkpoint(self.state_path)
+            net_config = CoarseNetConfig(**state["config"])
+        elif start_from is not None:
+            start = read_checkpoint(start_from)
+            net_config = CoarseNetConfig(**start["config"])
+        net = CoarseNet(net_config, imagenet=state is None and start is None).to(place.device)
+        if start is not None:
+            net.load_state_dict(start["state_dict"])
+        self.setup(net, state)
+        self.validation = (CoarseValidationSet.make(config.val_size, net_config.input_size, config.seed, config.hypotheses)
+                           if place.main else None)
+
+    def batches(self):
+        c = self.config
+        data = CoarseDataConfig(c.batch, c.objects, self.net.config.input_size, c.hypotheses, c.seed)
+        return coarse_loader(data, c.workers, self.place.rank, self.step)
+
+    def train_step(self, batch: dict) -> dict[str, float]:
+        device = self.place.device
+        H = batch["renders"].shape[1]
+        observed = images_to_tensor(batch["rgb"], device).repeat_interleave(H, 0)
+        logits = self.model(observed, images_to_tensor(batch["renders"].flatten(0, 1), device))
+        labels = batch["labels"].flatten().to(device)
+        loss = F.binary_cross_entropy_with_logits(logits, labels)
+        self.optimize(loss)
+        accuracy = ((logits.detach() > 0) == (labels > 0.5)).float().mean()
+        return {"loss": float(loss.detach()), "acc": float(accuracy), "lr": learning_rate(self.config, self.step)}
+
+    def describe(self, losses: dict[str, float]) -> str:
+        return f"bce {losses['loss']:.3f}  acc {losses['acc']:.2f}"
+
+    def validate(self) -> dict[str, float]:
+        return validate_coarse(self.net, self.validation, self.place.device)
+
+    def save_network(self, path: Path, **extra) -> None:
+        save_checkpoint(path, self.net, **extra)

@@ -1,0 +1,176 @@
+"""What the trainers share (`genflow train refiner`, `genflow train coarse`): the optimizer step, the
+learning-rate schedule, torchrun/DDP, resume, logs and atomic checkpoints.
+
+A trainer subclasses `TrainingRun`: it builds its network, hands it to `setup` (AdamW, the resumed
+state, DDP), and fills in the hooks: `batches` (an endless iterator from the step it starts at),
+`train_step`, `describe` (the progress line), `validate` and `save_network`. The loop logs every
+`log_every` steps, validates every `val_every` and checkpoints every `checkpoint_every` (and at
+each validation and at the end).
+
+Files, for `--out NAME.pt`:
+  NAME.pt          the network (config, weights, step, last validation): what inference loads
+  NAME.train.pt    the same plus optimizer state, for `--resume`
+  NAME.log.jsonl   one line per logged step and per validation
+Both .pt files are replaced atomically, so an interrupted run loses at most the steps since the last
+checkpoint. Under `torchrun` every process trains on its own samples and DDP averages the gradients
+(gloo on CPU, NCCL on CUDA); rank 0 validates, logs and writes.
+
+Learning rate: linear warm-up, constant, then a linear decay to a tenth over the last
+`decay_fraction` of the steps.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from ..errors import InputError
+
+CLIP_NORM = 1.0
+
+
+def learning_rate(c, step: int) -> float:
+    """The schedule of a config with steps, lr, warmup and decay_fraction."""
+    warm = min(1.0, (step + 1) / max(1, c.warmup))
+    decay_start = c.steps * (1 - c.decay_fraction)
+    decay = 1.0 if step < decay_start else 1.0 - 0.9 * (step - decay_start) / max(1.0, c.steps - decay_start)
+    return c.lr * warm * max(decay, 0.1)
+
+
+def companion(out: Path, suffix: str) -> Path:
+    """genflow.pt -> genflow.train.pt / genflow.log.jsonl."""
+    return out.with_name(out.stem + suffix)
+
+
+def atomic_save(path: Path, save) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    save(tmp)
+    os.replace(tmp, path)
+
+
+class Distributed:
+    """This process's place under torchrun (or alone)."""
+
+    def __init__(self, device: str):
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        if device == "auto":
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        if device.startswith("cuda"):
+            if not torch.cuda.is_available():
+                raise InputError(None, "--device cuda: this torch sees no CUDA device")
+            device = f"cuda:{local}" if device == "cuda" else device
+            torch.cuda.set_device(device)
+        self.device = torch.device(device)
+        if self.world > 1 and not dist.is_initialized():
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def close(self) -> None:
+        if self.world > 1 and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+class TrainingRun:
+    label = "train"  # the progress bar's name
+
+    def __init__(self, out: Path, config, place: Distributed, console: Console):
+        self.out, self.config, self.place, self.console = Path(out), config, place, console
+        self.state_path = companion(self.out, ".train.pt")
+        self.log_path = companion(self.out, ".log.jsonl")
+        self.step, self.scores = 0, {}
+
+    def setup(self, net: torch.nn.Module, state: dict | None) -> None:
+        """AdamW on `net`; with `state` (a NAME.train.pt) its weights, optimizer, step and scores;
+        DDP around it under torchrun (`self.model`; `self.net` stays the bare network)."""
+        c, place = self.config, self.place
+        self.net = net
+        self.optimizer = torch.optim.AdamW(net.parameters(), lr=c.lr, weight_decay=c.weight_decay)
+        if state is not None:
+            net.load_state_dict(state["state_dict"])
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.step, self.scores = int(state["step"]), state.get("validation", {})
+        self.model = net
+        if place.world > 1:
+            self.model = torch.nn.parallel.DistributedDataParallel(
+                net, device_ids=[place.device.index] if place.device.type == "cuda" else None)
+
+    # hooks
+    def batches(self):
+        raise NotImplementedError
+
+    def train_step(self, batch) -> dict[str, float]:
+        raise NotImplementedError
+
+    def describe(self, losses: dict[str, float]) -> str:
+        raise NotImplementedError
+
+    def validate(self) -> dict[str, float]:
+        raise NotImplementedError
+
+    def save_network(self, path: Path, **extra) -> None:
+        raise NotImplementedError
+
+    def run(self) -> dict:
+        c, place = self.config, self.place
+        if self.step >= c.steps:
+            return self.scores
+        batches = iter(self.batches())
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self.net.train()
+        columns = (TextColumn(self.label), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                   TimeRemainingColumn())
+        with Progress(*columns, console=self.console, disable=not place.main) as progress:
+            task = progress.add_task("train", total=c.steps, completed=self.step, info="")
+            started, first = time.perf_counter(), self.step
+            while self.step < c.steps:
+                for group in self.optimizer.param_groups:
+                    group["lr"] = learning_rate(c, self.step)
+                losses = self.train_step(next(batches))
+                self.step += 1
+                progress.update(task, completed=self.step)
+                if not place.main:
+                    continue
+                if self.step % c.log_every == 0 or self.step == c.steps:
+                    rate = (self.step - first) * c.batch * place.world / (time.perf_counter() - started)
+                    losses["samples_per_s"] = rate
+                    self._log({"step": self.step} | losses)
+                    progress.update(task, info=f"{self.describe(losses)}  {rate:.1f} samples/s")
+                if self.step % c.val_every == 0 or self.step == c.steps:
+                    self.scores = self.validate()
+                    self._log({"step": self.step, "validation": self.scores})
+                    progress.console.print(f"step {self.step}: validation " + "  ".join(f"{k} {v:.3f}" for k, v in self.scores.items()))
+                if self.step % c.checkpoint_every == 0 or self.step % c.val_every == 0 or self.step == c.steps:
+                    self._save()
+        return self.scores
+
+    def optimize(self, total: torch.Tensor) -> None:
+        """One AdamW step on the loss `total`, gradients clipped at CLIP_NORM (RAFT's recipe)."""
+        self.optimizer.zero_grad(set_to_none=True)
+        if not torch.isfinite(total):
+            total = sum(p.sum() * 0.0 for p in self.net.parameters())  # every rank still joins the all-reduce
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(self.net.parameters(), CLIP_NORM)
+        self.optimizer.step()
+
+    def _log(self, record: dict) -> None:
+        with open(self.log_path, "a") as f:
+            f.write(json.dumps(record, default=lambda v: None if isinstance(v, float) and not math.isfinite(v) else v) + "\n")
+
+    def _save(self) -> None:
+        meta = {"step": self.step, "validation": self.scores, "train_config": asdict(self.config)}
+        atomic_save(self.out, lambda p: self.save_network(p, **meta))
+        atomic_save(self.state_path, lambda p: self.save_network(p, optimizer=self.optimizer.state_dict(), **meta))
