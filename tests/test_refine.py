@@ -54,7 +54,7 @@ def test_oracle_flow_recovers_the_pose_from_paper_noise(scene):
 class WildBackend:
     """Flow that throws every pixel 5000 px away: the guard must keep the last good pose."""
 
-    name, guarded = "wild", False
+    name, guarded, min_certainty = "wild", False, 0.0
 
     def estimate(self, batch):
         mask = torch.as_tensor(batch.rendered_mask, dtype=torch.float32)
@@ -68,6 +68,27 @@ def test_divergence_guard_keeps_the_last_good_pose(scene):
     assert result.status == [STATUS_DIVERGED] * 2
     np.testing.assert_array_equal(result.poses, initial[:2])
     assert (result.accepted == 0).all()
+
+
+class DoubtfulOracle(OracleBackend):
+    """The true flow, but matched with certainty 0.5 everywhere."""
+
+    def __init__(self, min_certainty: float):
+        self.min_certainty = min_certainty
+
+    def estimate(self, batch):
+        estimate = super().estimate(batch)
+        return FlowEstimate(estimate.flow, 0.5 * estimate.certainty, estimate.sensitivity)
+
+
+def test_an_update_the_backend_is_unsure_of_is_refused(scene):
+    image, K, models, truth, initial = scene
+    refused = Refiner(DoubtfulOracle(0.7), iterations=2).refine(image, K, models[:2], initial[:2], gt_poses=truth[:2])
+    assert refused.status == ["ok"] * 2 and (refused.accepted == 0).all()
+    np.testing.assert_array_equal(refused.poses, initial[:2])
+    kept = Refiner(DoubtfulOracle(0.4), iterations=2).refine(image, K, models[:2], initial[:2], gt_poses=truth[:2])
+    assert (kept.accepted == 2).all()
+    assert all(np.linalg.norm(p[:3, 3] - t[:3, 3]) < 1.0 for p, t in zip(kept.poses, truth[:2]))
 
 
 

@@ -46,5 +46,6 @@ class FlowEstimate:
 class FlowBackend(Protocol):
     name: str
     guarded: bool  # keep an update only if the alignment score improves (for unreliable flow)
+    min_certainty: float  # refuse an update whose mean certainty over the render is lower (0: never)
 
     def estimate(self, batch: CropBatch) -> FlowEstimate: ...

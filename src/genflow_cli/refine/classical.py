@@ -36,6 +36,7 @@ def _sample(flow: np.ndarray, at: np.ndarray) -> np.ndarray:
 class ClassicalBackend:
     name = "classical"
     guarded = True
+    min_certainty = 0.0
 
     def __init__(self, preset: int = cv2.DISOPTICAL_FLOW_PRESET_MEDIUM):
         self.dis = cv2.DISOpticalFlow_create(preset)

@@ -2,8 +2,12 @@
 
 Each outer iteration the network runs its N GenFlow updates on the crops; the loop takes the last
 update's flow, certainty and sensitivity and solves its own PnP with W = c * s (at full crop
-resolution, with more LM iterations than the network's inner PnP). Not guarded: the network's
-certainty already says which matches to trust.
+resolution, with more LM iterations than the network's inner PnP). Not guarded by the alignment
+score: the network's certainty already says which matches to trust, and when it trusts few of them
+(mean certainty over the render below MIN_CERTAINTY) the loop refuses the update. On lmo-dev (RGB,
+the paper's noise) such updates were more often wrong than right: refusing them raised AR_MSSD /
+AR_MSPD from 0.381 / 0.639 to 0.419 / 0.667 for the step-1000 checkpoint, and stopped most of the
+objects that otherwise drifted more than their size away (`benchmarks/refine_benchmark.py`).
 """
 
 from __future__ import annotations
@@ -17,11 +21,13 @@ from .backend import CropBatch, FlowEstimate
 from .network import GenFlowNet, images_to_tensor, load_checkpoint
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "genflow.pt"
+MIN_CERTAINTY = 0.7
 
 
 class GenFlowBackend:
     name = "genflow"
     guarded = False
+    min_certainty = MIN_CERTAINTY
 
     def __init__(self, checkpoint: str | Path | GenFlowNet | None = None, device: str | torch.device = "cpu"):
         """`checkpoint`: a checkpoint file, a network in memory, or None for the one shipped with genflow."""

@@ -15,6 +15,7 @@ from .backend import CropBatch, FlowEstimate
 class OracleBackend:
     name = "oracle"
     guarded = False
+    min_certainty = 0.0
 
     def estimate(self, batch: CropBatch) -> FlowEstimate:
         if batch.gt_poses is None:

@@ -4,8 +4,10 @@ Batched over every object (or hypothesis) of one image. Each iteration crops aro
 renders there, asks the backend for flow and weights, lifts the rendered pixels to the object's
 surface and solves the weighted PnP for the pose that carries them where the flow says. With depth,
 `depth.py` may improve the result further. Guards keep the last good pose when an update is not
-finite, puts the object behind the camera, or jumps by more than the object's size; a `guarded`
-backend also keeps an update only when the alignment score of its render improves.
+finite, puts the object behind the camera, or jumps by more than the object's size; an update is
+also refused when the backend's mean certainty over the render is below its `min_certainty` (unless
+the sensor's depth chose the pose), and a `guarded` backend keeps one only when the alignment score
+of its render improves.
 """
 
 from __future__ import annotations
@@ -95,6 +97,12 @@ def within_trust_region(old: np.ndarray, new: np.ndarray, diameter: float) -> bo
     return rotation <= TRUST_ROTATION_DEG and np.linalg.norm(new[:3, 3] - old[:3, 3]) <= TRUST_TRANSLATION * diameter
 
 
+def mean_certainty(batch: CropBatch, estimate: FlowEstimate) -> np.ndarray:
+    """(B,) the backend's mean certainty over each rendered silhouette: how much of the render it matched."""
+    mask = torch.as_tensor(batch.rendered_mask, dtype=estimate.certainty.dtype)
+    return ((estimate.certainty * mask).sum((1, 2)) / mask.sum((1, 2)).clamp_min(1)).numpy()
+
+
 def diverged(old: np.ndarray, new: np.ndarray, diameter: float) -> bool:
     """An update to drop: not finite, object centre behind the camera, or a jump beyond the object's
     size or, for a small object, beyond the depth uncertainty of an initial pose (MAX_JUMP_DEPTH of
@@ -162,7 +170,7 @@ class Refiner:
                     refined[j], from_depth[j] = candidates[j], False
             candidates = refined
         bad = np.array([diverged(p, c, m.diameter) for p, c, m in zip(batch.poses, candidates, models)])
-        keep = ~bad
+        keep = ~bad & ((mean_certainty(batch, estimate) >= self.backend.min_certainty) | from_depth)
         if self.backend.guarded:
             keep &= self._improves(batch, models, candidates, consistency, from_depth)
         return candidates, keep, bad
