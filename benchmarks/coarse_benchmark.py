@@ -10,7 +10,8 @@ of all; AR_MSSD and AR_MSPD of the top hypothesis (BOP'19), renders and seconds 
     .venv/bin/python benchmarks/coarse_benchmark.py                 # boxes only
     .venv/bin/python benchmarks/coarse_benchmark.py --masks         # boxes and visible masks
     .venv/bin/python benchmarks/coarse_benchmark.py --variants gmm grid576 mask+edges --masks
-Variants "gmm", "grid*" use the default scorer; the others name the cues the scorer weighs.
+Variants "gmm", "grid*" use the default scorer; the others name the cues the scorer weighs;
+"learned" is the coarse model (`--coarse-checkpoint`, default: the shipped one), GMM sampling.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from rich.console import Console
 from rich.table import Table
 
 from genflow_cli.coarse.estimator import CoarseConfig, CoarseEstimator
-from genflow_cli.coarse.scorer import ClassicalScorer
+from genflow_cli.coarse.scorer import ClassicalScorer, make_scorer
 from genflow_cli.eval import evaluate
 from genflow_cli.eval.symmetries import symmetry_transformations
 from genflow_cli.geometry.se3 import rotation_error_deg
@@ -53,6 +54,7 @@ VARIANTS = {  # (config, scorer weights with a mask, scorer weights with a box o
     "edges": (CoarseConfig(), {"edges": 1.0}),
     "edges+colour": (CoarseConfig(), {"edges": 1.0, "colour": 0.5}),
     "colour": (CoarseConfig(), {"colour": 1.0}),
+    "learned": (CoarseConfig(), "learned"),
 }
 
 
@@ -105,6 +107,7 @@ def main() -> None:
     parser.add_argument("--masks", action="store_true", help="give the detections visible masks")
     parser.add_argument("--variants", nargs="+", default=["gmm", "grid576"], choices=sorted(VARIANTS))
     parser.add_argument("--limit", type=int, default=None, help="only the first N instances")
+    parser.add_argument("--coarse-checkpoint", type=Path, default=None, help="coarse model for the learned variant")
     args = parser.parse_args()
     dataset = BopDataset(args.dataset)
     meshes = MeshLibrary(dataset.models_dir())
@@ -116,7 +119,10 @@ def main() -> None:
         table.add_column(col, justify="right")
     for name in args.variants:
         config, weights = VARIANTS[name]
-        scorer = ClassicalScorer() if weights is None else ClassicalScorer(masked=weights, boxed=weights)
+        if weights == "learned":
+            scorer = make_scorer("learned", args.coarse_checkpoint)
+        else:
+            scorer = ClassicalScorer() if weights is None else ClassicalScorer(masked=weights, boxed=weights)
         row = run_variant(name, config, scorer, dets, meshes, dataset, symmetries)
         table.add_row(row[0], *(f"{v:.3f}" for v in row[1:6]), str(row[6]), f"{row[7]:.2f}")
         Console().print(table)

@@ -8,6 +8,7 @@ seconds per image, for each --hypotheses value asked for.
 
     .venv/bin/python benchmarks/estimate_benchmark.py --masks
     .venv/bin/python benchmarks/estimate_benchmark.py --masks --hypotheses 1 10 --backend classical
+    .venv/bin/python benchmarks/estimate_benchmark.py --masks --scorer learned --coarse-checkpoint out/coarse.pt
 """
 
 from __future__ import annotations
@@ -48,7 +49,10 @@ def main() -> None:
     parser.add_argument("--dataset", type=Path, default=LMO_DEV)
     parser.add_argument("--masks", action="store_true", help="give the detections visible masks")
     parser.add_argument("--hypotheses", type=int, nargs="+", default=[10])
-    parser.add_argument("--backend", default="classical")
+    parser.add_argument("--backend", default="genflow")
+    parser.add_argument("--checkpoint", type=Path, default=None, help="GenFlow checkpoint (default: the shipped one)")
+    parser.add_argument("--scorer", default="classical", choices=["classical", "learned"])
+    parser.add_argument("--coarse-checkpoint", type=Path, default=None, help="coarse model for --scorer learned")
     parser.add_argument("--iterations", type=int, default=5)
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "estimate_benchmark")
     args = parser.parse_args()
@@ -57,16 +61,19 @@ def main() -> None:
     dets = args.out / f"gt_detections{'_masks' if args.masks else ''}.json"
     n = write_gt_detections(dataset, dets, args.masks)
     table = Table(title=f"genflow bop-csv on {args.dataset.name}, {n} detections from GT boxes{' and masks' if args.masks else ''}, "
-                        f"backend {args.backend} ({cpu_model()}, {datetime.date.today()})")
+                        f"backend {args.backend}, scorer {args.scorer} ({cpu_model()}, {datetime.date.today()})")
     for col in ("hypotheses", "AR_MSSD", "AR_MSPD", "AR_VSD", "AR", "s/image"):
         table.add_column(col, justify="right")
     for hyps in args.hypotheses:
-        out_dir = args.out / f"h{hyps}{'_masks' if args.masks else ''}_{args.backend}"
+        out_dir = args.out / f"h{hyps}{'_masks' if args.masks else ''}_{args.backend}_{args.scorer}"
         csv = out_dir / "genflow_bench-test.csv"
         if csv.exists():
             csv.unlink()
         cmd = [sys.executable, "-m", "genflow_cli", "bop-csv", str(args.dataset), "--detections", str(dets), "--out-dir", str(out_dir),
-               "--dataset-name", "bench", "--hypotheses", str(hyps), "--iterations", str(args.iterations), "--backend", args.backend]
+               "--dataset-name", "bench", "--hypotheses", str(hyps), "--iterations", str(args.iterations), "--backend", args.backend,
+               "--scorer", args.scorer]
+        for flag, value in (("--checkpoint", args.checkpoint), ("--coarse-checkpoint", args.coarse_checkpoint)):
+            cmd += [] if value is None else [flag, str(value)]
         subprocess.run(cmd, check=True)
         results = read_results(csv)
         report = evaluate(results, dataset, dataset.targets())
