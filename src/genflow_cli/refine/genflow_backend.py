@@ -5,9 +5,9 @@ update's flow, certainty and sensitivity and solves its own PnP with W = c * s (
 resolution, with more LM iterations than the network's inner PnP). Not guarded by the alignment
 score: the network's certainty already says which matches to trust, and when it trusts few of them
 (mean certainty over the render below MIN_CERTAINTY) the loop refuses the update. On lmo-dev (RGB,
-the paper's noise) such updates were more often wrong than right: refusing them raised AR_MSSD /
-AR_MSPD from 0.381 / 0.639 to 0.419 / 0.667 for the step-1000 checkpoint, and stopped most of the
-objects that otherwise drifted more than their size away (`benchmarks/refine_benchmark.py`).
+the paper's noise, 5 iterations) such updates were more often wrong than right: refusing them took
+the shipped checkpoint from AR_MSSD / AR_MSPD 0.440 / 0.713 to 0.456 / 0.724 (any threshold from
+0.45 to 0.6 did better than none; 0.7 and above stopped good updates too).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from .backend import CropBatch, FlowEstimate
 from .network import GenFlowNet, images_to_tensor, load_checkpoint
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "genflow.pt"
-MIN_CERTAINTY = 0.7
+MIN_CERTAINTY = 0.5
 
 
 class GenFlowBackend:
