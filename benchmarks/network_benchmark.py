@@ -95,6 +95,7 @@ def loop_seconds(net: GenFlowNet, n_objects: int, repeats: int) -> tuple[float, 
     poses = perturb_pose(np.stack([g.pose for g in gt]), np.random.default_rng(0))
     image = read_rgb(EXAMPLE / "rgb" / "000003.png")
     backend = GenFlowBackend(net)
+    backend.min_certainty = 0.0  # an untrained network is unsure: its certainty guard would stop the loop early
     times = {}
     for iterations in (1, 3):
         refiner = Refiner(backend, iterations=iterations, depth_refiner=None)
