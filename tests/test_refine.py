@@ -181,29 +181,6 @@ def test_depth_alignment_recovers_the_papers_noise(scene, tmp_path):
     assert rotation_error_deg(result.poses[0][:3, :3], truth[:3, :3]) < 2.0
 
 
-class DraggingBackend:
-    """Sure of a flow that moves every pixel 12 px to the right: a confident, wrong network."""
-
-    name, guarded, min_certainty = "dragging", False, 0.5
-
-    def estimate(self, batch):
-        mask = torch.as_tensor(batch.rendered_mask, dtype=torch.float32)
-        flow = torch.zeros((*mask.shape, 2))
-        flow[..., 0] = 12.0
-        return FlowEstimate(flow, mask, mask)
-
-
-def test_the_sensors_depth_refuses_a_flow_that_drags_the_pose_away(scene, tmp_path):
-    from genflow_cli.refine.depth import DepthRefiner
-
-    drill = next(m for m in scene[2] if m.obj_id == 5)
-    rgb, depth, K, truth = render_over_floor(drill, 200, tmp_path)
-    without = Refiner(DraggingBackend(), iterations=1).refine(rgb, K, [drill], truth[None])
-    assert np.linalg.norm(without.poses[0][:3, 3] - truth[:3, 3]) > 10.0  # RGB alone: dragged
-    held = Refiner(DraggingBackend(), iterations=1, depth_refiner=DepthRefiner()).refine(rgb, K, [drill], truth[None], depth)
-    assert held.accepted[0] == 0 and np.linalg.norm(held.poses[0][:3, 3] - truth[:3, 3]) < 1e-6
-
-
 def test_depth_alignment_does_not_turn_what_the_depth_cannot_see(scene):
     """A cylinder turned about its own axis looks the same to the depth: the translation is fixed,
     and the turn is left about as it was (not traded for another that the depth likes as much)."""

@@ -19,10 +19,8 @@ depth-only alignment that needs no flow at all.
      turning far from the current pose, so that where the depth cannot tell (a symmetric shape, a
      heavily occluded object next to a background) the pose stays where it was.
 The depth pose is kept when it improves on the current pose and the flow's PnP pose is not clearly
-better; else the flow's pose goes to the loop's guards, unless the sensor's depth clearly prefers
-the current pose to it (then the update is refused: a wrong flow must not drag the pose away from
-where the depth holds it). A pose that a full search found is, the next iteration, only searched
-around in rotation: its depth was fixed already.
+better (then the flow's pose goes to the loop's guards). A pose that a full search found is, the
+next iteration, only searched around in rotation: its depth was fixed already.
 """
 
 from __future__ import annotations
@@ -43,7 +41,6 @@ RANSAC_ITERATIONS = 50  # minimal samples: all-inlier with probability 0.999 at 
 KABSCH_MAX_PAIRS = 500
 FLOW_MARGIN = 0.02  # a depth pose is kept unless the flow's PnP pose scores this much better,
 CONVERGED_MARGIN = 0.005  # if it scores this much better than the current pose
-REFUSE_MARGIN = 0.05  # a flow pose that scores this much below the current pose is refused
 SAME_DEG, SAME_SIZE = 3.0, 0.05  # and moves more than this (degrees, share of the diameter): else converged
 DEPTH_MODES = 2  # depth fixes tried: the highest modes of the depth gaps
 MEAN_SHIFT_STEPS = 5
@@ -236,11 +233,10 @@ class DepthRefiner:
 
     def refine(
         self, batch: CropBatch, estimate: FlowEstimate, candidates: np.ndarray, models: list[ObjectModel]
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per item the pose to take, whether the depth chose it (else it is the flow's PnP pose), and
-        whether the depth refuses the flow's pose."""
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Per item the pose to take, and whether the depth chose it (else it is the flow's PnP pose)."""
         out = candidates.copy()
-        from_depth, refused = np.zeros(len(models), bool), np.zeros(len(models), bool)
+        from_depth = np.zeros(len(models), bool)
         for b, model in enumerate(models):
             starts = [candidates[b]]
             src, dst = flow_pairs(batch, estimate, b)
@@ -256,7 +252,5 @@ class DepthRefiner:
             flow, now, new = self.score(np.stack([candidates[b], current, pose]), current, model, batch.observed_depth[b], batch.K[b])
             if new > now + CONVERGED_MARGIN and new >= flow - FLOW_MARGIN and not _same(pose, current, model.diameter):
                 out[b], from_depth[b] = pose, True
-            else:
-                refused[b] = flow < now - REFUSE_MARGIN
         self._searched = {p.tobytes() for p in out[from_depth]}
-        return out, from_depth, refused
+        return out, from_depth

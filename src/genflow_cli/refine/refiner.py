@@ -162,15 +162,15 @@ class Refiner:
             candidates, consistency = (x.numpy() for x in robust_pnp(points, targets, weights, Ks, current))
         else:
             candidates = solve_pnp(points, targets, weights, Ks, current, iterations=PNP_ITERATIONS).numpy()
-        from_depth, refused = np.zeros(len(models), bool), np.zeros(len(models), bool)
+        from_depth = np.zeros(len(models), bool)
         if self.depth_refiner is not None and batch.observed_depth is not None:
-            refined, from_depth, refused = self.depth_refiner.refine(batch, estimate, candidates, models)
+            refined, from_depth = self.depth_refiner.refine(batch, estimate, candidates, models)
             for j, model in enumerate(models):  # a depth pose that jumps is dropped for the flow's
                 if from_depth[j] and diverged(batch.poses[j], refined[j], model.diameter):
                     refined[j], from_depth[j] = candidates[j], False
             candidates = refined
         bad = np.array([diverged(p, c, m.diameter) for p, c, m in zip(batch.poses, candidates, models)])
-        keep = ~bad & ~refused & ((mean_certainty(batch, estimate) >= self.backend.min_certainty) | from_depth)
+        keep = ~bad & ((mean_certainty(batch, estimate) >= self.backend.min_certainty) | from_depth)
         if self.backend.guarded:
             keep &= self._improves(batch, models, candidates, consistency, from_depth)
         return candidates, keep, bad
