@@ -67,19 +67,10 @@ class _CoarseRun(TrainingRun):
     def __init__(self, out: Path, config: CoarseTrainConfig, resume: bool, place: Distributed, console: Console,
                  start_from: Path | None = None):
         super().__init__(out, config, place, console)
-        net_config, state, start = CoarseNetConfig(blocks=config.blocks, input_size=config.input_size), None, None
-        if resume:
-            state = read_checkpoint(self.state_path)
-            net_config = CoarseNetConfig(**state["config"])
-        elif start_from is not None:
-            start = read_checkpoint(start_from)
-            net_config = CoarseNetConfig(**start["config"])
-        net = CoarseNet(net_config, imagenet=state is None and start is None).to(place.device)
-        if start is not None:
-            net.load_state_dict(start["state_dict"])
-        self.setup(net, state)
-        self.validation = (CoarseValidationSet.make(config.val_size, net_config.input_size, config.seed, config.hypotheses)
-                           if place.main else None)
+        self.start(CoarseNet, read_checkpoint, CoarseNetConfig(blocks=config.blocks, input_size=config.input_size),
+                   resume, start_from)
+        self.validation = (CoarseValidationSet.make(config.val_size, self.net.config.input_size, config.seed,
+                                                    config.hypotheses) if place.main else None)
 
     def batches(self):
         c = self.config

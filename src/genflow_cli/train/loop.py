@@ -1,8 +1,8 @@
 """What the trainers share (`genflow train refiner`, `genflow train coarse`): the optimizer step, the
 learning-rate schedule, torchrun/DDP, resume, logs and atomic checkpoints.
 
-A trainer subclasses `TrainingRun`: it builds its network, hands it to `setup` (AdamW, the resumed
-state, DDP), and fills in the hooks: `batches` (an endless iterator from the step it starts at),
+A trainer subclasses `TrainingRun`: it names its network to `start` (new, resumed or `--from` a
+checkpoint; then AdamW, the resumed state and DDP), and fills in the hooks: `batches` (an endless iterator from the step it starts at),
 `train_step`, `describe` (the progress line), `validate` and `save_network`. The loop logs every
 `log_every` steps, validates every `val_every` and checkpoints every `checkpoint_every` (and at
 each validation and at the end).
@@ -92,6 +92,20 @@ class TrainingRun:
         self.state_path = companion(self.out, ".train.pt")
         self.log_path = companion(self.out, ".log.jsonl")
         self.step, self.scores = 0, {}
+
+    def start(self, network, read_checkpoint, new_config, resume: bool, start_from: Path | None) -> None:
+        """Build the network and `setup` it: resumed from NAME.train.pt (its config, weights, optimizer
+        and step), or `--from` a checkpoint (its config and weights, a fresh optimizer, step 0), or new
+        (`new_config`, ImageNet weights). `network(config, imagenet=...)` makes one;
+        `read_checkpoint(path)` reads and checks a file of its kind."""
+        state = read_checkpoint(self.state_path) if resume else None
+        begin = read_checkpoint(start_from) if start_from is not None and not resume else None
+        source = state or begin
+        config = type(new_config)(**source["config"]) if source else new_config
+        net = network(config, imagenet=source is None).to(self.place.device)
+        if begin is not None:
+            net.load_state_dict(begin["state_dict"])
+        self.setup(net, state)
 
     def setup(self, net: torch.nn.Module, state: dict | None) -> None:
         """AdamW on `net`; with `state` (a NAME.train.pt) its weights, optimizer, step and scores;

@@ -19,7 +19,7 @@ from pathlib import Path
 from rich.console import Console
 
 from ..errors import InputError
-from ..refine.network import PRESETS, GenFlowConfig, GenFlowNet, images_to_tensor, read_checkpoint, save_checkpoint
+from ..refine.network import PRESETS, GenFlowNet, images_to_tensor, read_checkpoint, save_checkpoint
 from .data import DataConfig, ValidationSet, sample_loader
 from .loop import Distributed as _Distributed
 from .loop import TrainingRun, learning_rate
@@ -72,18 +72,8 @@ class _Run(TrainingRun):
     def __init__(self, out: Path, config: TrainConfig, resume: bool, place: _Distributed, console: Console,
                  start_from: Path | None = None):
         super().__init__(out, config, place, console)
-        net_config, state, start = PRESETS[config.preset], None, None
-        if resume:
-            state = read_checkpoint(self.state_path)
-            net_config = GenFlowConfig(**state["config"])
-        elif start_from is not None:
-            start = read_checkpoint(start_from)
-            net_config = GenFlowConfig(**start["config"])
-        net = GenFlowNet(net_config, imagenet=state is None and start is None).to(place.device)
-        if start is not None:
-            net.load_state_dict(start["state_dict"])
-        self.setup(net, state)
-        self.validation = ValidationSet.make(config.val_size, net_config.crop_size, config.seed) if place.main else None
+        self.start(GenFlowNet, read_checkpoint, PRESETS[config.preset], resume, start_from)
+        self.validation = ValidationSet.make(config.val_size, self.net.config.crop_size, config.seed) if place.main else None
 
     def batches(self):
         c = self.config
