@@ -88,10 +88,11 @@ def test_train_command_bad_input_is_one_line(tmp_path):
 DDP_WORKER = """
 import sys, torch
 from pathlib import Path
-from genflow_cli.train.refiner import TrainConfig, _Distributed, _Run
+from genflow_cli.train.loop import Distributed
+from genflow_cli.train.refiner import TrainConfig, _Run
 from rich.console import Console
 out = Path(sys.argv[1])
-place = _Distributed("cpu")
+place = Distributed("cpu")
 run = _Run(out / "g.pt", TrainConfig(steps=2, batch=1, objects=2, workers=0, val_every=2, val_size=2), False, place, Console(stderr=True))
 initial = {k: v.clone() for k, v in run.net.state_dict().items()}
 run.run()

@@ -102,7 +102,6 @@ class CoarseNet(nn.Module):
         return self.fc(self.features(observed, rendered))[:, 0]
 
 
-
 def save_checkpoint(path: str | Path, net: CoarseNet, **extra) -> None:
     checkpoints.save_checkpoint(path, CHECKPOINT_FORMAT, net.config, net, **extra)
 
@@ -113,6 +112,4 @@ def read_checkpoint(path: str | Path) -> dict:
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> CoarseNet:
     """The network a checkpoint holds, on `device`, in eval mode."""
-    checkpoint = read_checkpoint(path)
-    net = checkpoints.load_weights(CoarseNet(CoarseNetConfig(**checkpoint["config"])), checkpoint, path)
-    return net.to(device).eval()
+    return checkpoints.load_network(path, CoarseNet, CoarseNetConfig, CHECKPOINT_FORMAT, "coarse model", device)

@@ -17,6 +17,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 
+from ..errors import InputError
 from ..refine.score import EdgeField
 
 CHROMA_SIGMA = 12.0  # Lab a*b* units: the spread of a CAD colour against its photo
@@ -98,8 +99,6 @@ SCORERS = ("classical", "learned")
 
 def make_scorer(kind: str, checkpoint=None) -> Scorer:
     """The scorer for a name, as the CLI offers them; `checkpoint` for learned (default: the shipped one)."""
-    from ..errors import InputError
-
     if kind not in SCORERS:
         raise InputError(None, f"unknown scorer {kind!r}: use one of {', '.join(SCORERS)}")
     if kind == "classical":

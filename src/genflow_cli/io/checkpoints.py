@@ -44,10 +44,14 @@ def read_checkpoint(path: str | Path, config_type: type, format_version: int, ki
     return checkpoint
 
 
-def load_weights(net: nn.Module, checkpoint: dict, path: str | Path) -> nn.Module:
-    """`net` with the checkpoint's weights; InputError when they do not fit its config."""
+def load_network(path: str | Path, network: type, config_type: type, format_version: int, kind: str,
+                 device: str | torch.device = "cpu") -> nn.Module:
+    """The network (`network(config)`) a checkpoint holds, on `device`, in eval mode; InputError when
+    the file is not a checkpoint of that kind or its weights do not fit its config."""
+    checkpoint = read_checkpoint(path, config_type, format_version, kind)
+    net = network(config_type(**checkpoint["config"]))
     try:
         net.load_state_dict(checkpoint["state_dict"])
     except (RuntimeError, TypeError) as e:
         raise InputError(path, f"checkpoint weights do not fit its config: {str(e).splitlines()[0]}") from None
-    return net
+    return net.to(device).eval()

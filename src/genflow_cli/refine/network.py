@@ -235,6 +235,4 @@ def read_checkpoint(path: str | Path) -> dict:
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> GenFlowNet:
     """The network a checkpoint holds, on `device`, in eval mode."""
-    checkpoint = read_checkpoint(path)
-    net = checkpoints.load_weights(GenFlowNet(GenFlowConfig(**checkpoint["config"])), checkpoint, path)
-    return net.to(device).eval()
+    return checkpoints.load_network(path, GenFlowNet, GenFlowConfig, CHECKPOINT_FORMAT, "GenFlow", device)

@@ -20,7 +20,7 @@ from ..errors import InputError
 from ..refine.network import images_to_tensor
 from .coarse_data import CoarseDataConfig, CoarseValidationSet, coarse_loader
 from .coarse_validation import validate_coarse
-from .loop import Distributed, TrainingRun, learning_rate
+from .loop import Distributed, TrainingRun, learning_rate, train
 
 
 @dataclass(frozen=True)
@@ -47,18 +47,13 @@ def train_coarse(out: Path, config: CoarseTrainConfig, resume: bool = False, dev
                  console: Console | None = None, start_from: Path | None = None) -> dict:
     """Train (or resume) and return the last validation scores. `start_from`: a coarse checkpoint to
     start from instead of ImageNet, with a fresh optimizer and step 0."""
-    console = console or Console(stderr=True)
     if not 1 <= config.blocks <= ALL_BLOCKS:
         raise InputError(None, f"--blocks must be 1 .. {ALL_BLOCKS}")
     if config.input_size < 32 or config.input_size % 32:
         raise InputError(None, "--input-size must be a multiple of 32 (Lite0's stride)")
     if config.hypotheses < 2:
         raise InputError(None, "--hypotheses must be at least 2 (a positive and a negative)")
-    place = Distributed(device)
-    try:
-        return _CoarseRun(out, config, resume, place, console, start_from).run()
-    finally:
-        place.close()
+    return train(_CoarseRun, out, config, resume, device, console, start_from)
 
 
 class _CoarseRun(TrainingRun):

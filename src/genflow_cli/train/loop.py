@@ -84,6 +84,17 @@ class Distributed:
             dist.destroy_process_group()
 
 
+def train(run: type, out: Path, config, resume: bool, device: str, console: Console | None,
+          start_from: Path | None) -> dict:
+    """Build a `TrainingRun` subclass in this process's place (under torchrun or alone), run it and
+    return its last validation scores; the process group is released however it ends."""
+    place = Distributed(device)
+    try:
+        return run(out, config, resume, place, console or Console(stderr=True), start_from).run()
+    finally:
+        place.close()
+
+
 class TrainingRun:
     label = "train"  # the progress bar's name
 

@@ -21,8 +21,7 @@ from rich.console import Console
 from ..errors import InputError
 from ..refine.network import PRESETS, GenFlowNet, images_to_tensor, read_checkpoint, save_checkpoint
 from .data import DataConfig, ValidationSet, sample_loader
-from .loop import Distributed as _Distributed
-from .loop import TrainingRun, learning_rate
+from .loop import Distributed, TrainingRun, learning_rate, train
 from .losses import refiner_loss
 from .validation import validate
 
@@ -56,20 +55,15 @@ def train_refiner(out: Path, config: TrainConfig, resume: bool = False, device: 
                   console: Console | None = None, start_from: Path | None = None) -> dict:
     """Train (or resume) and return the last validation scores. `start_from`: a network checkpoint
     (e.g. the shipped one) to start from instead of ImageNet, with a fresh optimizer and step 0."""
-    console = console or Console(stderr=True)
     if config.preset not in PRESETS:
         raise InputError(None, f"unknown preset {config.preset!r}: use one of {', '.join(PRESETS)}")
-    place = _Distributed(device)
-    try:
-        return _Run(out, config, resume, place, console, start_from).run()
-    finally:
-        place.close()
+    return train(_Run, out, config, resume, device, console, start_from)
 
 
 class _Run(TrainingRun):
     label = "train refiner"
 
-    def __init__(self, out: Path, config: TrainConfig, resume: bool, place: _Distributed, console: Console,
+    def __init__(self, out: Path, config: TrainConfig, resume: bool, place: Distributed, console: Console,
                  start_from: Path | None = None):
         super().__init__(out, config, place, console)
         self.start(GenFlowNet, read_checkpoint, PRESETS[config.preset], resume, start_from)
