@@ -74,7 +74,7 @@ def test_train_command_writes_a_loadable_checkpoint_and_resumes(tmp_path):
     result = genflow("train", "refiner", "--out", tmp_path / "h.pt", "--from", out, *TINY[2:], "--steps", "1")
     assert result.returncode == 0, result.stderr
     started = read_checkpoint(tmp_path / "h.pt")
-    assert started["step"] == 1
+    assert started["step"] == 1 and started["steps_before"] == 3  # the network's training, all of it, is on record
     gap = max((second["state_dict"][k].float() - started["state_dict"][k].float()).abs().max() for k in second["state_dict"])
     assert 0 < gap < 1e-3  # one warm-up step away from the weights it started from, not a new network
 

@@ -103,11 +103,12 @@ class TrainingRun:
         self.state_path = companion(self.out, ".train.pt")
         self.log_path = companion(self.out, ".log.jsonl")
         self.step, self.scores = 0, {}
+        self.steps_before = 0  # steps the `--from` network had behind it: the run's total is this + step
 
     def start(self, network, read_checkpoint, new_config, resume: bool, start_from: Path | None) -> None:
         """Build the network and `setup` it: resumed from NAME.train.pt (its config, weights, optimizer
-        and step), or `--from` a checkpoint (its config and weights, a fresh optimizer, step 0), or new
-        (`new_config`, ImageNet weights). `network(config, imagenet=...)` makes one;
+        and step), or `--from` a checkpoint (its config and weights, a fresh optimizer, step 0, its
+        steps counted in `steps_before`), or new (`new_config`, ImageNet weights). `network(config, imagenet=...)` makes one;
         `read_checkpoint(path)` reads and checks a file of its kind."""
         state = read_checkpoint(self.state_path) if resume else None
         begin = read_checkpoint(start_from) if start_from is not None and not resume else None
@@ -116,6 +117,7 @@ class TrainingRun:
         net = network(config, imagenet=source is None).to(self.place.device)
         if begin is not None:
             net.load_state_dict(begin["state_dict"])
+            self.steps_before = int(begin.get("step", 0)) + int(begin.get("steps_before", 0))
         self.setup(net, state)
 
     def setup(self, net: torch.nn.Module, state: dict | None) -> None:
@@ -128,6 +130,7 @@ class TrainingRun:
             net.load_state_dict(state["state_dict"])
             self.optimizer.load_state_dict(state["optimizer"])
             self.step, self.scores = int(state["step"]), state.get("validation", {})
+            self.steps_before = int(state.get("steps_before", 0))
         self.model = net
         if place.world > 1:
             self.model = torch.nn.parallel.DistributedDataParallel(
@@ -196,6 +199,7 @@ class TrainingRun:
             f.write(json.dumps(record, default=lambda v: None if isinstance(v, float) and not math.isfinite(v) else v) + "\n")
 
     def _save(self) -> None:
-        meta = {"step": self.step, "validation": self.scores, "train_config": asdict(self.config)}
+        meta = {"step": self.step, "steps_before": self.steps_before, "validation": self.scores,
+                "train_config": asdict(self.config)}
         atomic_save(self.out, lambda p: self.save_network(p, **meta))
         atomic_save(self.state_path, lambda p: self.save_network(p, optimizer=self.optimizer.state_dict(), **meta))
