@@ -5,7 +5,8 @@ Detections are each target's visible box (scene_gt_info's bbox_visib) and, with 
 mask (the GT render z-buffered against the other annotated objects), as a perfect detector would give.
 For each variant it prints the share of instances with a hypothesis "close" to the truth (within 15
 degrees, symmetry-aware, and 0.1 d): the top-scored one, any of the top n (what the refiner gets), any
-of all; AR_MSSD and AR_MSPD of the top hypothesis (BOP'19), renders and seconds per detection.
+of all; what bounds "any close": the share with any rotation within 15 degrees and with any
+box-derived translation within 0.1 d, each alone; AR_MSSD and AR_MSPD of the top hypothesis (BOP'19), renders and seconds per detection.
 
     .venv/bin/python benchmarks/coarse_benchmark.py                 # boxes only
     .venv/bin/python benchmarks/coarse_benchmark.py --masks         # boxes and visible masks
@@ -80,7 +81,7 @@ def detections(dataset: BopDataset, meshes: MeshLibrary, with_masks: bool):
 
 def run_variant(name, config, scorer, dets, meshes, dataset, symmetries):
     estimator = CoarseEstimator(scorer, config)
-    results, good, top_n, any_good, renders = [], [], [], [], 0
+    results, good, top_n, any_good, any_rot, any_trans, renders = [], [], [], [], [], [], 0
     start = time.perf_counter()
     for scene_id, im_id, image, K, g, box, mask in dets:
         model = meshes.get(g.obj_id)
@@ -93,12 +94,14 @@ def run_variant(name, config, scorer, dets, meshes, dataset, symmetries):
         good.append(close[0])
         top_n.append(close[: config.hypotheses].any())
         any_good.append(close.any())
+        any_rot.append((rot < 15).any())
+        any_trans.append((trans < 0.1).any())
         results.append(PoseEstimate(scene_id, im_id, g.obj_id, float(hyps.scores[0]), best[:3, :3], best[:3, 3]))
     seconds = (time.perf_counter() - start) / len(dets)
     done = {(d[0], d[1], d[4].obj_id) for d in dets}
     targets = [t for t in dataset.targets() if (t.scene_id, t.im_id, t.obj_id) in done]
     report = evaluate(results, dataset, targets, vsd=False)
-    return name, *(float(np.mean(x)) for x in (good, top_n, any_good)), report.ar_mssd, report.ar_mspd, renders, seconds
+    return name, *(float(np.mean(x)) for x in (good, top_n, any_good, any_rot, any_trans)), report.ar_mssd, report.ar_mspd, renders, seconds
 
 
 def main() -> None:
@@ -115,7 +118,7 @@ def main() -> None:
     dets = detections(dataset, meshes, args.masks)[: args.limit]
     table = Table(title=f"coarse estimation, {args.dataset.name}, {len(dets)} detections from GT boxes"
                         f"{' and masks' if args.masks else ''} ({cpu_model()}, {datetime.date.today()})")
-    for col in ("variant", "top-1 close", "any of top n close", "any close", "AR_MSSD top-1", "AR_MSPD top-1", "renders/det", "s/det"):
+    for col in ("variant", "top-1 close", "any of top n close", "any close", "any rot < 15", "any t < 0.1 d", "AR_MSSD top-1", "AR_MSPD top-1", "renders/det", "s/det"):
         table.add_column(col, justify="right")
     for name in args.variants:
         config, weights = VARIANTS[name]
@@ -124,7 +127,7 @@ def main() -> None:
         else:
             scorer = ClassicalScorer() if weights is None else ClassicalScorer(masked=weights, boxed=weights)
         row = run_variant(name, config, scorer, dets, meshes, dataset, symmetries)
-        table.add_row(row[0], *(f"{v:.3f}" for v in row[1:6]), str(row[6]), f"{row[7]:.2f}")
+        table.add_row(row[0], *(f"{v:.3f}" for v in row[1:8]), str(row[8]), f"{row[9]:.2f}")
         Console().print(table)
 
 
