@@ -249,13 +249,16 @@ def test_refiner_samples_are_crop_pairs_around_the_initial_pose(objects):
         np.testing.assert_array_equal(rendered.mask[0], s.render_mask)
         np.testing.assert_array_equal(rendered.depth[0], s.render_depth)
         np.testing.assert_array_equal(renderer.render(model, s.pose_gt, s.K, size, size).mask[0], s.mask)
-        # the crop is centred on the projection at the initial pose, which fills 1/1.4 of it
+        # the crop is centred on the projection at the initial pose, whose box (in pixels counted,
+        # one more than the extent) fills 1/1.4 of it
         uv = project(model.points, s.pose_init, s.K)
         centre, extent = (uv.min(0) + uv.max(0)) / 2, (uv.max(0) - uv.min(0)).max()
+        uv_image = project(model.points, s.pose_init, s.image_K)
+        extent_image = (uv_image.max(0) - uv_image.min(0)).max()
         np.testing.assert_allclose(centre, (size - 1) / 2, atol=1.0)
-        assert extent == pytest.approx(size / 1.4, rel=0.02)
+        assert extent == pytest.approx(size / 1.4 * extent_image / (extent_image + 1), rel=1e-3)
         # observed: the target's visible pixels lie in its GT silhouette, at its GT depth
-        assert (s.mask_visib & s.mask).sum() >= 0.95 * s.mask_visib.sum() >= 0.3 * 0.95 * s.mask.sum()
+        assert (s.mask_visib & s.mask).sum() >= 0.95 * s.mask_visib.sum() >= generator.min_visib_fract * 0.95 * s.mask.sum()
         gt_depth = renderer.render(model, s.pose_gt, s.K, size, size).depth[0]
         both = s.mask_visib & s.mask & (s.depth > 0)
         assert np.median(np.abs(s.depth - gt_depth)[both]) < 1.0
