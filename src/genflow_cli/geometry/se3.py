@@ -108,7 +108,8 @@ def rotation_error_deg(R1, R2):
     """Angle in degrees of the rotation between R1 and R2 (..., 3, 3); NumPy in, NumPy out, or torch.
     atan2 of the sine and cosine parts, accurate at small angles where arccos of the trace is not."""
     is_numpy = not isinstance(R1, torch.Tensor)
-    a, b = torch.as_tensor(np.asarray(R1) if is_numpy else R1), torch.as_tensor(np.asarray(R2) if is_numpy else R2)
+    # NumPy inputs are copied: they may be read-only (cached arrays), which torch will not wrap
+    a, b = (torch.tensor(np.asarray(R)) if is_numpy else R for R in (R1, R2))
     D = a.transpose(-1, -2).to(b.dtype) @ b
     vee = torch.stack([D[..., 2, 1] - D[..., 1, 2], D[..., 0, 2] - D[..., 2, 0], D[..., 1, 0] - D[..., 0, 1]], -1)
     angle = torch.rad2deg(torch.atan2(0.5 * vee.norm(dim=-1), (D.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2))
