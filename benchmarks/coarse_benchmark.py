@@ -6,7 +6,8 @@ mask (the GT render z-buffered against the other annotated objects), as a perfec
 For each variant it prints the share of instances with a hypothesis "close" to the truth (within 15
 degrees, symmetry-aware, and 0.1 d): the top-scored one, any of the top n (what the refiner gets), any
 of all; what bounds "any close": the share with any rotation within 15 degrees and with any
-box-derived translation within 0.1 d, each alone; AR_MSSD and AR_MSPD of the top hypothesis (BOP'19), renders and seconds per detection.
+box-derived translation within 0.1 d, each alone; AR_MSSD and AR_MSPD of the top hypothesis
+(BOP'19), renders and seconds per detection.
 
     .venv/bin/python benchmarks/coarse_benchmark.py                 # boxes only
     .venv/bin/python benchmarks/coarse_benchmark.py --masks         # boxes and visible masks

@@ -108,8 +108,9 @@ class TrainingRun:
     def start(self, network, read_checkpoint, new_config, resume: bool, start_from: Path | None) -> None:
         """Build the network and `setup` it: resumed from NAME.train.pt (its config, weights, optimizer
         and step), or `--from` a checkpoint (its config and weights, a fresh optimizer, step 0, its
-        steps counted in `steps_before`), or new (`new_config`, ImageNet weights). `network(config, imagenet=...)` makes one;
-        `read_checkpoint(path)` reads and checks a file of its kind."""
+        steps counted in `steps_before`), or new (`new_config`, ImageNet weights).
+        `network(config, imagenet=...)` makes one; `read_checkpoint(path)` reads and checks a file of
+        its kind."""
         state = read_checkpoint(self.state_path) if resume else None
         begin = read_checkpoint(start_from) if start_from is not None and not resume else None
         source = state or begin
