@@ -2,10 +2,10 @@
 learning-rate schedule, torchrun/DDP, resume, logs and atomic checkpoints.
 
 A trainer subclasses `TrainingRun`: it names its network to `start` (new, resumed or `--from` a
-checkpoint; then AdamW, the resumed state and DDP), and fills in the hooks: `batches` (an endless iterator from the step it starts at),
-`train_step`, `describe` (the progress line), `validate` and `save_network`. The loop logs every
-`log_every` steps, validates every `val_every` and checkpoints every `checkpoint_every` (and at
-each validation and at the end).
+checkpoint, with AdamW and DDP), and fills in the hooks: `batches` (an endless iterator from the
+step it starts at), `train_step`, `describe` (the progress line), `validate` and `save_network`.
+The loop logs every `log_every` steps, validates every `val_every` and checkpoints every
+`checkpoint_every` (and at each validation and at the end).
 
 Files, for `--out NAME.pt`:
   NAME.pt          the network (config, weights, step, last validation): what inference loads
@@ -106,32 +106,27 @@ class TrainingRun:
         self.steps_before = 0  # steps the `--from` network had behind it: the run's total is this + step
 
     def start(self, network, read_checkpoint, new_config, resume: bool, start_from: Path | None) -> None:
-        """Build the network and `setup` it: resumed from NAME.train.pt (its config, weights, optimizer
-        and step), or `--from` a checkpoint (its config and weights, a fresh optimizer, step 0, its
-        steps counted in `steps_before`), or new (`new_config`, ImageNet weights).
+        """Build the network and its AdamW: resumed from NAME.train.pt (its config, weights, optimizer,
+        step and scores), or `--from` a checkpoint (its config and weights, a fresh optimizer, step 0,
+        its steps counted in `steps_before`), or new (`new_config`, ImageNet weights); DDP around it
+        under torchrun (`self.model`; `self.net` stays the bare network).
         `network(config, imagenet=...)` makes one; `read_checkpoint(path)` reads and checks a file of
         its kind."""
+        c, place = self.config, self.place
         state = read_checkpoint(self.state_path) if resume else None
         begin = read_checkpoint(start_from) if start_from is not None and not resume else None
         source = state or begin
         config = type(new_config)(**source["config"]) if source else new_config
-        net = network(config, imagenet=source is None).to(self.place.device)
-        if begin is not None:
-            net.load_state_dict(begin["state_dict"])
-            self.steps_before = int(begin.get("step", 0)) + int(begin.get("steps_before", 0))
-        self.setup(net, state)
-
-    def setup(self, net: torch.nn.Module, state: dict | None) -> None:
-        """AdamW on `net`; with `state` (a NAME.train.pt) its weights, optimizer, step and scores;
-        DDP around it under torchrun (`self.model`; `self.net` stays the bare network)."""
-        c, place = self.config, self.place
-        self.net = net
+        self.net = net = network(config, imagenet=source is None).to(place.device)
         self.optimizer = torch.optim.AdamW(net.parameters(), lr=c.lr, weight_decay=c.weight_decay)
+        if source is not None:
+            net.load_state_dict(source["state_dict"])
         if state is not None:
-            net.load_state_dict(state["state_dict"])
             self.optimizer.load_state_dict(state["optimizer"])
             self.step, self.scores = int(state["step"]), state.get("validation", {})
             self.steps_before = int(state.get("steps_before", 0))
+        if begin is not None:
+            self.steps_before = int(begin.get("step", 0)) + int(begin.get("steps_before", 0))
         self.model = net
         if place.world > 1:
             self.model = torch.nn.parallel.DistributedDataParallel(
