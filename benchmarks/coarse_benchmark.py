@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -80,7 +81,26 @@ def detections(dataset: BopDataset, meshes: MeshLibrary, with_masks: bool):
     return out
 
 
-def run_variant(name, config, scorer, dets, meshes, dataset, symmetries):
+@dataclass
+class VariantFigures:
+    """One row of the table: shares of the detections, AR of the top hypothesis, cost."""
+
+    top1_close: float
+    top_n_close: float
+    any_close: float
+    any_rotation: float  # some hypothesis within 15 degrees
+    any_translation: float  # some hypothesis within 0.1 d
+    ar_mssd: float
+    ar_mspd: float
+    renders: int  # per detection
+    seconds: float  # per detection
+
+    def cells(self) -> list[str]:
+        shares = (self.top1_close, self.top_n_close, self.any_close, self.any_rotation, self.any_translation, self.ar_mssd, self.ar_mspd)
+        return [f"{v:.3f}" for v in shares] + [str(self.renders), f"{self.seconds:.2f}"]
+
+
+def run_variant(config, scorer, dets, meshes, dataset, symmetries) -> VariantFigures:
     estimator = CoarseEstimator(scorer, config)
     results, good, top_n, any_good, any_rot, any_trans, renders = [], [], [], [], [], [], 0
     start = time.perf_counter()
@@ -102,7 +122,8 @@ def run_variant(name, config, scorer, dets, meshes, dataset, symmetries):
     done = {(d[0], d[1], d[4].obj_id) for d in dets}
     targets = [t for t in dataset.targets() if (t.scene_id, t.im_id, t.obj_id) in done]
     report = evaluate(results, dataset, targets, vsd=False)
-    return name, *(float(np.mean(x)) for x in (good, top_n, any_good, any_rot, any_trans)), report.ar_mssd, report.ar_mspd, renders, seconds
+    shares = (float(np.mean(x)) for x in (good, top_n, any_good, any_rot, any_trans))
+    return VariantFigures(*shares, report.ar_mssd, report.ar_mspd, renders, seconds)
 
 
 def main() -> None:
@@ -127,8 +148,7 @@ def main() -> None:
             scorer = make_scorer("learned", args.coarse_checkpoint)
         else:
             scorer = ClassicalScorer() if weights is None else ClassicalScorer(masked=weights, boxed=weights)
-        row = run_variant(name, config, scorer, dets, meshes, dataset, symmetries)
-        table.add_row(row[0], *(f"{v:.3f}" for v in row[1:8]), str(row[8]), f"{row[9]:.2f}")
+        table.add_row(name, *run_variant(config, scorer, dets, meshes, dataset, symmetries).cells())
         Console().print(table)
 
 
