@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from scipy.spatial.transform import Rotation
 
 from genflow_cli.coarse.estimator import CoarseEstimator
@@ -17,7 +18,8 @@ from genflow_cli.eval.errors import extreme_points
 from genflow_cli.geometry.camera import crop_around_box
 from genflow_cli.geometry.se3 import perturb_pose, rotation_error_deg
 from genflow_cli.io.detections import Detection
-from genflow_cli.refine.refiner import make_refiner
+from genflow_cli.refine.backend import FlowEstimate
+from genflow_cli.refine.refiner import Refiner, make_refiner
 from genflow_cli.render import get_renderer
 from genflow_cli.synth.objects import procedural_object
 from genflow_cli.synth.textures import background_image
@@ -110,13 +112,14 @@ def test_estimate_from_a_detection_to_the_pose_with_depth(scene):
 
 
 def test_multi_hypothesis_screens_all_then_refines_the_best(scene):
-    """All n hypotheses get the first outer iteration, only the best goes on: n + (K - 1) object
+    """All n hypotheses get the first S outer iterations, only the best goes on: n S + (K - S) object
     iterations for a detection instead of n K; the one that goes on is a screened pose, and the pose
     kept is where it ended."""
     from genflow_cli.estimate import SCREEN_ITERATIONS
 
     model, pose, rgb, depth, mask = scene
-    refiner = make_refiner("classical", 3)
+    iterations = SCREEN_ITERATIONS + 2
+    refiner = make_refiner("classical", iterations)
     calls, starts, results = [], [], []
     refine = refiner.refine
 
@@ -129,9 +132,41 @@ def test_multi_hypothesis_screens_all_then_refines_the_best(scene):
     refiner.refine = counting
     found = PoseEstimator(CoarseEstimator(), refiner, hypotheses=6).estimate(
         rgb, K, [Detection.from_mask(mask, 1)], _Library(model), depth)
-    assert calls == [(6, SCREEN_ITERATIONS), (1, 3 - SCREEN_ITERATIONS)]
+    assert calls == [(6, SCREEN_ITERATIONS), (1, iterations - SCREEN_ITERATIONS)]
     assert any(np.array_equal(starts[1][0], screened) for screened in results[0].poses)
     np.testing.assert_array_equal(found[0].pose, results[1].poses[0])
+
+
+class _FlatScorer:
+    """A scorer that cannot tell hypotheses apart."""
+
+    def score(self, view, renders):
+        return np.zeros(len(renders.mask))
+
+
+class _StillBackend:
+    """Zero flow (every pose stays), matched with certainty 0.9 for the farthest pose, 0.6 otherwise."""
+
+    name, guarded, min_certainty = "still", False, 0.0
+
+    def estimate(self, batch):
+        mask = torch.as_tensor(batch.rendered_mask, dtype=torch.float32)
+        sure = torch.full((len(mask), 1, 1), 0.6)
+        sure[int(np.argmax(batch.poses[:, 2, 3]))] = 0.9
+        return FlowEstimate(torch.zeros(*mask.shape, 2), sure * mask, mask)
+
+
+def test_the_refined_hypothesis_the_network_is_most_certain_of_is_kept(scene):
+    """When the scorer cannot choose, the backend's certainty in its last iteration does."""
+    model, pose, rgb, depth, mask = scene
+    detection = Detection.from_mask(mask, 1)
+    coarse = CoarseEstimator(_FlatScorer())
+    starts = coarse.hypotheses(rgb, K, model, detection.bbox, detection.mask()).top(6).poses
+    farthest = int(np.argmax(starts[:, 2, 3]))
+    assert farthest != 0  # the flat scorer's first pick would be a different one
+    found = PoseEstimator(coarse, Refiner(_StillBackend(), iterations=4), hypotheses=6).estimate(
+        rgb, K, [detection], _Library(model))
+    np.testing.assert_allclose(found[0].pose, starts[farthest], atol=1e-6)
 
 def test_render_proxy_is_light_and_looks_the_same(scene):
     from pathlib import Path

@@ -86,6 +86,7 @@ def test_an_update_the_backend_is_unsure_of_is_refused(scene):
     refused = Refiner(DoubtfulOracle(0.7), iterations=2).refine(image, K, models[:2], initial[:2], gt_poses=truth[:2])
     assert refused.status == ["ok"] * 2 and (refused.accepted == 0).all()
     np.testing.assert_array_equal(refused.poses, initial[:2])
+    assert np.all((refused.certainty > 0.3) & (refused.certainty <= 0.5))  # the mean over each render
     kept = Refiner(DoubtfulOracle(0.4), iterations=2).refine(image, K, models[:2], initial[:2], gt_poses=truth[:2])
     assert (kept.accepted == 2).all()
     assert all(np.linalg.norm(p[:3, 3] - t[:3, 3]) < 1.0 for p, t in zip(kept.poses, truth[:2]))

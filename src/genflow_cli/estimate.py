@@ -1,14 +1,19 @@
 """From detections to poses, the tool's main job (paper 3.1): for every detection of an image the
 coarse stage's top n hypotheses, refined together in one batch, the best refined pose kept (n = 1:
 winner takes all). To spend the refiner's time where it counts, all n get the first SCREEN_ITERATIONS
-outer iterations, and only each detection's best goes on for the rest. "Best" is the coarse
-scorer's score in the detection's crop (which sees the detection's mask); with depth it is averaged
-with the refiner's alignment score, whose depth agreement tells apart poses that share a silhouette.
-(Without depth that score is edges only, and on lmo-dev adding it picked worse poses: AR_MSPD 0.332
-with 10 hypotheses against 0.384 with 1.)
+outer iterations, and only each detection's best goes on for the rest.
 
-The score written with a pose is the detection's score times the scorer's score of the kept pose,
-so that a doubtful detection ranks low however well its pose aligns.
+"Best" is the mean of the coarse scorer's score in the detection's crop (which sees the detection's
+mask) and the refiner backend's mean certainty over the render in its last iteration (how much of
+the render the network could match: low for a pose far from the truth); with depth also the
+refiner's alignment score, whose depth agreement tells apart poses that share a silhouette. On
+lmo-dev (GT boxes and masks, `benchmarks/estimate_benchmark.py --masks`, 2026-12-16) the certainty
+took AR_MSSD / AR_MSPD from 0.264 / 0.426 to 0.338 / 0.500 with one screening iteration, 0.371 /
+0.537 with two and 0.387 / 0.570 with three (6.9, 8.1, 10.6 s/image); all five gave no more in a
+replay. Without depth the alignment score is edges only, and adding it picked worse poses.
+
+The score written with a pose is the detection's score times that mean for the kept pose, so that a
+doubtful detection ranks low however well its pose aligns.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from .io.detections import Detection
 from .io.meshes import MeshLibrary
 from .refine.refiner import Refiner
 
-SCREEN_ITERATIONS = 1
+SCREEN_ITERATIONS = 3
 
 
 @dataclass
@@ -74,8 +79,10 @@ class PoseEstimator:
         best, top = [], []
         for i, det in enumerate(detections):
             mine = np.flatnonzero(owners == i)
-            coarse = self.coarse.score_poses(image, K, models[mine[0]], det.bbox, masks[i], result.poses[mine])
-            scores = coarse if depth is None else (coarse + np.clip(result.scores[mine], 0, 1)) / 2
+            cues = [self.coarse.score_poses(image, K, models[mine[0]], det.bbox, masks[i], result.poses[mine]), result.certainty[mine]]
+            if depth is not None:
+                cues.append(np.clip(result.scores[mine], 0, 1))
+            scores = np.mean(cues, 0)
             best.append(mine[int(np.argmax(scores))])
             top.append(scores.max())
         return np.array(best), np.array(top)

@@ -45,10 +45,11 @@ class RefineResult:
     scores: np.ndarray  # (B,) alignment score at the final pose, in [0, 1]
     status: list[str]  # per object: "ok", or "diverged" (the last good pose was kept)
     accepted: np.ndarray  # (B,) how many outer iterations changed the pose
+    certainty: np.ndarray  # (B,) the backend's mean certainty over the render in its last iteration
 
     def take(self, idx: np.ndarray) -> RefineResult:
         """The results of the items `idx`, in that order."""
-        return RefineResult(self.poses[idx], self.scores[idx], [self.status[i] for i in idx], self.accepted[idx])
+        return RefineResult(self.poses[idx], self.scores[idx], [self.status[i] for i in idx], self.accepted[idx], self.certainty[idx])
 
 
 def correspondences(batch: CropBatch, estimate: FlowEstimate, max_points: int = MAX_CORRESPONDENCES, seed: int = 0):
@@ -152,8 +153,8 @@ class Refiner:
         flow_ok = (after > before + SCORE_MARGIN) & (consistency >= MIN_CONSISTENCY) & trusted
         return np.where(from_depth, after > before, flow_ok)
 
-    def _update(self, batch: CropBatch, models: list[ObjectModel]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One outer iteration: (candidate poses, which to keep, which diverged)."""
+    def _update(self, batch: CropBatch, models: list[ObjectModel]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """One outer iteration: (candidate poses, which to keep, which diverged, mean certainty)."""
         estimate = self.backend.estimate(batch)
         points, targets, weights = correspondences(batch, estimate)
         Ks, current = torch.as_tensor(batch.K), torch.as_tensor(batch.poses)
@@ -170,10 +171,11 @@ class Refiner:
                     refined[j], from_depth[j] = candidates[j], False
             candidates = refined
         bad = np.array([diverged(p, c, m.diameter) for p, c, m in zip(batch.poses, candidates, models)])
-        keep = ~bad & ((mean_certainty(batch, estimate) >= self.backend.min_certainty) | from_depth)
+        certainty = mean_certainty(batch, estimate)
+        keep = ~bad & ((certainty >= self.backend.min_certainty) | from_depth)
         if self.backend.guarded:
             keep &= self._improves(batch, models, candidates, consistency, from_depth)
-        return candidates, keep, bad
+        return candidates, keep, bad, certainty
 
     def refine(
         self,
@@ -192,13 +194,14 @@ class Refiner:
         status = [STATUS_OK] * B
         accepted = np.zeros(B, np.int64)
         active = np.ones(B, bool)  # an item stops when an update is dropped: the next would be the same
+        certainty = np.zeros(B)
         for _ in range(self.iterations if iterations is None else iterations):
             idx = np.flatnonzero(active)
             if len(idx) == 0:
                 break
             sub_models = [models[i] for i in idx]
             batch = self._batch(image, depth, K, sub_models, poses[idx], None if gt_poses is None else gt_poses[idx])
-            candidates, keep, bad = self._update(batch, sub_models)
+            candidates, keep, bad, certainty[idx] = self._update(batch, sub_models)
             for i in idx[bad]:
                 status[i] = STATUS_DIVERGED
             active[idx[~keep]] = False
@@ -206,7 +209,7 @@ class Refiner:
             accepted[idx[keep]] += 1
         final = self._batch(image, depth, K, models, poses, None)
         scores = self._scores(final, [EdgeField(o) for o in final.observed], final.rendered_rgb, final.rendered_depth)
-        return RefineResult(poses, scores, status, accepted)
+        return RefineResult(poses, scores, status, accepted, certainty)
 
 
 def make_refiner(backend: str, iterations: int = ITERATIONS, checkpoint=None) -> Refiner:
