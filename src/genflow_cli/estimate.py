@@ -8,7 +8,7 @@ mask) and the refiner backend's mean certainty over the render in its last itera
 the render the network could match: low for a pose far from the truth); with depth also the
 refiner's alignment score, whose depth agreement tells apart poses that share a silhouette. On
 lmo-dev (GT boxes and masks, `benchmarks/estimate_benchmark.py --masks`, 2026-12-16) the certainty
-took AR_MSSD / AR_MSPD from 0.264 / 0.426 to 0.338 / 0.500 with one screening iteration, 0.371 /
+took AR_MSSD / AR_MSPD from 0.277 / 0.440 to 0.338 / 0.500 with one screening iteration, 0.371 /
 0.537 with two and 0.387 / 0.570 with three (6.9, 8.1, 10.6 s/image); all five gave no more in a
 replay. Without depth the alignment score is edges only, and adding it picked worse poses.
 
