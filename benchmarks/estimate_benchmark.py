@@ -7,6 +7,8 @@ detectors give. Prints AR_MSSD, AR_MSPD (and AR_VSD / AR where the images have d
 seconds per image, for each --hypotheses value asked for.
 
     .venv/bin/python benchmarks/estimate_benchmark.py --masks
+    .venv/bin/python benchmarks/estimate_benchmark.py --masks --mask-margin 4   # a sloppier detector's masks
+    .venv/bin/python benchmarks/estimate_benchmark.py --masks --refine-whole-crop   # the refiner ignores the masks
     .venv/bin/python benchmarks/estimate_benchmark.py --masks --hypotheses 1 10 --backend classical
     .venv/bin/python benchmarks/estimate_benchmark.py --masks --scorer learned --coarse-checkpoint out/coarse.pt
 """
@@ -28,16 +30,17 @@ from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.detections import Detection, write_detections
 from genflow_cli.io.meshes import MeshLibrary
 from genflow_cli.io.results import read_results
+from genflow_cli.synth.samples import detector_mask
 from machine import cpu_model
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def write_gt_detections(dataset: BopDataset, out: Path, with_masks: bool) -> int:
+def write_gt_detections(dataset: BopDataset, out: Path, with_masks: bool, margin: int = 0) -> int:
     found = []
     for scene_id, im_id, _, _, g, box, mask in detections(dataset, MeshLibrary(dataset.models_dir()), with_masks):
         if mask is not None and mask.any():
-            found.append(Detection.from_mask(mask, g.obj_id, scene_id, im_id))
+            found.append(Detection.from_mask(detector_mask(mask, margin), g.obj_id, scene_id, im_id))
         else:
             found.append(Detection(scene_id, im_id, g.obj_id, tuple(float(v) for v in box)))
     write_detections(out, found)
@@ -48,30 +51,32 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--dataset", type=Path, default=LMO_DEV)
     parser.add_argument("--masks", action="store_true", help="give the detections visible masks")
+    parser.add_argument("--mask-margin", type=int, default=0, help="grow the masks by this many pixels (shrink if negative), as a worse detector")
     parser.add_argument("--hypotheses", type=int, nargs="+", default=[10])
     parser.add_argument("--backend", default="genflow")
     parser.add_argument("--checkpoint", type=Path, default=None, help="GenFlow checkpoint (default: the shipped one)")
     parser.add_argument("--scorer", default="classical", choices=["classical", "learned"])
     parser.add_argument("--coarse-checkpoint", type=Path, default=None, help="coarse model for --scorer learned")
     parser.add_argument("--iterations", type=int, default=5)
+    parser.add_argument("--refine-whole-crop", action="store_true", help="the refiner sees the whole crop, not the image within the mask")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "estimate_benchmark")
     args = parser.parse_args()
     dataset = BopDataset(args.dataset)
     args.out.mkdir(parents=True, exist_ok=True)
-    dets = args.out / f"gt_detections{'_masks' if args.masks else ''}.json"
-    n = write_gt_detections(dataset, dets, args.masks)
+    dets = args.out / f"gt_detections{f'_masks{args.mask_margin:+d}' if args.masks else ''}.json"
+    n = write_gt_detections(dataset, dets, args.masks, args.mask_margin)
     table = Table(title=f"genflow bop-csv on {args.dataset.name}, {n} detections from GT boxes{' and masks' if args.masks else ''}, "
                         f"backend {args.backend}, scorer {args.scorer} ({cpu_model()}, {datetime.date.today()})")
     for col in ("hypotheses", "AR_MSSD", "AR_MSPD", "AR_VSD", "AR", "s/image"):
         table.add_column(col, justify="right")
     for hyps in args.hypotheses:
-        out_dir = args.out / f"h{hyps}{'_masks' if args.masks else ''}_{args.backend}_{args.scorer}"
+        out_dir = args.out / f"h{hyps}{f'_masks{args.mask_margin:+d}' if args.masks else ''}{'_whole' if args.refine_whole_crop else ''}_{args.backend}_{args.scorer}"
         csv = out_dir / "genflow_bench-test.csv"
         if csv.exists():
             csv.unlink()
         cmd = [sys.executable, "-m", "genflow_cli", "bop-csv", str(args.dataset), "--detections", str(dets), "--out-dir", str(out_dir),
                "--dataset-name", "bench", "--hypotheses", str(hyps), "--iterations", str(args.iterations), "--backend", args.backend,
-               "--scorer", args.scorer]
+               "--scorer", args.scorer] + (["--refine-whole-crop"] if args.refine_whole_crop else [])
         for flag, value in (("--checkpoint", args.checkpoint), ("--coarse-checkpoint", args.coarse_checkpoint)):
             cmd += [] if value is None else [flag, str(value)]
         subprocess.run(cmd, check=True)

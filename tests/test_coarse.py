@@ -3,6 +3,7 @@ detection -> pose pipeline on a rendered scene with a known pose."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -123,10 +124,10 @@ def test_multi_hypothesis_screens_all_then_refines_the_best(scene):
     calls, starts, results = [], [], []
     refine = refiner.refine
 
-    def counting(image, K, models, poses, depth=None, gt_poses=None, iterations=None):
+    def counting(image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None):
         calls.append((len(models), iterations))
         starts.append(np.array(poses))
-        results.append(refine(image, K, models, poses, depth, gt_poses, iterations))
+        results.append(refine(image, K, models, poses, depth, gt_poses, iterations, masks))
         return results[-1]
 
     refiner.refine = counting
@@ -167,6 +168,33 @@ def test_the_refined_hypothesis_the_network_is_most_certain_of_is_kept(scene):
     found = PoseEstimator(coarse, Refiner(_StillBackend(), iterations=4), hypotheses=6).estimate(
         rgb, K, [detection], _Library(model))
     np.testing.assert_allclose(found[0].pose, starts[farthest], atol=1e-6)
+
+class _WatchingBackend(_StillBackend):
+    """Keeps each observed crop it is given, with the part of the full image's `mask` it shows."""
+
+    def __init__(self, mask):
+        self.mask, self.seen = mask, []
+
+    def estimate(self, batch):
+        for observed, Kc in zip(batch.observed, batch.K):
+            A = Kc @ np.linalg.inv(K)  # full image -> crop
+            inside = cv2.warpAffine(self.mask.astype(np.uint8), A[:2], observed.shape[1::-1], flags=cv2.INTER_NEAREST) > 0
+            self.seen.append((observed, inside))
+        return super().estimate(batch)
+
+
+@pytest.mark.parametrize("in_mask", [True, False])
+def test_the_refiner_sees_a_masked_detection_without_its_clutter(scene, in_mask):
+    model, pose, rgb, depth, mask = scene
+    backend = _WatchingBackend(mask)
+    PoseEstimator(CoarseEstimator(_FlatScorer()), Refiner(backend, iterations=2), hypotheses=3, refine_in_mask=in_mask).estimate(
+        rgb, K, [Detection.from_mask(mask, 1)], _Library(model))
+    assert len(backend.seen) == 3 + 3  # two iterations of three hypotheses (all screened)
+    for observed, inside in backend.seen:
+        assert 0.1 < inside.mean() < 0.9 and (observed[inside] > 0).any(-1).mean() > 0.99
+        outside_blank = (observed[~inside] == 0).all(-1).mean()
+        assert outside_blank == 1.0 if in_mask else outside_blank < 0.05
+
 
 def test_render_proxy_is_light_and_looks_the_same(scene):
     from pathlib import Path

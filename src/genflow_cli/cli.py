@@ -64,10 +64,11 @@ HypothesesOpt = typer.Option(10, "--hypotheses", help="Coarse hypotheses refined
 IterationsOpt = typer.Option(5, "--iterations", help="Outer refinement iterations.")
 ScorerOpt = typer.Option("classical", "--scorer", help="Coarse scorer of the hypotheses (and of the refined ones): classical (mask, edges, colour; weights-free) or learned (the coarse model, 224 px).")
 CoarseCheckpointOpt = typer.Option(None, "--coarse-checkpoint", help="Coarse-model checkpoint for --scorer learned (default: the shipped one).")
+RefineInMaskOpt = typer.Option(True, "--refine-in-mask/--refine-whole-crop", help="Where a detection has a mask, the refiner sees the image blanked outside it (default) or the whole crop.")
 
 
 def _pose_estimator(backend: str, iterations: int, checkpoint: Optional[Path], hypotheses: int,
-                    scorer: str = "classical", coarse_checkpoint: Optional[Path] = None):
+                    scorer: str = "classical", coarse_checkpoint: Optional[Path] = None, refine_in_mask: bool = True):
     from .coarse.estimator import CoarseEstimator
     from .coarse.scorer import make_scorer
     from .estimate import PoseEstimator
@@ -78,7 +79,7 @@ def _pose_estimator(backend: str, iterations: int, checkpoint: Optional[Path], h
     if backend == "oracle":
         raise InputError(None, "the oracle backend is for `genflow refine --dataset` only")
     coarse = CoarseEstimator(scorer=make_scorer(scorer, coarse_checkpoint))
-    return PoseEstimator(coarse, make_refiner(backend, iterations, checkpoint), hypotheses)
+    return PoseEstimator(coarse, make_refiner(backend, iterations, checkpoint), hypotheses, refine_in_mask)
 
 
 @app.command()
@@ -96,6 +97,7 @@ def estimate(
     checkpoint: Optional[Path] = CheckpointOpt,
     scorer: str = ScorerOpt,
     coarse_checkpoint: Optional[Path] = CoarseCheckpointOpt,
+    refine_in_mask: bool = RefineInMaskOpt,
     mesh_units: str = UnitsOpt,
 ) -> None:
     """Estimate the 6D pose of every detected object: coarse hypotheses, refinement, BOP CSV.
@@ -104,7 +106,7 @@ def estimate(
     """
     from .pipeline import run_estimate
 
-    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint)
+    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask)
     library = MeshLibrary(meshes, mesh_units)
     jobs = prepare_jobs(images, camera, detections, library, depth)
     written = run_estimate([j for j in jobs if j.detections], library, estimator, out, viz)
@@ -175,6 +177,7 @@ def bop_csv(
     checkpoint: Optional[Path] = CheckpointOpt,
     scorer: str = ScorerOpt,
     coarse_checkpoint: Optional[Path] = CoarseCheckpointOpt,
+    refine_in_mask: bool = RefineInMaskOpt,
 ) -> None:
     """Run over every target image of a BOP dataset and write a challenge submission CSV (resumable).
 
@@ -185,7 +188,7 @@ def bop_csv(
 
     bop = BopDataset(dataset_dir, split)
     name = results_filename(method, str(dataset_name or Path(dataset_dir).resolve().name), split)
-    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint)
+    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask)
     library = MeshLibrary(bop.models_dir())
     jobs = prepare_bop_jobs(bop, detections, library, targets, bop24, use_depth=depth)
     out = out_dir / name

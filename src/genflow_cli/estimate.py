@@ -44,6 +44,7 @@ class PoseEstimator:
     coarse: CoarseEstimator
     refiner: Refiner
     hypotheses: int = 10
+    refine_in_mask: bool = True  # a detection's mask, when it has one, blanks the clutter the refiner sees
 
     def estimate(self, image: np.ndarray, K: np.ndarray, detections: list[Detection], meshes: MeshLibrary,
                  depth: np.ndarray | None = None) -> list[DetectionPose]:
@@ -63,12 +64,13 @@ class PoseEstimator:
         initial = np.concatenate(starts)
         owners = np.array(owners)
         screen = min(SCREEN_ITERATIONS, self.refiner.iterations) if self.hypotheses > 1 else self.refiner.iterations
-        result = self.refiner.refine(image, K, models, initial, depth, iterations=screen)
+        within = masks if self.refine_in_mask else [None] * len(detections)
+        result = self.refiner.refine(image, K, models, initial, depth, iterations=screen, masks=[within[o] for o in owners])
         best, _ = self._pick(image, K, detections, masks, models, owners, result, depth)
         kept = [models[b] for b in best]
         result = result.take(best)
         if screen < self.refiner.iterations:
-            result = self.refiner.refine(image, K, kept, result.poses, depth, iterations=self.refiner.iterations - screen)
+            result = self.refiner.refine(image, K, kept, result.poses, depth, iterations=self.refiner.iterations - screen, masks=within)
         _, scores = self._pick(image, K, detections, masks, kept, np.arange(len(best)), result, depth)
         return [DetectionPose(det, result.poses[i], float(det.score * scores[i]), initial[b])
                 for i, (det, b) in enumerate(zip(detections, best))]

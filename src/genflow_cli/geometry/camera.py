@@ -52,6 +52,12 @@ class Crop:
         return out.astype(bool) if image.dtype == bool else out
 
 
+def blank_outside(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The image with every pixel outside `mask` set to 0: what the refiner sees of a detection
+    that has a mask (the clutter around an object misleads its flow more than anything else)."""
+    return np.where(mask[..., None], image, 0).astype(image.dtype)
+
+
 def crop_around_box(bbox_xywh, size: int = 256, padding: float = CROP_PADDING) -> Crop:
     """The square crop centred on a box (x, y, w, h), its side `padding` times the box's longer side."""
     x, y, w, h = (float(v) for v in bbox_xywh)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..geometry.camera import crop_around_pose
+from ..geometry.camera import blank_outside, crop_around_pose
 from ..geometry.flow import lift, pixel_grid, project_points
 from ..geometry.pnp import solve_pnp
 from ..io.meshes import ObjectModel
@@ -124,12 +124,14 @@ class Refiner:
         self.crop_size = crop_size
         self.depth_refiner = depth_refiner
 
-    def _batch(self, image, depth, K, models, poses, gt_poses) -> CropBatch:
+    def _batch(self, image, depth, K, models, poses, gt_poses, masks=None) -> CropBatch:
         crops = [crop_around_pose(m.points, p, K, self.crop_size) for m, p in zip(models, poses)]
         Ks = np.stack([c.K(K) for c in crops])
         rgb, rdepth = render_crops(models, poses, Ks, self.crop_size)
+        masks = [None] * len(crops) if masks is None else masks
         return CropBatch(
-            observed=np.stack([c.apply(image) for c in crops]),
+            observed=np.stack([c.apply(image) if m is None else blank_outside(c.apply(image), c.apply(m, nearest=True))
+                               for c, m in zip(crops, masks)]),
             rendered_rgb=rgb,
             rendered_depth=rdepth,
             K=Ks,
@@ -186,9 +188,11 @@ class Refiner:
         depth: np.ndarray | None = None,
         gt_poses: np.ndarray | None = None,
         iterations: int | None = None,
+        masks: list[np.ndarray | None] | None = None,
     ) -> RefineResult:
         """Refine the poses (B, 4, 4) of `models` in one image (RGB, optional depth in mm), for
-        `iterations` outer updates (default: the refiner's own)."""
+        `iterations` outer updates (default: the refiner's own). `masks`: per item, None or the
+        detection's (H, W) mask; the refiner then sees the image blanked outside it."""
         poses = np.array(poses, np.float64).reshape(-1, 4, 4)
         B = len(poses)
         status = [STATUS_OK] * B
@@ -200,14 +204,15 @@ class Refiner:
             if len(idx) == 0:
                 break
             sub_models = [models[i] for i in idx]
-            batch = self._batch(image, depth, K, sub_models, poses[idx], None if gt_poses is None else gt_poses[idx])
+            batch = self._batch(image, depth, K, sub_models, poses[idx], None if gt_poses is None else gt_poses[idx],
+                                None if masks is None else [masks[i] for i in idx])
             candidates, keep, bad, certainty[idx] = self._update(batch, sub_models)
             for i in idx[bad]:
                 status[i] = STATUS_DIVERGED
             active[idx[~keep]] = False
             poses[idx[keep]] = candidates[keep]
             accepted[idx[keep]] += 1
-        final = self._batch(image, depth, K, models, poses, None)
+        final = self._batch(image, depth, K, models, poses, None, masks)
         scores = self._scores(final, [EdgeField(o) for o in final.observed], final.rendered_rgb, final.rendered_depth)
         return RefineResult(poses, scores, status, accepted, certainty)
 
