@@ -21,6 +21,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
+import numpy as np
 from rich.console import Console
 from rich.table import Table
 
@@ -30,10 +32,17 @@ from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.detections import Detection, write_detections
 from genflow_cli.io.meshes import MeshLibrary
 from genflow_cli.io.results import read_results
-from genflow_cli.synth.samples import detector_mask
 from machine import cpu_model
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def detector_mask(mask: np.ndarray, margin: int) -> np.ndarray:
+    """A worse detector's mask: `mask` grown by `margin` pixels (shrunk if negative)."""
+    if margin == 0:
+        return mask
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * abs(margin) + 1,) * 2)
+    return (cv2.dilate if margin > 0 else cv2.erode)(mask.astype(np.uint8), kernel) > 0
 
 
 def write_gt_detections(dataset: BopDataset, out: Path, with_masks: bool, margin: int = 0) -> int:

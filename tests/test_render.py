@@ -225,22 +225,6 @@ def test_lighting_follows_the_light(renderer):
     assert (red.rgb[..., 0] >= 254).all() and (red.rgb[..., 1:] == 0).all()
 
 
-def test_a_specular_highlight_sits_where_the_surface_mirrors_the_light_into_the_camera(renderer):
-    ball = model_of(trimesh.creation.icosphere(subdivisions=4, radius=60.0), color=(0.4, 0.4, 0.4))
-    matte = Light(direction=(0, 0, 1), ambient=0.2, diffuse=0.4)  # a headlight: the mirror point faces the camera
-    shiny = Light(direction=(0, 0, 1), ambient=0.2, diffuse=0.4, specular=0.5, shininess=64.0)
-    plain = renderer.render(ball, pose_of(), K, W, H, matte).rgb[0].astype(int)
-    lit = renderer.render(ball, pose_of(), K, W, H, shiny).rgb[0].astype(int)
-    gain = (lit - plain)[..., 0]
-    centre = (round(K[1, 2]), round(K[0, 2]))
-    assert 0.93 * 0.5 * 255 <= gain[centre] <= 0.5 * 255 + 1  # about the full highlight at the mirror point (facets)
-    v, u = np.unravel_index(np.argmax(gain), gain.shape)
-    assert np.hypot(v - centre[0], u - centre[1]) <= 2
-    mask = renderer.render(ball, pose_of(), K, W, H).mask[0]
-    rim = mask & (cv2.erode(mask.astype(np.uint8), np.ones((9, 9), np.uint8)) == 0)
-    assert gain[rim].max() <= 1  # a sharp highlight leaves the rest of the ball as it was
-
-
 @pytest.mark.parametrize("t", [(0.0, 0.0, -1000.0), (0.0, 0.0, -60.0), (0.0, 0.0, np.nan)])
 def test_pose_behind_the_camera_renders_empty(renderer, sphere, t):
     out = renderer.render(sphere, pose_of(t=t), K, W, H)

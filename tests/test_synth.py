@@ -22,7 +22,7 @@ from genflow_cli.render import get_renderer
 from genflow_cli.synth.generate import SynthConfig, generate_dataset
 from genflow_cli.synth.gt_info import instance_truth
 from genflow_cli.synth.objects import bake_colors, procedural_object
-from genflow_cli.synth.samples import MASK_MARGIN_PX, SampleGenerator, detector_mask, stack_samples
+from genflow_cli.synth.samples import SampleGenerator, stack_samples
 from genflow_cli.synth.scenes import make_scene
 from genflow_cli.synth.sensor import SensorEffects
 from genflow_cli.synth.writer import write_model_ply
@@ -272,23 +272,3 @@ def test_refiner_samples_are_crop_pairs_around_the_initial_pose(objects):
     assert not np.array_equal(noisy.rgb, samples[0].rgb)
     batch = stack_samples(samples[:3])
     assert batch["rgb"].shape == (3, size, size, 3) and batch["pose_gt"].shape == (3, 4, 4)
-
-
-def test_masked_refiner_samples_show_the_target_within_a_detector_like_mask(objects):
-    """Half the samples (here all) are blanked outside the visible mask grown or shrunk by a few
-    pixels, as the refiner sees a detection that has a mask; the unmasked ones keep their clutter."""
-    size = 128
-    kept = SampleGenerator(objects=objects, seed=1, crop_size=size, sensor=None, masked_prob=0.0)
-    masked = SampleGenerator(objects=objects, seed=1, crop_size=size, sensor=None, masked_prob=1.0)
-    for k in range(6):
-        whole, cut = kept.sample(np.random.default_rng(k)), masked.sample(np.random.default_rng(k))
-        np.testing.assert_array_equal(whole.pose_init, cut.pose_init)  # the same sample, but for the blanking
-        blank = (cut.rgb == 0).all(-1)
-        near = detector_mask(cut.mask_visib, MASK_MARGIN_PX[1])
-        core = detector_mask(cut.mask_visib, MASK_MARGIN_PX[0])
-        assert blank[~near].all() and not blank[core].any()
-        np.testing.assert_array_equal(cut.rgb[~blank], whole.rgb[~blank])
-        assert (whole.rgb[~near] == 0).all(-1).mean() < 0.05
-    square = np.zeros((20, 20), bool)
-    square[5:15, 5:15] = True
-    assert detector_mask(square, 2).sum() > square.sum() > detector_mask(square, -2).sum() == 36

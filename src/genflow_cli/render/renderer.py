@@ -38,8 +38,6 @@ in vec3 in_normal;
 in vec3 in_color;
 in vec2 in_uv;
 out vec3 v_color;  // lit vertex colour, or the light alone where the texture gives the colour
-out vec3 v_normal;  // camera frame, facing the camera (for the highlight, per fragment)
-out vec3 v_pos;
 out vec2 v_uv;
 out float v_z;
 void main() {
@@ -48,8 +46,6 @@ void main() {
     if (dot(n, p.xyz) > 0.0) n = -n;  // two-sided: BOP meshes are not consistently wound
     float shade = ambient + diffuse * max(dot(n, -light_dir), 0.0);
     v_color = (textured ? vec3(1.0) : in_color) * light_color * shade;
-    v_normal = n;
-    v_pos = p.xyz;
     v_uv = vec2(in_uv.x, 1.0 - in_uv.y);  // textures store their top row first, while uv has v up
     v_z = p.z;
     gl_Position = proj * p;
@@ -61,24 +57,13 @@ FRAGMENT_SHADER = """
 uniform bool textured;
 uniform sampler2D tex;
 uniform float instance_id;  // 1-based index of the object in a scene, 0 = empty
-uniform vec3 light_dir;
-uniform vec3 light_color;
-uniform float specular;
-uniform float shininess;
 in vec3 v_color;
-in vec3 v_normal;
-in vec3 v_pos;
 in vec2 v_uv;
 in float v_z;
 layout(location = 0) out vec4 out_color;
 layout(location = 1) out vec2 out_z_id;
 void main() {
-    vec3 color = textured ? texture(tex, v_uv).rgb * v_color : v_color;
-    if (specular > 0.0) {  // Blinn-Phong highlight, white as from a lamp
-        vec3 halfway = normalize(-light_dir - normalize(v_pos));
-        color += specular * light_color * pow(max(dot(normalize(v_normal), halfway), 0.0), shininess);
-    }
-    out_color = vec4(color, 1.0);
+    out_color = vec4(textured ? texture(tex, v_uv).rgb * v_color : v_color, 1.0);
     out_z_id = vec2(v_z, instance_id);
 }
 """
@@ -86,16 +71,12 @@ void main() {
 
 @dataclass(frozen=True)
 class Light:
-    """Ambient + Lambert lighting, and optionally a Blinn-Phong highlight (synthetic photos of
-    shiny objects; the refiner's own renders have none); `direction` is where the light travels, in
-    the camera frame."""
+    """Ambient + Lambert lighting; `direction` is where the light travels, in the camera frame."""
 
     direction: tuple[float, float, float] = (0.2, 0.3, 1.0)  # a headlight from slightly above left
     ambient: float = 0.5
     diffuse: float = 0.5
     color: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    specular: float = 0.0
-    shininess: float = 32.0
 
 
 @dataclass
@@ -279,8 +260,6 @@ class Renderer:
         self.program["light_color"].value = tuple(float(c) for c in light.color)
         self.program["ambient"].value = float(light.ambient)
         self.program["diffuse"].value = float(light.diffuse)
-        self.program["specular"].value = float(light.specular)
-        self.program["shininess"].value = float(light.shininess)
 
     def _draw(self, gpu: _GpuMesh, pose: np.ndarray, proj: np.ndarray, instance_id: int = 1) -> None:
         self.program["mv"].write(np.ascontiguousarray(pose.T, np.float32))

@@ -15,12 +15,11 @@ DataLoader worker builds its own (give each worker its own Generator).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 
-import cv2
 import numpy as np
 
-from ..geometry.camera import blank_outside, crop_around_pose
+from ..geometry.camera import crop_around_pose
 from ..geometry.se3 import perturb_pose
 from ..io.meshes import ObjectModel
 from ..render import Light, get_renderer
@@ -31,17 +30,7 @@ from .sensor import SensorEffects
 from .textures import background_image
 
 CROP_SIZE = 256
-# Real photos are softer than renders (blurring our render brings it closer to an LM-O photo, blurring
-# the photo takes it away): more of the observed crops are blurred than in `genflow synth`'s default.
-DEFAULT_SENSOR = SensorEffects(blur_prob=0.6, blur_sigma=(0.3, 1.5))
-HIGHLIGHT_PROB = 0.5  # observed scenes lit with a specular highlight (shiny objects); renders never are
-SPECULAR = (0.1, 0.8)
-SHININESS = (4.0, 128.0)  # drawn log-uniformly: broad sheen to sharp glints
-# Detections often come with a mask (CNOS, BOP's default detections): the refiner then sees the
-# observed crop blanked outside it, which removes the clutter it is most misled by. Half the samples
-# are shown that way, under a mask as a detector makes it: the visible mask grown or shrunk a little.
-MASKED_PROB = 0.5
-MASK_MARGIN_PX = (-2, 3)  # erosion (< 0) or dilation of the visible mask, crop pixels
+DEFAULT_SENSOR = SensorEffects()
 N_FLOORS = 16
 N_BACKGROUNDS = 32
 MIN_Z_MM = 100.0  # an initial pose closer than this to the camera is drawn again
@@ -84,15 +73,6 @@ def stack_samples(samples: list[RefinerSample]) -> dict[str, np.ndarray]:
     return {f.name: np.stack([np.asarray(getattr(s, f.name)) for s in samples]) for f in fields(RefinerSample)}
 
 
-def detector_mask(mask: np.ndarray, margin: int) -> np.ndarray:
-    """A mask as a detector would give it: `mask` dilated by `margin` pixels (eroded if negative)."""
-    if margin == 0:
-        return mask
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * abs(margin) + 1,) * 2)
-    grow = cv2.dilate if margin > 0 else cv2.erode
-    return grow(mask.astype(np.uint8), kernel) > 0
-
-
 class SampleGenerator:
     """Draws refiner training samples. `objects`: given models, else `n_procedural` procedural ones
     (made from `seed`). Noise: the paper's, 15 degrees per Euler angle, (10, 10, 50) mm."""
@@ -100,8 +80,7 @@ class SampleGenerator:
     def __init__(self, objects: list[ObjectModel] | None = None, n_procedural: int = 32, seed: int = 0,
                  crop_size: int = CROP_SIZE, width: int = 640, height: int = 480, occluders: tuple[int, int] = (1, 4),
                  sensor: SensorEffects | None = DEFAULT_SENSOR, rot_std_deg: float = 15.0,
-                 trans_std_mm=(10.0, 10.0, 50.0), min_visib_fract: float = 0.3, occlusion_prob: float = OCCLUSION_PROB,
-                 highlight_prob: float = HIGHLIGHT_PROB, masked_prob: float = MASKED_PROB):
+                 trans_std_mm=(10.0, 10.0, 50.0), min_visib_fract: float = 0.3, occlusion_prob: float = OCCLUSION_PROB):
         self._given = objects
         self.n_procedural = n_procedural
         self.seed = seed
@@ -111,8 +90,6 @@ class SampleGenerator:
         self.rot_std_deg, self.trans_std_mm = rot_std_deg, trans_std_mm
         self.min_visib_fract = min_visib_fract
         self.occlusion_prob = occlusion_prob
-        self.highlight_prob = highlight_prob
-        self.masked_prob = masked_prob
         self._objects: list[ObjectModel] | None = None
         self._floors: list[ObjectModel] = []
         self._backgrounds: list[np.ndarray] = []
@@ -154,7 +131,7 @@ class SampleGenerator:
         floor = self._pooled(self._floors, N_FLOORS, floor_model, rng, STREAM_FLOOR)
         scene = make_scene(rng, [model], others, floor)
         target = next(i for i, p in enumerate(scene.placements) if p.annotated)
-        view = self._highlighted(rng, self._view(rng, scene, target, model))
+        view = self._view(rng, scene, target, model)
         return Staged(index, model, scene, target, view, view.world_to_camera @ scene.placements[target].pose)
 
     def photograph(self, rng: np.random.Generator, staged: Staged, crop) -> Capture:
@@ -180,12 +157,8 @@ class SampleGenerator:
         if mask_visib.sum() < self.min_visib_fract * max(mask.sum(), 1):
             return None
         rendered = renderer.render(model, pose_init, K, size, size, Light())
-        rgb = crop.apply(shot.rgb)
-        margin = int(rng.integers(MASK_MARGIN_PX[0], MASK_MARGIN_PX[1], endpoint=True))
-        if rng.random() < self.masked_prob:
-            rgb = blank_outside(rgb, detector_mask(mask_visib, margin))
         return RefinerSample(
-            rgb=rgb,
+            rgb=crop.apply(shot.rgb),
             depth=crop.apply(shot.depth_mm, nearest=True),
             mask_visib=mask_visib,
             mask=mask,
@@ -210,13 +183,6 @@ class SampleGenerator:
             azimuth = float(np.arctan2(step[1], step[0]) + rng.normal(0.0, np.radians(10.0)))
             return random_view(rng, scene, self.width, self.height, aim, azimuth=azimuth, elevation_deg=LOW_ELEVATION_DEG)
         return random_view(rng, scene, self.width, self.height, aim)
-
-    def _highlighted(self, rng: np.random.Generator, view: View) -> View:
-        """The view, `highlight_prob` of the time with a specular highlight added to its light."""
-        specular, shininess = rng.uniform(*SPECULAR), np.exp(rng.uniform(*np.log(SHININESS)))
-        if rng.random() >= self.highlight_prob:
-            return view
-        return replace(view, light=replace(view.light, specular=float(specular), shininess=float(shininess)))
 
     def _window(self, crop) -> tuple[int, int, int, int]:
         """The part of the image the crop reads (sensor effects are spent there only)."""
