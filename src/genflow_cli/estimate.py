@@ -12,6 +12,11 @@ took AR_MSSD / AR_MSPD from 0.277 / 0.440 to 0.338 / 0.500 with one screening it
 0.537 with two and 0.387 / 0.570 with three (6.9, 8.1, 10.6 s/image); all five gave no more in a
 replay. Without depth the alignment score is edges only, and adding it picked worse poses.
 
+Where a detection has a mask, the refiner sees the image blanked outside it (`refine_in_mask`): the
+clutter around an object misleads its flow most; on lmo-dev (same benchmark, 2026-12-17) this took
+AR_MSSD / AR_MSPD from 0.387 / 0.570 to 0.536 / 0.668, but masks grown by 4 px made AR_MSSD worse
+than the whole crop (0.181 against 0.274).
+
 The score written with a pose is the detection's score times that mean for the kept pose, so that a
 doubtful detection ranks low however well its pose aligns.
 """
