@@ -74,8 +74,8 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     dets = args.out / f"gt_detections{f'_masks{args.mask_margin:+d}' if args.masks else ''}.json"
     n = write_gt_detections(dataset, dets, args.masks, args.mask_margin)
-    table = Table(title=f"genflow bop-csv on {args.dataset.name}, {n} detections from GT boxes{' and masks' if args.masks else ''}, "
-                        f"backend {args.backend}, scorer {args.scorer} ({cpu_model()}, {datetime.date.today()})")
+    table = Table(title=f"genflow bop-csv on {args.dataset.name}, {n} detections from GT boxes{f' and masks (grown {args.mask_margin:+d} px)' if args.masks else ''}, "
+                        f"refiner sees {'the whole crop' if args.refine_whole_crop else 'the masked crop'}, backend {args.backend}, scorer {args.scorer} ({cpu_model()}, {datetime.date.today()})")
     for col in ("hypotheses", "AR_MSSD", "AR_MSPD", "AR_VSD", "AR", "s/image"):
         table.add_column(col, justify="right")
     for hyps in args.hypotheses:

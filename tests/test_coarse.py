@@ -169,6 +169,7 @@ def test_the_refined_hypothesis_the_network_is_most_certain_of_is_kept(scene):
         rgb, K, [detection], _Library(model))
     np.testing.assert_allclose(found[0].pose, starts[farthest], atol=1e-6)
 
+
 class _WatchingBackend(_StillBackend):
     """Keeps each observed crop it is given, with the part of the full image's `mask` it shows."""
 
