@@ -48,8 +48,9 @@ def detector_mask(mask: np.ndarray, margin: int) -> np.ndarray:
 def write_gt_detections(dataset: BopDataset, out: Path, with_masks: bool, margin: int = 0) -> int:
     found = []
     for scene_id, im_id, _, _, g, box, mask in detections(dataset, MeshLibrary(dataset.models_dir()), with_masks):
-        if mask is not None and mask.any():
-            found.append(Detection.from_mask(detector_mask(mask, margin), g.obj_id, scene_id, im_id))
+        mask = None if mask is None else detector_mask(mask, margin)
+        if mask is not None and mask.any():  # (a shrunk sliver may be empty: the box alone then)
+            found.append(Detection.from_mask(mask, g.obj_id, scene_id, im_id))
         else:
             found.append(Detection(scene_id, im_id, g.obj_id, tuple(float(v) for v in box)))
     write_detections(out, found)

@@ -7,6 +7,11 @@ ADD(-S) < 0.1 d recall, median rotation and translation errors, and seconds per 
 
     .venv/bin/python benchmarks/refine_benchmark.py                       # lmo-dev, RGB
     .venv/bin/python benchmarks/refine_benchmark.py --dataset out/synth   # a `genflow synth` set, RGB-D
+    .venv/bin/python benchmarks/refine_benchmark.py --backends genflow --no-depth --masks   # within GT visible masks
+
+With --masks, `genflow refine` also gets a detection file of every target's visible mask (as
+estimate_benchmark makes it; --mask-margin grows them, as a sloppier detector's) and refines each
+pose within its mask.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from genflow_cli.eval.errors import add, adds
 from genflow_cli.geometry.se3 import perturb_pose, rotation_error_deg
 from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.results import PoseEstimate, read_results, write_results
+from estimate_benchmark import write_gt_detections
 from machine import cpu_model
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,6 +89,8 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=5)
     parser.add_argument("--no-depth", action="store_true", help="ignore the dataset's depth")
     parser.add_argument("--checkpoint", type=Path, default=None, help="GenFlow checkpoint for the genflow backend")
+    parser.add_argument("--masks", action="store_true", help="refine within the targets' GT visible masks (`refine --detections`)")
+    parser.add_argument("--mask-margin", type=int, default=0, help="with --masks: grow them by this many pixels (shrink if negative)")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "refine_benchmark")
     args = parser.parse_args()
 
@@ -91,16 +99,21 @@ def main() -> None:
     init = args.out / "init.csv"
     write_results(init, perturbed_truth(dataset, args.seed))
     files = {"initial": init}
+    masks = []
+    if args.masks:
+        masks = ["--detections", str(args.out / f"gt_masks{args.mask_margin:+d}.json")]
+        write_gt_detections(dataset, Path(masks[1]), with_masks=True, margin=args.mask_margin)
     for backend in args.backends:
         out = args.out / f"{backend}.csv"
         command = [sys.executable, "-m", "genflow_cli", "refine", "--dataset", str(args.dataset), "--init", str(init),
                    "--out", str(out), "--backend", backend, "--iterations", str(args.iterations)]
         if backend == "genflow" and args.checkpoint is not None:
             command += ["--checkpoint", str(args.checkpoint)]
-        subprocess.run(command + (["--no-depth"] if args.no_depth else []), check=True)
+        subprocess.run(command + masks + (["--no-depth"] if args.no_depth else []), check=True)
         files[backend] = out
 
-    table = Table(title=f"Refinement from the paper's noise: {args.dataset.name} ({'RGB' if args.no_depth else 'RGB-D where depth exists'})")
+    within = f", within GT visible masks grown {args.mask_margin:+d} px" if args.masks else ""
+    table = Table(title=f"Refinement from the paper's noise: {args.dataset.name} ({'RGB' if args.no_depth else 'RGB-D where depth exists'}{within})")
     for column in ("poses", "AR_VSD", "AR_MSSD", "AR_MSPD", "ADD(-S)<0.1d", "median rot (deg)", "median t (mm)", "s/object"):
         table.add_column(column, justify="right")
     for name, path in files.items():

@@ -132,6 +132,16 @@ def test_masks_decode_lazily(tmp_path):
     assert exc.value.path == path and "detection 1" in exc.value.message
 
 
+def test_a_mask_of_another_size_than_the_image_is_an_input_error(tmp_path):
+    path = tmp_path / "d.json"
+    write_detections(path, [Detection.from_mask(MASK_4x3, 1, 2, 3)])
+    det = load_detections(path)[0]
+    np.testing.assert_array_equal(det.mask((4, 3)), MASK_4x3)
+    with pytest.raises(InputError) as exc:
+        det.mask((480, 640))
+    assert exc.value.path == path and "mask is 3x4, image 640x480" in exc.value.message
+
+
 def test_bbox_from_mask_when_missing(tmp_path):
     path = tmp_path / "d.json"
     path.write_text(json.dumps([entry(bbox=[]), {k: v for k, v in entry().items() if k not in ("bbox", "time")}]))

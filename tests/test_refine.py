@@ -231,3 +231,46 @@ def test_one_bad_image_is_reported_and_skipped(tmp_path, scene):
     assert result.returncode == 1
     assert "image 4" in result.stderr and "skipped" in result.stderr and "Traceback" not in result.stderr
     assert [r.im_id for r in read_results(out)] == [3]
+
+
+class _RecordingRefiner:
+    """Stands in for the refiner in `run_refine`: keeps the masks it is given, returns the poses."""
+
+    class backend:
+        name = "recording"
+
+    def __init__(self):
+        self.masks = None
+
+    def refine(self, image, K, models, poses, depth=None, gt_poses=None, masks=None):
+        from genflow_cli.refine.refiner import RefineResult
+
+        self.masks = masks
+        n = len(poses)
+        return RefineResult(poses, np.ones(n), ["ok"] * n, np.zeros(n, np.int64), np.ones(n))
+
+
+def test_refine_with_detections_hands_each_pose_its_objects_mask(tmp_path, scene):
+    from genflow_cli.io.detections import Detection, load_detections, write_detections
+    from genflow_cli.pipeline import prepare_refine_folder, run_refine
+
+    _, _, models, _, initial = scene
+    library = MeshLibrary(EXAMPLE / "models")
+    detections = load_detections(EXAMPLE / "detections.json")
+    by_obj = {d.obj_id: d for d in detections}
+    far = Detection(2, 3, models[1].obj_id, (0.0, 0.0, 20.0, 20.0))  # a second detection of the object, elsewhere
+    dets = tmp_path / "dets.json"
+    write_detections(dets, [d for d in detections if d.obj_id != models[2].obj_id] + [far])  # object 3: none
+    init = tmp_path / "init.csv"
+    write_results(init, [PoseEstimate(2, 3, m.obj_id, 1.0, p[:3, :3], p[:3, 3]) for m, p in zip(models[:3], initial[:3])])
+
+    jobs = prepare_refine_folder(EXAMPLE / "rgb", EXAMPLE / "camera.json", init, library, detections=dets)
+    refiner = _RecordingRefiner()
+    assert run_refine(jobs, library, refiner, tmp_path / "out.csv") == 1
+    for model, mask in zip(models[:2], refiner.masks[:2]):
+        np.testing.assert_array_equal(mask, by_obj[model.obj_id].mask())
+    assert refiner.masks[2] is None
+
+    jobs = prepare_refine_folder(EXAMPLE / "rgb", EXAMPLE / "camera.json", init, library)
+    run_refine(jobs, library, refiner, tmp_path / "out.csv")
+    assert refiner.masks is None

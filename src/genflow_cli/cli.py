@@ -126,6 +126,7 @@ def refine(
     split: str = typer.Option("test", "--split", help="Dataset split folder (with --dataset)."),
     depth: Optional[Path] = typer.Option(None, "--depth", help="Folder of depth PNGs, same names as the images (RGB-D)."),
     no_depth: bool = typer.Option(False, "--no-depth", help="With --dataset: ignore the dataset's depth."),
+    detections: Optional[Path] = typer.Option(None, "--detections", help="Detections with masks (BOP/CNOS JSON): each pose is refined within the mask of the detection of its object that its box overlaps most."),
     backend: str = BackendOpt,
     iterations: int = IterationsOpt,
     checkpoint: Optional[Path] = CheckpointOpt,
@@ -146,14 +147,14 @@ def refine(
     if dataset is not None:
         bop = BopDataset(dataset, split)
         library = MeshLibrary(meshes or bop.models_dir(), mesh_units)
-        jobs = prepare_refine_dataset(bop, init, library, use_depth=not no_depth)
+        jobs = prepare_refine_dataset(bop, init, library, use_depth=not no_depth, detections=detections)
     else:
         if meshes is None or camera is None:
             raise InputError(None, "IMAGES needs --meshes and --camera")
         if backend == "oracle":
             raise InputError(None, "the oracle backend needs ground truth: use it with --dataset")
         library = MeshLibrary(meshes, mesh_units)
-        jobs = prepare_refine_folder(images, camera, init, library, depth)
+        jobs = prepare_refine_folder(images, camera, init, library, depth, detections)
     written = run_refine(jobs, library, refiner, out, viz)
     typer.echo(f"wrote {out}: {written} of {len(jobs)} images refined", err=True)
     if written < len(jobs):

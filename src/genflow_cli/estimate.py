@@ -28,7 +28,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from .coarse.estimator import CoarseEstimator
-from .errors import InputError
 from .io.detections import Detection
 from .io.meshes import MeshLibrary
 from .refine.refiner import Refiner
@@ -56,9 +55,7 @@ class PoseEstimator:
         models, starts, owners, masks = [], [], [], []
         for i, det in enumerate(detections):
             model = meshes.get(det.obj_id)
-            mask = det.mask()
-            if mask is not None and mask.shape != image.shape[:2]:
-                raise InputError(det.source[0], f"{det.source[1]}: mask is {mask.shape[1]}x{mask.shape[0]}, image {image.shape[1]}x{image.shape[0]}")
+            mask = det.mask(image.shape[:2])
             masks.append(mask)
             top = self.coarse.hypotheses(image, K, model, det.bbox, mask).top(self.hypotheses)
             models += [model] * len(top.poses)

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .geometry.camera import box_iou, projected_box
 from .io.bop import BopDataset, CameraInfo, camera_of, read_camera_file
 from .io.detections import Detection, load_detections, match_images
 from .io.images import image_size, list_images, read_depth, read_rgb
@@ -135,12 +136,15 @@ def _read_initial(init: Path, meshes: MeshLibrary) -> dict[tuple[int, int], list
 
 
 def prepare_refine_folder(
-    images: str | Path, camera: str | Path, init: str | Path, meshes: MeshLibrary, depth: str | Path | None = None
+    images: str | Path, camera: str | Path, init: str | Path, meshes: MeshLibrary, depth: str | Path | None = None,
+    detections: str | Path | None = None,
 ) -> list[ImageJob]:
-    """Refinement jobs for an image folder: CSV rows matched to images by im_id (the file's number)."""
+    """Refinement jobs for an image folder: CSV rows matched to images by im_id (the file's number);
+    with `detections`, each image's detections too (their masks go to the refiner)."""
     init, camera_path = Path(init), Path(camera)
     image_paths = list_images(images)
     by_image = _read_initial(init, meshes)
+    matched = match_images(load_detections(detections), image_paths)[0] if detections is not None else {}
     scenes = {s for s, _ in by_image}
     by_im_id = {i: rows for (_, i), rows in by_image.items()}
     if len(scenes) > 1:
@@ -156,7 +160,7 @@ def prepare_refine_folder(
         check_image_size(image, image_size(image), cam, camera_path)
         rows = by_im_id[im_id]
         jobs.append(ImageJob(image, rows[0].scene_id, im_id, cam, None if depth_dir is None else _depth_for(depth_dir, image),
-                             initial=rows, truth=[None] * len(rows)))
+                             detections=matched.get(image, []), initial=rows, truth=[None] * len(rows)))
     if not jobs:
         raise InputError(init, f"no pose matches any of the {len(image_paths)} input images (rows are matched by image number)")
     return jobs
@@ -169,17 +173,31 @@ def _nearest_truth(estimate: PoseEstimate, gts) -> np.ndarray | None:
     return min(same, key=lambda g: np.linalg.norm(g.t - estimate.t)).pose
 
 
-def prepare_refine_dataset(dataset: BopDataset, init: str | Path, meshes: MeshLibrary, use_depth: bool = True) -> list[ImageJob]:
+def _bop_detections(detections: str | Path) -> dict[tuple[int, int], list[Detection]]:
+    """BOP detections grouped by (scene_id, im_id)."""
+    found: dict[tuple[int, int], list[Detection]] = {}
+    for d in load_detections(detections):
+        if d.scene_id is None or d.im_id is None:
+            raise InputError(detections, "a BOP dataset needs BOP detections (scene_id and image_id per entry)")
+        found.setdefault((d.scene_id, d.im_id), []).append(d)
+    return found
+
+
+def prepare_refine_dataset(dataset: BopDataset, init: str | Path, meshes: MeshLibrary, use_depth: bool = True,
+                           detections: str | Path | None = None) -> list[ImageJob]:
     """Refinement jobs for the images of a BOP dataset that the CSV has rows for, with their depth
-    (when the dataset has it and `use_depth`) and ground truth (for the oracle and for reports)."""
+    (when the dataset has it and `use_depth`), ground truth (for the oracle and for reports) and,
+    with `detections`, the image's detections (their masks go to the refiner)."""
     init = Path(init)
+    found = _bop_detections(detections) if detections is not None else {}
     jobs = []
     for (scene_id, im_id), rows in sorted(_read_initial(init, meshes).items()):
         gts = dataset.gt(scene_id, im_id) if (dataset.scene_dir(scene_id) / "scene_gt.json").is_file() else []
         depth_path = dataset.depth_path(scene_id, im_id) if use_depth and dataset.has_depth(scene_id, im_id) else None
         image, camera = dataset.image_path(scene_id, im_id), dataset.image_camera(scene_id, im_id)
         check_image_size(image, image_size(image), camera, dataset.scene_dir(scene_id) / "scene_camera.json")
-        jobs.append(ImageJob(image, scene_id, im_id, camera, depth_path, initial=rows, truth=[_nearest_truth(e, gts) for e in rows]))
+        jobs.append(ImageJob(image, scene_id, im_id, camera, depth_path, detections=found.get((scene_id, im_id), []),
+                             initial=rows, truth=[_nearest_truth(e, gts) for e in rows]))
     return jobs
 
 
@@ -202,11 +220,7 @@ def prepare_bop_jobs(dataset: BopDataset, detections: str | Path, meshes: MeshLi
         counts = by_image.setdefault((t.scene_id, t.im_id), {})
         if t.obj_id is not None:
             counts[t.obj_id] = t.inst_count or 1
-    found: dict[tuple[int, int], list[Detection]] = {}
-    for d in load_detections(detections_path):
-        if d.scene_id is None or d.im_id is None:
-            raise InputError(detections_path, "bop-csv needs BOP detections (scene_id and image_id per entry)")
-        found.setdefault((d.scene_id, d.im_id), []).append(d)
+    found = _bop_detections(detections_path)
     jobs = []
     for (scene_id, im_id), counts in sorted(by_image.items()):
         dets = found.get((scene_id, im_id), [])
@@ -260,8 +274,21 @@ def run_jobs(jobs: list[ImageJob], label: str, work, out: str | Path, resume: bo
     return written
 
 
+def detection_masks(job: ImageJob, models, poses: np.ndarray, image_shape: tuple[int, int]) -> list[np.ndarray | None]:
+    """Per initial pose, the mask of the detection of its object whose box overlaps the pose's
+    projected box most (None where no detection of that object overlaps it, or it has no mask)."""
+    masks = []
+    for model, pose in zip(models, poses):
+        box = projected_box(model.vertices, pose, job.K)
+        overlaps = [(box_iou(box, d.bbox), d) for d in job.detections if d.obj_id == model.obj_id]
+        iou, best = max(overlaps, key=lambda o: o[0], default=(0.0, None))
+        masks.append(best.mask(image_shape) if best is not None and iou > 0 else None)
+    return masks
+
+
 def run_refine(jobs: list[ImageJob], meshes: MeshLibrary, refiner, out: str | Path, viz: str | Path | None = None) -> int:
-    """Refine every job's poses; with `viz`, a picture of initial and refined contours per image."""
+    """Refine every job's poses, each within its detection's mask where the job has detections; with
+    `viz`, a picture of initial and refined contours per image."""
     from .viz import draw_refinement
 
     def work(job: ImageJob, image: np.ndarray, depth: np.ndarray | None) -> list[PoseEstimate]:
@@ -272,7 +299,8 @@ def run_refine(jobs: list[ImageJob], meshes: MeshLibrary, refiner, out: str | Pa
             if any(t is None for t in job.truth):
                 raise InputError(job.path, "the oracle backend needs ground truth for every pose")
             truth = np.stack(job.truth)
-        result = refiner.refine(image, job.K, models, poses, depth, truth)
+        masks = detection_masks(job, models, poses, image.shape[:2]) if job.detections else None
+        result = refiner.refine(image, job.K, models, poses, depth, truth, masks=masks)
         if viz is not None:
             draw_refinement(image, job.K, models, poses, result.poses, Path(viz) / f"{job.scene_id:06d}_{job.im_id:06d}.png")
         return [PoseEstimate(e.scene_id, e.im_id, e.obj_id, float(score), pose[:3, :3], pose[:3, 3])

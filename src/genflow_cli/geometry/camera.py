@@ -79,6 +79,16 @@ def projected_box(points: np.ndarray, pose: np.ndarray, K: np.ndarray) -> tuple[
     return float(lo[0]), float(lo[1]), float(hi[0] - lo[0] + 1), float(hi[1] - lo[1] + 1)
 
 
+def box_iou(a, b) -> float:
+    """Intersection over union of two boxes (x, y, w, h)."""
+    ax, ay, aw, ah = (float(v) for v in a)
+    bx, by, bw, bh = (float(v) for v in b)
+    w = max(0.0, min(ax + aw, bx + bw) - max(ax, bx))
+    h = max(0.0, min(ay + ah, by + bh) - max(ay, by))
+    union = aw * ah + bw * bh - w * h
+    return w * h / union if union > 0 else 0.0
+
+
 def crop_around_pose(points: np.ndarray, pose: np.ndarray, K: np.ndarray, size: int = 256, padding: float = CROP_PADDING) -> Crop:
     """The crop around the object's projection at `pose` (what the refiner looks at)."""
     return crop_around_box(projected_box(points, pose, K), size, padding)

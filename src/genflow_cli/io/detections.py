@@ -198,15 +198,20 @@ class Detection:
     def has_mask(self) -> bool:
         return self.rle is not None
 
-    def mask(self) -> np.ndarray | None:
-        """(H, W) bool mask, decoded now (not cached); None without segmentation."""
+    def mask(self, image_shape: tuple[int, int] | None = None) -> np.ndarray | None:
+        """(H, W) bool mask, decoded now (not cached); None without segmentation. With
+        `image_shape` (H, W), a mask of another size is an InputError."""
         if self.rle is None:
             return None
+        path, where = self.source
         try:
-            return rle_to_mask(self.rle)
+            mask = rle_to_mask(self.rle)
         except ValueError as exc:
-            path, where = self.source
             raise InputError(path, f"{where}: {exc}" if where else str(exc)) from None
+        if image_shape is not None and mask.shape != tuple(image_shape):
+            message = f"mask is {mask.shape[1]}x{mask.shape[0]}, image {image_shape[1]}x{image_shape[0]}"
+            raise InputError(path, f"{where}: {message}" if where else message)
+        return mask
 
     @classmethod
     def from_mask(
