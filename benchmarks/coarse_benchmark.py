@@ -13,7 +13,8 @@ box-derived translation within 0.1 d, each alone; AR_MSSD and AR_MSPD of the top
     .venv/bin/python benchmarks/coarse_benchmark.py --masks         # boxes and visible masks
     .venv/bin/python benchmarks/coarse_benchmark.py --variants gmm grid576 mask+edges --masks
 Variants "gmm", "grid*" use the default scorer; the others name the cues the scorer weighs;
-"learned" is the coarse model (`--coarse-checkpoint`, default: the shipped one), GMM sampling.
+"learned" is the coarse model (`--coarse-checkpoint`, default: the shipped one), GMM sampling;
+"learned+mask" averages its probability with the mask's IoU.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from rich.console import Console
 from rich.table import Table
 
 from genflow_cli.coarse.estimator import CoarseConfig, CoarseEstimator
-from genflow_cli.coarse.scorer import ClassicalScorer, make_scorer
+from genflow_cli.coarse.scorer import ClassicalScorer, make_scorer, mask_iou
 from genflow_cli.eval import evaluate
 from genflow_cli.eval.symmetries import symmetry_transformations
 from genflow_cli.geometry.se3 import rotation_error_deg
@@ -58,7 +59,19 @@ VARIANTS = {  # (config, scorer weights with a mask, scorer weights with a box o
     "edges+colour": (CoarseConfig(), {"edges": 1.0, "colour": 0.5}),
     "colour": (CoarseConfig(), {"colour": 1.0}),
     "learned": (CoarseConfig(), "learned"),
+    "learned+mask": (CoarseConfig(), "learned+mask"),
 }
+
+
+class LearnedAndMask:
+    """The coarse model's probability averaged with the mask cue (the model does not see the mask)."""
+
+    def __init__(self, learned):
+        self.learned, self.crop_size = learned, learned.crop_size
+
+    def score(self, view, renders):
+        p = self.learned.score(view, renders)
+        return p if view.mask is None else (p + mask_iou(renders.mask, view.mask)) / 2
 
 
 def detections(dataset: BopDataset, meshes: MeshLibrary, with_masks: bool):
@@ -144,12 +157,13 @@ def main() -> None:
         table.add_column(col, justify="right")
     for name in args.variants:
         config, weights = VARIANTS[name]
-        if weights == "learned":
+        if weights in ("learned", "learned+mask"):
             scorer = make_scorer("learned", args.coarse_checkpoint)
+            scorer = scorer if weights == "learned" else LearnedAndMask(scorer)
         else:
             scorer = ClassicalScorer() if weights is None else ClassicalScorer(masked=weights, boxed=weights)
         table.add_row(name, *run_variant(config, scorer, dets, meshes, dataset, symmetries).cells())
-        Console().print(table)
+        Console(width=170).print(table)
 
 
 if __name__ == "__main__":
