@@ -101,8 +101,9 @@ def main() -> None:
     files = {"initial": init}
     masks = []
     if args.masks:
-        masks = ["--detections", str(args.out / f"gt_masks{args.mask_margin:+d}.json")]
-        write_gt_detections(dataset, Path(masks[1]), with_masks=True, margin=args.mask_margin)
+        detections = args.out / f"gt_masks{args.mask_margin:+d}.json"
+        write_gt_detections(dataset, detections, with_masks=True, margin=args.mask_margin)
+        masks = ["--detections", str(detections)]
     for backend in args.backends:
         out = args.out / f"{backend}.csv"
         command = [sys.executable, "-m", "genflow_cli", "refine", "--dataset", str(args.dataset), "--init", str(init),
