@@ -89,6 +89,7 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=5)
     parser.add_argument("--no-depth", action="store_true", help="ignore the dataset's depth")
     parser.add_argument("--checkpoint", type=Path, default=None, help="GenFlow checkpoint for the genflow backend")
+    parser.add_argument("--starts", type=int, default=None, help="`genflow refine --starts` (default: refine's own)")
     parser.add_argument("--masks", action="store_true", help="refine within the targets' GT visible masks (`refine --detections`)")
     parser.add_argument("--mask-margin", type=int, default=0, help="with --masks: grow them by this many pixels (shrink if negative)")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "refine_benchmark")
@@ -110,6 +111,8 @@ def main() -> None:
                    "--out", str(out), "--backend", backend, "--iterations", str(args.iterations)]
         if backend == "genflow" and args.checkpoint is not None:
             command += ["--checkpoint", str(args.checkpoint)]
+        if args.starts is not None:
+            command += ["--starts", str(args.starts)]
         subprocess.run(command + masks + (["--no-depth"] if args.no_depth else []), check=True)
         files[backend] = out
 
@@ -127,7 +130,8 @@ def main() -> None:
                       f"{figures['rot']:.2f}", f"{figures['trans']:.1f}", seconds)
     console = Console(width=150)
     console.print(table)
-    console.print(f"{len(read_results(init))} objects, seed {args.seed}, {args.iterations} iterations; "
+    starts = "refine's default starts" if args.starts is None else f"{args.starts} starts"
+    console.print(f"{len(read_results(init))} objects, seed {args.seed}, {args.iterations} iterations, {starts}; "
                   f"{cpu_model()}, {datetime.date.today()}")
 
 

@@ -130,6 +130,7 @@ def refine(
     backend: str = BackendOpt,
     iterations: int = IterationsOpt,
     checkpoint: Optional[Path] = CheckpointOpt,
+    starts: int = typer.Option(9, "--starts", help="Refine each pose from this many starts around it (the pose, 10-degree turns, 40 mm shifts in depth) and keep the best fitting (1 = the pose alone; each start costs a refinement)."),
     viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for per-image pictures: initial (red) and refined (green) contours."),
     mesh_units: str = UnitsOpt,
 ) -> None:
@@ -143,7 +144,7 @@ def refine(
 
     if (images is None) == (dataset is None):
         raise InputError(None, "give either IMAGES (with --meshes and --camera) or --dataset")
-    refiner = make_refiner(backend, iterations, checkpoint)
+    refiner = make_refiner(backend, iterations, checkpoint, starts)
     if dataset is not None:
         bop = BopDataset(dataset, split)
         library = MeshLibrary(meshes or bop.models_dir(), mesh_units)

@@ -124,7 +124,8 @@ class Refiner:
         self.crop_size = crop_size
         self.depth_refiner = depth_refiner
 
-    def _batch(self, image, depth, K, models, poses, gt_poses, masks=None) -> CropBatch:
+    def crops(self, image, depth, K, models, poses, gt_poses=None, masks=None) -> CropBatch:
+        """The crops around `poses` that the backend sees: observed (blanked outside `masks`), rendered, K."""
         crops = [crop_around_pose(m.points, p, K, self.crop_size) for m, p in zip(models, poses)]
         Ks = np.stack([c.K(K) for c in crops])
         rgb, rdepth = render_crops(models, poses, Ks, self.crop_size)
@@ -204,7 +205,7 @@ class Refiner:
             if len(idx) == 0:
                 break
             sub_models = [models[i] for i in idx]
-            batch = self._batch(image, depth, K, sub_models, poses[idx], None if gt_poses is None else gt_poses[idx],
+            batch = self.crops(image, depth, K, sub_models, poses[idx], None if gt_poses is None else gt_poses[idx],
                                 None if masks is None else [masks[i] for i in idx])
             candidates, keep, bad, certainty[idx] = self._update(batch, sub_models)
             for i in idx[bad]:
@@ -212,26 +213,31 @@ class Refiner:
             active[idx[~keep]] = False
             poses[idx[keep]] = candidates[keep]
             accepted[idx[keep]] += 1
-        final = self._batch(image, depth, K, models, poses, None, masks)
+        final = self.crops(image, depth, K, models, poses, None, masks)
         scores = self._scores(final, [EdgeField(o) for o in final.observed], final.rendered_rgb, final.rendered_depth)
         return RefineResult(poses, scores, status, accepted, certainty)
 
 
-def make_refiner(backend: str, iterations: int = ITERATIONS, checkpoint=None) -> Refiner:
+def make_refiner(backend: str, iterations: int = ITERATIONS, checkpoint=None, starts: int = 1):
     """The refiner for a backend name, as the CLI offers them; `checkpoint` for genflow (default: the
-    shipped one). The crop is the size the backend asks for (a network's training crop), else 256."""
+    shipped one); `starts` > 1 refines each pose from that many starts around it (`starts.py`). The
+    crop is the size the backend asks for (a network's training crop), else 256."""
     from ..errors import InputError
     from .classical import ClassicalBackend
     from .depth import DepthRefiner
     from .genflow_backend import GenFlowBackend
     from .oracle import OracleBackend
+    from .starts import MultiStartRefiner
 
     backends = {"classical": ClassicalBackend, "oracle": OracleBackend, "genflow": GenFlowBackend}
     if backend not in backends:
         raise InputError(None, f"unknown backend {backend!r}: use one of {', '.join(backends)}")
     if iterations < 1:
         raise InputError(None, "--iterations must be at least 1")
+    if starts < 1:
+        raise InputError(None, "--starts must be at least 1")
     if checkpoint is not None and backend != "genflow":
         raise InputError(checkpoint, "--checkpoint is for --backend genflow")
     flow = GenFlowBackend(checkpoint) if backend == "genflow" else backends[backend]()
-    return Refiner(flow, iterations, getattr(flow, "crop_size", CROP_SIZE), depth_refiner=DepthRefiner())
+    refiner = Refiner(flow, iterations, getattr(flow, "crop_size", CROP_SIZE), depth_refiner=DepthRefiner())
+    return refiner if starts == 1 else MultiStartRefiner(refiner, starts)

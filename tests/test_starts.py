@@ -1,0 +1,87 @@
+"""Multi-start refinement: the starts lie where they should, and each pose keeps its best-fitting start."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+from genflow_cli.geometry.se3 import rotation_error_deg
+from genflow_cli.io.bop import read_camera, read_scene_gt
+from genflow_cli.io.images import read_rgb
+from genflow_cli.io.meshes import MeshLibrary
+from genflow_cli.refine.backend import FlowEstimate
+from genflow_cli.refine.refiner import Refiner
+from genflow_cli.refine.starts import START_ANGLE_DEG, START_DEPTH_MM, MultiStartRefiner, start_offsets, start_poses
+from cli_helpers import genflow
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "lmo"
+
+
+def a_pose() -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3] = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]) @ np.diag([1.0, -1, -1])
+    pose[:3, 3] = [40.0, -25.0, 700.0]
+    return pose
+
+
+def test_starts_are_the_pose_its_turns_and_its_shifts_along_the_line_of_sight():
+    pose = a_pose()
+    starts = start_poses(pose, 13)
+    np.testing.assert_array_equal(starts[0], pose)
+    for turned in starts[1:7]:
+        assert abs(rotation_error_deg(turned[:3, :3], pose[:3, :3]) - START_ANGLE_DEG) < 1e-6
+        np.testing.assert_array_equal(turned[:3, 3], pose[:3, 3])
+    for shifted, sign in zip(starts[7:9], (1, -1)):
+        np.testing.assert_array_equal(shifted[:3, :3], pose[:3, :3])
+        assert abs(shifted[2, 3] - (pose[2, 3] + sign * START_DEPTH_MM)) < 1e-9
+        np.testing.assert_allclose(shifted[:2, 3] / shifted[2, 3], pose[:2, 3] / pose[2, 3])  # same pixel
+    for turned in starts[9:13]:  # then the turns again, twice as far
+        assert abs(rotation_error_deg(turned[:3, :3], pose[:3, :3]) - 2 * START_ANGLE_DEG) < 1e-6
+
+
+class StillBackend:
+    """No flow (poses stay where they are); certainty 1 over the render at the true pose, falling off
+    within a few degrees and millimetres of it: the multi-start refiner must keep the true start."""
+
+    name, guarded, min_certainty = "still", False, 0.0
+
+    def estimate(self, batch):
+        mask = torch.as_tensor(batch.rendered_mask, dtype=torch.float32)
+        close = [np.exp(-(rotation_error_deg(p[:3, :3], g[:3, :3]) / 2) ** 2 - (np.linalg.norm(p[:3, 3] - g[:3, 3]) / 5) ** 2)
+                 for p, g in zip(batch.poses, batch.gt_poses)]
+        certainty = mask * torch.tensor(close, dtype=torch.float32)[:, None, None]
+        return FlowEstimate(torch.zeros(*mask.shape, 2), certainty, mask)
+
+
+def test_each_pose_keeps_the_start_that_fits_best():
+    camera = read_camera(EXAMPLE / "camera.json")
+    gt = read_scene_gt(EXAMPLE / "scene_gt.json")[3][:2]
+    meshes = MeshLibrary(EXAMPLE / "models")
+    truth = np.stack([g.pose for g in gt])
+    for pose in truth:
+        u, _, vt = np.linalg.svd(pose[:3, :3])
+        pose[:3, :3] = u @ vt
+    # the first object's truth is its initial pose's 4th start (a turn about y), the second's its
+    # 9th (a shift away from the camera)
+    initial = truth.copy()
+    initial[0, :3, :3] = Rotation.from_rotvec(start_offsets(9)[3][0]).as_matrix().T @ truth[0, :3, :3]
+    z = truth[1, 2, 3]
+    initial[1, :3, 3] = truth[1, :3, 3] * (z + START_DEPTH_MM) / z
+    np.testing.assert_allclose(start_poses(initial[0], 9)[3], truth[0], atol=1e-9)
+    np.testing.assert_allclose(start_poses(initial[1], 9)[8], truth[1], atol=1e-9)
+
+    refiner = MultiStartRefiner(Refiner(StillBackend(), iterations=1), starts=9)
+    result = refiner.refine(read_rgb(EXAMPLE / "rgb" / "000003.png"), camera.K, [meshes.get(g.obj_id) for g in gt], initial, gt_poses=truth)
+    for pose, true in zip(result.poses, truth):
+        assert rotation_error_deg(pose[:3, :3], true[:3, :3]) < 0.1
+        assert np.linalg.norm(pose[:3, 3] - true[:3, 3]) < 0.5
+    assert len(result.status) == len(result.scores) == len(result.certainty) == 2
+
+
+def test_starts_below_one_are_an_input_error(tmp_path):
+    result = genflow("refine", EXAMPLE / "rgb", "--meshes", EXAMPLE / "models", "--camera", EXAMPLE / "camera.json",
+                     "--init", tmp_path / "none.csv", "--out", tmp_path / "out.csv", "--starts", 0)
+    assert result.returncode == 2 and "--starts must be at least 1" in result.stderr
