@@ -57,7 +57,6 @@ class MultiStartRefiner:
         self.refiner = refiner
         self.starts = starts
         self.backend = refiner.backend
-        self.iterations = refiner.iterations
 
     def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None) -> RefineResult:
         """As `Refiner.refine`; the result of each pose is that of its best start."""
