@@ -8,6 +8,7 @@ ADD(-S) < 0.1 d recall, median rotation and translation errors, and seconds per 
     .venv/bin/python benchmarks/refine_benchmark.py                       # lmo-dev, RGB
     .venv/bin/python benchmarks/refine_benchmark.py --dataset out/synth   # a `genflow synth` set, RGB-D
     .venv/bin/python benchmarks/refine_benchmark.py --backends genflow --no-depth --masks   # within GT visible masks
+    .venv/bin/python benchmarks/refine_benchmark.py --backends genflow --no-depth --starts 1  # one start per pose
 
 With --masks, `genflow refine` also gets a detection file of every target's visible mask (as
 estimate_benchmark makes it; --mask-margin grows them, as a sloppier detector's) and refines each

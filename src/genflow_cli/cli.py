@@ -130,7 +130,7 @@ def refine(
     backend: str = BackendOpt,
     iterations: int = IterationsOpt,
     checkpoint: Optional[Path] = CheckpointOpt,
-    starts: int = typer.Option(9, "--starts", help="Refine each pose from this many starts around it (the pose, 10-degree turns, 40 mm shifts in depth) and keep the best fitting (1 = the pose alone; each start costs a refinement)."),
+    starts: int = typer.Option(9, "--starts", help="Refine each pose from this many starts around it (the pose, 15-degree turns about the camera axes, 40 mm shifts in depth) and keep the best fitting (1 = the pose alone; each start costs a refinement)."),
     viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for per-image pictures: initial (red) and refined (green) contours."),
     mesh_units: str = UnitsOpt,
 ) -> None:

@@ -206,7 +206,7 @@ class Refiner:
                 break
             sub_models = [models[i] for i in idx]
             batch = self.crops(image, depth, K, sub_models, poses[idx], None if gt_poses is None else gt_poses[idx],
-                                None if masks is None else [masks[i] for i in idx])
+                               None if masks is None else [masks[i] for i in idx])
             candidates, keep, bad, certainty[idx] = self._update(batch, sub_models)
             for i in idx[bad]:
                 status[i] = STATUS_DIVERGED

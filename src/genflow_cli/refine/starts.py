@@ -8,7 +8,7 @@ keeps the refined start whose render the network matches best (its mean certaint
 and whose edges (and, with depth, whose depth) the image confirms best (the alignment score).
 On lmo-dev (RGB, the paper's noise, three draws; `benchmarks/refine_benchmark.py --no-depth
 --backends genflow --seed S [--starts 1]`, 2026-12-17) nine starts took AR_MSSD / AR_MSPD from
-0.432 / 0.711 to 0.496 / 0.767, for nine times the work; turns of 10 instead of 15 degrees gave
+0.437 / 0.709 to 0.496 / 0.767, for nine times the work; turns of 10 instead of 15 degrees gave
 0.482 / 0.755, and either cue alone picked worse than both (certainty 0.479 / 0.749, edges 0.467 /
 0.729, with 10 degrees).
 """
