@@ -5,12 +5,13 @@ object (on lmo-dev the same network gains far more on copies with the clutter bl
 degrees or centimetres away often escapes that: the refiner runs from the given pose and from turns
 of it about the camera's axes and shifts along its line of sight, all in one batch, and each pose
 keeps the refined start whose render the network matches best (its mean certainty at the final pose)
-and whose edges (and, with depth, whose depth) the image confirms best (the alignment score).
+and whose edges (and, with depth, whose depth) the image confirms best (the alignment score), less a
+prior against ending far from the given pose (a start that ran off rarely found the object).
 On lmo-dev (RGB, the paper's noise, three draws; `benchmarks/refine_benchmark.py --no-depth
 --backends genflow --seed S [--starts 1]`, 2026-12-17) nine starts took AR_MSSD / AR_MSPD from
-0.437 / 0.709 to 0.496 / 0.767, for nine times the work; turns of 10 instead of 15 degrees gave
-0.482 / 0.755, and either cue alone picked worse than both (certainty 0.479 / 0.749, edges 0.467 /
-0.729, with 10 degrees).
+0.437 / 0.709 to 0.528 / 0.784, for nine times the work (0.496 / 0.767 without the prior); turns of
+10 instead of 15 degrees gave 0.482 / 0.755 without it, and either cue alone picked worse than both
+(certainty 0.479 / 0.749, edges 0.467 / 0.729, with 10 degrees and no prior).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from .refiner import RefineResult, Refiner, mean_certainty
 START_ANGLE_DEG = 15.0  # a turn about one camera axis: the std of the paper's noise per axis
 START_DEPTH_MM = 40.0  # a shift along the line of sight (the noise's 50 mm std in depth)
 STARTS = 9  # the given pose, turns of +-START_ANGLE_DEG about x, y, z, shifts of +-START_DEPTH_MM
+MOVE_PRIOR = 0.3  # fit lost per squared diameter that a result's centre lies from the given pose's
 
 
 def start_offsets(n: int) -> list[tuple[np.ndarray, float]]:
@@ -70,6 +72,8 @@ class MultiStartRefiner:
         truth = None if gt_poses is None else np.repeat(gt_poses, n, 0)
         result = self.refiner.refine(image, K, each(models), starts, depth, truth, iterations, each(masks))
         final = self.refiner.crops(image, depth, K, each(models), result.poses, truth, each(masks))
-        fit = mean_certainty(final, self.backend.estimate(final)) + result.scores
+        moved = np.linalg.norm(result.poses[:, :3, 3] - np.repeat(poses[:, :3, 3], n, 0), axis=1)
+        diameters = np.array([m.diameter for m in each(models)])
+        fit = mean_certainty(final, self.backend.estimate(final)) + result.scores - MOVE_PRIOR * (moved / diameters) ** 2
         best = fit.reshape(-1, n).argmax(1) + n * np.arange(len(poses))
         return result.take(best)
