@@ -46,10 +46,13 @@ class RefineResult:
     status: list[str]  # per object: "ok", or "diverged" (the last good pose was kept)
     accepted: np.ndarray  # (B,) how many outer iterations changed the pose
     certainty: np.ndarray  # (B,) the backend's mean certainty over the render in its last iteration
+    final_certainty: np.ndarray | None = None  # (B,) the same at the final pose, when asked for
 
     def take(self, idx: np.ndarray) -> RefineResult:
         """The results of the items `idx`, in that order."""
-        return RefineResult(self.poses[idx], self.scores[idx], [self.status[i] for i in idx], self.accepted[idx], self.certainty[idx])
+        final = None if self.final_certainty is None else self.final_certainty[idx]
+        return RefineResult(self.poses[idx], self.scores[idx], [self.status[i] for i in idx], self.accepted[idx],
+                            self.certainty[idx], final)
 
 
 def correspondences(batch: CropBatch, estimate: FlowEstimate, max_points: int = MAX_CORRESPONDENCES, seed: int = 0):
@@ -124,8 +127,7 @@ class Refiner:
         self.crop_size = crop_size
         self.depth_refiner = depth_refiner
 
-    def crops(self, image, depth, K, models, poses, gt_poses=None, masks=None) -> CropBatch:
-        """The crops around `poses` that the backend sees: observed (blanked outside `masks`), rendered, K."""
+    def _batch(self, image, depth, K, models, poses, gt_poses, masks=None) -> CropBatch:
         crops = [crop_around_pose(m.points, p, K, self.crop_size) for m, p in zip(models, poses)]
         Ks = np.stack([c.K(K) for c in crops])
         rgb, rdepth = render_crops(models, poses, Ks, self.crop_size)
@@ -190,10 +192,13 @@ class Refiner:
         gt_poses: np.ndarray | None = None,
         iterations: int | None = None,
         masks: list[np.ndarray | None] | None = None,
+        final_certainty: bool = False,
     ) -> RefineResult:
         """Refine the poses (B, 4, 4) of `models` in one image (RGB, optional depth in mm), for
         `iterations` outer updates (default: the refiner's own). `masks`: per item, None or the
-        detection's (H, W) mask; the refiner then sees the image blanked outside it."""
+        detection's (H, W) mask; the refiner then sees the image blanked outside it. With
+        `final_certainty`, the backend also rates the final poses (one more pass, on the crops that
+        the alignment score is computed on)."""
         poses = np.array(poses, np.float64).reshape(-1, 4, 4)
         B = len(poses)
         status = [STATUS_OK] * B
@@ -205,17 +210,18 @@ class Refiner:
             if len(idx) == 0:
                 break
             sub_models = [models[i] for i in idx]
-            batch = self.crops(image, depth, K, sub_models, poses[idx], None if gt_poses is None else gt_poses[idx],
-                               None if masks is None else [masks[i] for i in idx])
+            batch = self._batch(image, depth, K, sub_models, poses[idx], None if gt_poses is None else gt_poses[idx],
+                                None if masks is None else [masks[i] for i in idx])
             candidates, keep, bad, certainty[idx] = self._update(batch, sub_models)
             for i in idx[bad]:
                 status[i] = STATUS_DIVERGED
             active[idx[~keep]] = False
             poses[idx[keep]] = candidates[keep]
             accepted[idx[keep]] += 1
-        final = self.crops(image, depth, K, models, poses, None, masks)
+        final = self._batch(image, depth, K, models, poses, gt_poses, masks)
         scores = self._scores(final, [EdgeField(o) for o in final.observed], final.rendered_rgb, final.rendered_depth)
-        return RefineResult(poses, scores, status, accepted, certainty)
+        rated = mean_certainty(final, self.backend.estimate(final)) if final_certainty else None
+        return RefineResult(poses, scores, status, accepted, certainty, rated)
 
 
 def make_refiner(backend: str, iterations: int = ITERATIONS, checkpoint=None, starts: int = 1):

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .refiner import RefineResult, Refiner, mean_certainty
+from .refiner import RefineResult, Refiner
 
 START_ANGLE_DEG = 15.0  # a turn about one camera axis: the std of the paper's noise per axis
 START_DEPTH_MM = 40.0  # a shift along the line of sight (the noise's 50 mm std in depth)
@@ -69,11 +69,11 @@ class MultiStartRefiner:
         def each(items):
             return None if items is None else [x for x in items for _ in range(n)]
 
+        models = each(models)
         truth = None if gt_poses is None else np.repeat(gt_poses, n, 0)
-        result = self.refiner.refine(image, K, each(models), starts, depth, truth, iterations, each(masks))
-        final = self.refiner.crops(image, depth, K, each(models), result.poses, truth, each(masks))
+        result = self.refiner.refine(image, K, models, starts, depth, truth, iterations, each(masks), final_certainty=True)
         moved = np.linalg.norm(result.poses[:, :3, 3] - np.repeat(poses[:, :3, 3], n, 0), axis=1)
-        diameters = np.array([m.diameter for m in each(models)])
-        fit = mean_certainty(final, self.backend.estimate(final)) + result.scores - MOVE_PRIOR * (moved / diameters) ** 2
+        diameters = np.array([m.diameter for m in models])
+        fit = result.final_certainty + result.scores - MOVE_PRIOR * (moved / diameters) ** 2
         best = fit.reshape(-1, n).argmax(1) + n * np.arange(len(poses))
         return result.take(best)
