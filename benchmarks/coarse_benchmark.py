@@ -12,7 +12,9 @@ box-derived translation within 0.1 d, each alone; AR_MSSD and AR_MSPD of the top
     .venv/bin/python benchmarks/coarse_benchmark.py                 # boxes only
     .venv/bin/python benchmarks/coarse_benchmark.py --masks         # boxes and visible masks
     .venv/bin/python benchmarks/coarse_benchmark.py --variants gmm grid576 mask+edges --masks
-Variants "gmm", "grid*" use the default scorer; the others name the cues the scorer weighs;
+"default" is the estimator's defaults: GMM sampling (2 x 104) and the local search; "gmm", "grid*" are
+the paper's sampling alone (no search), "search*" the default with that many rounds; all of these use
+the default scorer. The others name the cues the scorer weighs (with the default sampling and search);
 "learned" is the coarse model (`--coarse-checkpoint`, default: the shipped one), GMM sampling;
 "learned+mask" averages its probability with the mask's IoU.
 """
@@ -31,6 +33,7 @@ from rich.table import Table
 
 from genflow_cli.coarse.estimator import CoarseConfig, CoarseEstimator
 from genflow_cli.coarse.scorer import ClassicalScorer, make_scorer, mask_iou
+from genflow_cli.coarse.search import SearchConfig
 from genflow_cli.eval import evaluate
 from genflow_cli.eval.symmetries import symmetry_transformations
 from genflow_cli.geometry.se3 import rotation_error_deg
@@ -44,12 +47,19 @@ from machine import cpu_model
 ROOT = Path(__file__).resolve().parents[1]
 LMO_DEV = ROOT.parent / "shared" / "data" / "lmo-dev"
 
+CLOSE_DEG, CLOSE_DIAMETERS = 15.0, 0.1
+PAPER = SearchConfig(rounds=0)
 VARIANTS = {  # (config, scorer weights with a mask, scorer weights with a box only)
-    "gmm": (CoarseConfig(), None),
-    "grid576": (CoarseConfig(rotations=576, gmm=False), None),
-    "grid208": (CoarseConfig(rotations=208, gmm=False), None),
-    "gmm-sigma0.25": (CoarseConfig(sigma_fraction=0.25), None),
-    "gmm-sigma1": (CoarseConfig(sigma_fraction=1.0), None),
+    "default": (CoarseConfig(), None),
+    "gmm": (CoarseConfig(search=PAPER), None),
+    "grid576": (CoarseConfig(rotations=576, gmm=False, search=PAPER), None),
+    "grid208": (CoarseConfig(rotations=208, gmm=False, search=PAPER), None),
+    "gmm-sigma0.25": (CoarseConfig(sigma_fraction=0.25, search=PAPER), None),
+    "gmm-sigma1": (CoarseConfig(sigma_fraction=1.0, search=PAPER), None),
+    "search4": (CoarseConfig(search=SearchConfig(rounds=4)), None),
+    "search12": (CoarseConfig(search=SearchConfig(rounds=12)), None),
+    "search8-all-niches": (CoarseConfig(search=SearchConfig(narrow=1.0)), None),
+    "search12-decay0.8": (CoarseConfig(search=SearchConfig(rounds=12, decay=0.8)), None),
     "mask": (CoarseConfig(), {"mask": 1.0}),
     "mask+edges": (CoarseConfig(), {"mask": 1.0, "edges": 1.0}),
     "mask+edges0.25": (CoarseConfig(), {"mask": 1.0, "edges": 0.25}),
@@ -113,6 +123,12 @@ class VariantFigures:
         return [f"{v:.3f}" for v in shares] + [str(self.renders), f"{self.seconds:.2f}"]
 
 
+def _errors(poses, g, model, symmetries) -> tuple[np.ndarray, np.ndarray]:
+    """(H,) rotation errors in degrees (symmetry-aware) and (H,) translation errors in diameters."""
+    rot = np.min([rotation_error_deg(poses[:, :3, :3], g.R @ s[:3, :3]) for s in symmetries[g.obj_id]], 0)
+    return rot, np.linalg.norm(poses[:, :3, 3] - g.t, axis=1) / model.diameter
+
+
 def run_variant(config, scorer, dets, meshes, dataset, symmetries) -> VariantFigures:
     estimator = CoarseEstimator(scorer, config)
     results, good, top_n, any_good, any_rot, any_trans, renders = [], [], [], [], [], [], 0
@@ -122,14 +138,15 @@ def run_variant(config, scorer, dets, meshes, dataset, symmetries) -> VariantFig
         hyps = estimator.hypotheses(image, K, model, box, mask)
         renders = len(hyps.poses)
         best = hyps.poses[0]
-        rot = np.min([rotation_error_deg(hyps.poses[:, :3, :3], g.R @ s[:3, :3]) for s in symmetries[g.obj_id]], 0)
-        trans = np.linalg.norm(hyps.poses[:, :3, 3] - g.t, axis=1) / model.diameter
-        close = (rot < 15) & (trans < 0.1)
+        rot, trans = _errors(hyps.poses, g, model, symmetries)
+        close = (rot < CLOSE_DEG) & (trans < CLOSE_DIAMETERS)
         good.append(close[0])
-        top_n.append(close[: config.hypotheses].any())
+        kept = hyps.top(config.hypotheses, config.distinct_deg).poses  # what the refiner gets
+        kept_rot, kept_trans = _errors(kept, g, model, symmetries)
+        top_n.append(((kept_rot < CLOSE_DEG) & (kept_trans < CLOSE_DIAMETERS)).any())
         any_good.append(close.any())
-        any_rot.append((rot < 15).any())
-        any_trans.append((trans < 0.1).any())
+        any_rot.append((rot < CLOSE_DEG).any())
+        any_trans.append((trans < CLOSE_DIAMETERS).any())
         results.append(PoseEstimate(scene_id, im_id, g.obj_id, float(hyps.scores[0]), best[:3, :3], best[:3, 3]))
     seconds = (time.perf_counter() - start) / len(dets)
     done = {(d[0], d[1], d[4].obj_id) for d in dets}
@@ -143,7 +160,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--dataset", type=Path, default=LMO_DEV)
     parser.add_argument("--masks", action="store_true", help="give the detections visible masks")
-    parser.add_argument("--variants", nargs="+", default=["gmm", "grid576"], choices=sorted(VARIANTS))
+    parser.add_argument("--variants", nargs="+", default=["default", "gmm", "grid576"], choices=sorted(VARIANTS))
     parser.add_argument("--limit", type=int, default=None, help="only the first N instances")
     parser.add_argument("--coarse-checkpoint", type=Path, default=None, help="coarse model for the learned variant")
     args = parser.parse_args()

@@ -7,6 +7,7 @@ detectors give. Prints AR_MSSD, AR_MSPD (and AR_VSD / AR where the images have d
 seconds per image, for each --hypotheses value asked for.
 
     .venv/bin/python benchmarks/estimate_benchmark.py --masks
+    .venv/bin/python benchmarks/estimate_benchmark.py --masks --coarse-search 0   # the paper's 2M hypotheses only
     .venv/bin/python benchmarks/estimate_benchmark.py --masks --mask-margin 4   # a sloppier detector's masks
     .venv/bin/python benchmarks/estimate_benchmark.py --masks --refine-whole-crop   # the refiner ignores the masks
     .venv/bin/python benchmarks/estimate_benchmark.py --masks --hypotheses 1 10 --backend classical
@@ -68,6 +69,7 @@ def main() -> None:
     parser.add_argument("--scorer", default="classical", choices=["classical", "learned"])
     parser.add_argument("--coarse-checkpoint", type=Path, default=None, help="coarse model for --scorer learned")
     parser.add_argument("--iterations", type=int, default=5)
+    parser.add_argument("--coarse-search", type=int, default=8, help="rounds of the coarse stage's local search (0: the paper's 2M)")
     parser.add_argument("--refine-whole-crop", action="store_true", help="the refiner sees the whole crop, not the image within the mask")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "estimate_benchmark")
     args = parser.parse_args()
@@ -76,17 +78,18 @@ def main() -> None:
     dets = args.out / f"gt_detections{f'_masks{args.mask_margin:+d}' if args.masks else ''}.json"
     n = write_gt_detections(dataset, dets, args.masks, args.mask_margin)
     table = Table(title=f"genflow bop-csv on {args.dataset.name}, {n} detections from GT boxes{f' and masks (grown {args.mask_margin:+d} px)' if args.masks else ''}, "
-                        f"refiner sees {'the whole crop' if args.refine_whole_crop else 'the masked crop'}, backend {args.backend}, scorer {args.scorer} ({cpu_model()}, {datetime.date.today()})")
+                        f"refiner sees {'the whole crop' if args.refine_whole_crop else 'the masked crop'}, backend {args.backend}, scorer {args.scorer}, "
+                        f"coarse search {args.coarse_search} rounds ({cpu_model()}, {datetime.date.today()})")
     for col in ("hypotheses", "AR_MSSD", "AR_MSPD", "AR_VSD", "AR", "s/image"):
         table.add_column(col, justify="right")
     for hyps in args.hypotheses:
-        out_dir = args.out / f"h{hyps}{f'_masks{args.mask_margin:+d}' if args.masks else ''}{'_whole' if args.refine_whole_crop else ''}_{args.backend}_{args.scorer}"
+        out_dir = args.out / f"h{hyps}{f'_masks{args.mask_margin:+d}' if args.masks else ''}{'_whole' if args.refine_whole_crop else ''}_{args.backend}_{args.scorer}_s{args.coarse_search}"
         csv = out_dir / "genflow_bench-test.csv"
         if csv.exists():
             csv.unlink()
         cmd = [sys.executable, "-m", "genflow_cli", "bop-csv", str(args.dataset), "--detections", str(dets), "--out-dir", str(out_dir),
                "--dataset-name", "bench", "--hypotheses", str(hyps), "--iterations", str(args.iterations), "--backend", args.backend,
-               "--scorer", args.scorer] + (["--refine-whole-crop"] if args.refine_whole_crop else [])
+               "--scorer", args.scorer, "--coarse-search", str(args.coarse_search)] + (["--refine-whole-crop"] if args.refine_whole_crop else [])
         for flag, value in (("--checkpoint", args.checkpoint), ("--coarse-checkpoint", args.coarse_checkpoint)):
             cmd += [] if value is None else [flag, str(value)]
         subprocess.run(cmd, check=True)

@@ -105,6 +105,12 @@ def test_empty_detection_list(tmp_path):
     assert_one_line_error(estimate(tmp_path, detections=detections), "dets.json", "no detections")
 
 
+def test_counts_out_of_range(tmp_path):
+    examples = (EXAMPLE / "rgb", EXAMPLE / "models", EXAMPLE / "camera.json", EXAMPLE / "detections.json")
+    assert_one_line_error(estimate(tmp_path, *examples, "--coarse-search", "-1"), "--coarse-search must be 0 or more")
+    assert_one_line_error(estimate(tmp_path, *examples, "--hypotheses", "0"), "--hypotheses must be at least 1")
+
+
 def test_render_bad_pose_string(tmp_path):
     result = genflow("render", "--meshes", EXAMPLE / "models", "--camera", EXAMPLE / "camera.json",
                      "--obj-id", 5, "--pose", "1 2 3", "--out", tmp_path / "x.png")

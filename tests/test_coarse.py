@@ -9,10 +9,11 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from genflow_cli.coarse.estimator import CoarseEstimator
+from genflow_cli.coarse.estimator import CoarseConfig, CoarseEstimator
 from genflow_cli.coarse.gmm import gmm_rotations
 from genflow_cli.coarse.rotations import geodesic_deg, spacing_deg, super_fibonacci
 from genflow_cli.coarse.scorer import ClassicalScorer, CoarseView, Renders
+from genflow_cli.coarse.search import SearchConfig, distinct, local_search
 from genflow_cli.coarse.translation import translations_from_box
 from genflow_cli.estimate import PoseEstimator
 from genflow_cli.eval.errors import extreme_points
@@ -95,10 +96,48 @@ def test_scorer_ranks_the_true_pose_above_perturbed_ones(scene):
 def test_coarse_hypotheses_hold_a_close_one_among_the_top_n(scene):
     model, pose, rgb, _, mask = scene
     det = Detection.from_mask(mask, 1)
-    hyps = CoarseEstimator().hypotheses(rgb, K, model, det.bbox, mask)
-    assert len(hyps.poses) == 208 and np.all(np.diff(hyps.scores) <= 0)
+    hyps = CoarseEstimator(config=CoarseConfig(search=SearchConfig(rounds=0))).hypotheses(rgb, K, model, det.bbox, mask)
+    assert len(hyps.poses) == 208 and np.all(np.diff(hyps.scores) <= 0)  # the paper's 2M
     errors = rotation_error_deg(hyps.poses[:10, :3, :3], np.broadcast_to(pose[:3, :3], (10, 3, 3)))
     assert errors.min() < 25.0  # within the refiner's reach (the paper's training noise is ~25 deg)
+
+
+def test_distinct_rotations_keep_the_order_and_their_distance():
+    R = Rotation.from_euler("z", [[0], [10], [50], [55], [120]], degrees=True).as_matrix()
+    assert distinct(R, np.array([1, 0, 3, 2, 4]), 10, 30.0) == [1, 3, 4]
+    assert distinct(R, np.arange(5), 2, 30.0) == [0, 2]
+
+
+def test_local_search_climbs_to_the_peak_from_the_best_distinct_starts():
+    truth = Rotation.from_euler("xyz", [30, -50, 100], degrees=True).as_matrix()
+    rng = np.random.default_rng(0)
+    starts = Rotation.random(50, random_state=2).as_matrix()
+    poses = np.tile(np.eye(4), (50, 1, 1))
+    poses[:, :3, :3] = starts
+
+    def place(rotations):
+        out = np.tile(np.eye(4), (len(rotations), 1, 1))
+        out[:, :3, :3] = rotations
+        return out
+
+    def score(drawn):  # one peak, at the truth
+        return -rotation_error_deg(drawn[:, :3, :3], np.broadcast_to(truth, (len(drawn), 3, 3)))
+
+    config = SearchConfig(rounds=8, niches=4, samples=24)  # 24 rotations a round for 4 niches, then for 3
+    found, scores = local_search(poses, score(poses), place, score, config, rng)
+    assert len(found) == 50 + 8 * 24 and np.allclose(scores, score(found))
+    assert -score(poses).max() > 20.0 and -scores.max() < 5.0
+
+
+def test_the_search_puts_a_closer_hypothesis_first(scene):
+    model, pose, rgb, _, mask = scene
+    box = Detection.from_mask(mask, 1).bbox
+    errors = []
+    for search in (SearchConfig(rounds=0), SearchConfig()):
+        # the box only: this blob's silhouette pins its rotation less than its edges do
+        hyps = CoarseEstimator(config=CoarseConfig(search=search)).hypotheses(rgb, K, model, box)
+        errors.append(rotation_error_deg(hyps.poses[0, :3, :3], pose[:3, :3]))
+    assert errors[1] < 5.0 < 30.0 < errors[0]
 
 
 def test_estimate_from_a_detection_to_the_pose_with_depth(scene):

@@ -17,6 +17,7 @@ from genflow_cli.coarse.estimator import CoarseEstimator
 from genflow_cli.coarse.learned import LearnedScorer
 from genflow_cli.coarse.network import CoarseNet, CoarseNetConfig, load_checkpoint, read_checkpoint, save_checkpoint
 from genflow_cli.coarse.scorer import CoarseView, Renders, make_scorer
+from genflow_cli.coarse.search import SearchConfig
 from genflow_cli.errors import InputError
 from genflow_cli.geometry.se3 import rotation_error_deg
 from genflow_cli.refine.network import images_to_tensor
@@ -135,13 +136,15 @@ def test_estimator_crops_and_renders_at_the_scorers_size(data):
         crop_size = 48
 
         def score(self, view, renders):
-            seen.append((view.rgb.shape, renders.rgb.shape[1:]))
+            seen.append((view.rgb.shape, renders.rgb.shape[1:], len(renders.rgb)))
             return np.zeros(len(renders.rgb))
 
     d = data.detections[0]
     model = data.sampler.generator.objects[d.obj_index]
     hyps = CoarseEstimator(scorer=Recording()).hypotheses(d.rgb, d.K, model, d.bbox)
-    assert len(hyps.poses) == 208 and seen == [((48, 48, 3), (48, 48, 3))] * 2
+    assert {(v, r) for v, r, _ in seen} == {((48, 48, 3), (48, 48, 3))}
+    assert len(seen) == 2 + SearchConfig().rounds and [n for *_, n in seen[:2]] == [104, 104]  # the 2M, then the search
+    assert len(hyps.poses) == sum(n for *_, n in seen)
 
 
 def test_scorer_choice_and_its_errors(monkeypatch, tmp_path):

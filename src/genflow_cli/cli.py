@@ -64,21 +64,25 @@ HypothesesOpt = typer.Option(10, "--hypotheses", help="Coarse hypotheses refined
 IterationsOpt = typer.Option(5, "--iterations", help="Outer refinement iterations.")
 ScorerOpt = typer.Option("classical", "--scorer", help="Coarse scorer of the hypotheses (and of the refined ones): classical (mask, edges, colour; weights-free) or learned (the coarse model, 224 px).")
 CoarseCheckpointOpt = typer.Option(None, "--coarse-checkpoint", help="Coarse-model checkpoint for --scorer learned (default: the shipped one).")
+CoarseSearchOpt = typer.Option(8, "--coarse-search", help="Rounds of local search around the best distinct coarse hypotheses, 96 renders each (0: the paper's 2M = 208 only).")
 RefineInMaskOpt = typer.Option(True, "--refine-in-mask/--refine-whole-crop", help="Where a detection has a mask, the refiner sees the image blanked outside it (default) or the whole crop.")
 
 
-def _pose_estimator(backend: str, iterations: int, checkpoint: Optional[Path], hypotheses: int,
-                    scorer: str = "classical", coarse_checkpoint: Optional[Path] = None, refine_in_mask: bool = True):
-    from .coarse.estimator import CoarseEstimator
+def _pose_estimator(backend: str, iterations: int, checkpoint: Optional[Path], hypotheses: int, scorer: str = "classical",
+                    coarse_checkpoint: Optional[Path] = None, refine_in_mask: bool = True, coarse_search: int = 8):
+    from .coarse.estimator import CoarseConfig, CoarseEstimator
     from .coarse.scorer import make_scorer
+    from .coarse.search import SearchConfig
     from .estimate import PoseEstimator
     from .refine.refiner import make_refiner
 
     if hypotheses < 1:
         raise InputError(None, "--hypotheses must be at least 1")
+    if coarse_search < 0:
+        raise InputError(None, "--coarse-search must be 0 or more")
     if backend == "oracle":
         raise InputError(None, "the oracle backend is for `genflow refine --dataset` only")
-    coarse = CoarseEstimator(scorer=make_scorer(scorer, coarse_checkpoint))
+    coarse = CoarseEstimator(make_scorer(scorer, coarse_checkpoint), CoarseConfig(search=SearchConfig(rounds=coarse_search)))
     return PoseEstimator(coarse, make_refiner(backend, iterations, checkpoint), hypotheses, refine_in_mask)
 
 
@@ -97,6 +101,7 @@ def estimate(
     checkpoint: Optional[Path] = CheckpointOpt,
     scorer: str = ScorerOpt,
     coarse_checkpoint: Optional[Path] = CoarseCheckpointOpt,
+    coarse_search: int = CoarseSearchOpt,
     refine_in_mask: bool = RefineInMaskOpt,
     mesh_units: str = UnitsOpt,
 ) -> None:
@@ -106,7 +111,7 @@ def estimate(
     """
     from .pipeline import run_estimate
 
-    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask)
+    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask, coarse_search)
     library = MeshLibrary(meshes, mesh_units)
     jobs = prepare_jobs(images, camera, detections, library, depth)
     written = run_estimate([j for j in jobs if j.detections], library, estimator, out, viz)
@@ -179,6 +184,7 @@ def bop_csv(
     checkpoint: Optional[Path] = CheckpointOpt,
     scorer: str = ScorerOpt,
     coarse_checkpoint: Optional[Path] = CoarseCheckpointOpt,
+    coarse_search: int = CoarseSearchOpt,
     refine_in_mask: bool = RefineInMaskOpt,
 ) -> None:
     """Run over every target image of a BOP dataset and write a challenge submission CSV (resumable).
@@ -190,7 +196,7 @@ def bop_csv(
 
     bop = BopDataset(dataset_dir, split)
     name = results_filename(method, str(dataset_name or Path(dataset_dir).resolve().name), split)
-    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask)
+    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask, coarse_search)
     library = MeshLibrary(bop.models_dir())
     jobs = prepare_bop_jobs(bop, detections, library, targets, bop24, use_depth=depth)
     out = out_dir / name

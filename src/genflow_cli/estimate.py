@@ -57,7 +57,7 @@ class PoseEstimator:
             model = meshes.get(det.obj_id)
             mask = det.mask(image.shape[:2])
             masks.append(mask)
-            top = self.coarse.hypotheses(image, K, model, det.bbox, mask).top(self.hypotheses)
+            top = self.coarse.hypotheses(image, K, model, det.bbox, mask).top(self.hypotheses, self.coarse.config.distinct_deg)
             models += [model] * len(top.poses)
             starts.append(top.poses)
             owners += [i] * len(top.poses)

@@ -2,7 +2,8 @@
 
     M rotations (super-Fibonacci) ─► translation from the box ─► render in the box's crop ─► score
     top k ─► M more rotations from the GMM around them ─► translation, render, score
-    all 2M by score ─► the top n go to the refiner
+    best distinct rotations ─► local search (search.py; beyond the paper) ─► all by score ─► the top n
+    go to the refiner
 
 Every hypothesis of a detection is rendered in one batch, in one crop around the detection's box, and
 scored in one call. The crop is the scorer's `crop_size` where it has one (the learned model's
@@ -23,6 +24,7 @@ from .proxy import coarse_proxy
 from .gmm import K_DEFAULT, gmm_rotations
 from .rotations import M_DEFAULT, spacing_deg, super_fibonacci
 from .scorer import ClassicalScorer, CoarseView, Renders, Scorer
+from .search import SearchConfig, distinct, local_search
 from .translation import translations_from_box
 
 HYPOTHESES = 10  # the paper's n
@@ -38,6 +40,8 @@ class CoarseConfig:
     sigma_fraction: float = SIGMA_FRACTION
     gmm: bool = True  # False: score the M grid rotations only (the paper's naive sampling)
     crop_size: int = CROP_SIZE
+    search: SearchConfig = SearchConfig()
+    distinct_deg: float = 30.0  # the n hypotheses for the refiner are this far apart (Hypotheses.top)
     seed: int = 0
 
 
@@ -48,8 +52,12 @@ class Hypotheses:
     poses: np.ndarray  # (H, 4, 4)
     scores: np.ndarray  # (H,)
 
-    def top(self, n: int) -> "Hypotheses":
-        return Hypotheses(self.poses[:n], self.scores[:n])
+    def top(self, n: int, separation_deg: float = 0.0) -> "Hypotheses":
+        """The best n, each at least `separation_deg` from the better ones kept while there are such,
+        then the next best: the refiner gets distinct starts, not n copies of one peak."""
+        keep = distinct(self.poses[:, :3, :3], np.arange(len(self.poses)), n, separation_deg)
+        keep = sorted(keep + [i for i in range(len(self.poses)) if i not in keep][: n - len(keep)])
+        return Hypotheses(self.poses[keep], self.scores[keep])
 
 
 @dataclass
@@ -69,16 +77,20 @@ class CoarseEstimator:
         return CoarseView(crop.apply(image), mask_crop), crop.K(K)
 
     def hypotheses(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None = None) -> Hypotheses:
-        """All 2M (or M without the GMM) hypotheses for a detection (box, optional full-image mask)."""
+        """All hypotheses for a detection (box, optional full-image mask): 2M (M without the GMM) and
+        those of the local search."""
         c = self.config
+        rng = np.random.default_rng(c.seed)
         view, K_crop = self._view(image, K, bbox_xywh, mask)
         poses = self._poses(model, self.grid, bbox_xywh, K)
         scores = self._score(view, model, poses, K_crop)
         if c.gmm:
             best = np.argsort(-scores, kind="stable")[: c.top_k]
-            sampled = gmm_rotations(poses[best, :3, :3], c.rotations, self.sigma_deg, np.random.default_rng(c.seed))
+            sampled = gmm_rotations(poses[best, :3, :3], c.rotations, self.sigma_deg, rng)
             more = self._poses(model, sampled, bbox_xywh, K)
             poses, scores = np.concatenate([poses, more]), np.concatenate([scores, self._score(view, model, more, K_crop)])
+        poses, scores = local_search(poses, scores, lambda rotations: self._poses(model, rotations, bbox_xywh, K),
+                                     lambda drawn: self._score(view, model, drawn, K_crop), c.search, rng)
         order = np.argsort(-scores, kind="stable")
         return Hypotheses(poses[order], scores[order])
 

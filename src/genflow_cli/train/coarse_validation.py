@@ -2,7 +2,8 @@
 
 Each validation detection goes through `CoarseEstimator` with the model as its scorer, as at test
 time (M grid rotations, GMM resampling around the best k, 2M hypotheses at box translations; the
-box only, no mask). Scores:
+box only, no mask), without the local search: that would climb whatever the model scores high, and
+take four times as long. Scores:
   top1      share of detections whose best hypothesis is within TOP_ROT_DEG and TOP_TRANS_DIAMETERS
             of the truth;
   top10     share with such a hypothesis among the best 10 (what multi-hypothesis refinement gets);
@@ -19,9 +20,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..coarse.estimator import CoarseEstimator
+from ..coarse.estimator import CoarseConfig, CoarseEstimator
 from ..coarse.learned import LearnedScorer
 from ..coarse.network import CoarseNet
+from ..coarse.search import SearchConfig
 from ..geometry.se3 import rotation_error_deg
 from ..refine.network import images_to_tensor
 from .coarse_data import CoarseValidationSet
@@ -54,7 +56,7 @@ def pair_scores(net: CoarseNet, data: CoarseValidationSet, device) -> dict[str, 
 def validate_coarse(net: CoarseNet, data: CoarseValidationSet, device="cpu") -> dict[str, float]:
     was_training = net.training
     net.eval()
-    estimator = CoarseEstimator(scorer=LearnedScorer(net, device))
+    estimator = CoarseEstimator(LearnedScorer(net, device), CoarseConfig(search=SearchConfig(rounds=0)))
     top1, top10, rot, ranks = [], [], [], []
     for d in data.detections:
         model = data.sampler.generator.objects[d.obj_index]
