@@ -12,6 +12,7 @@ box-derived translation within 0.1 d, each alone; AR_MSSD and AR_MSPD of the top
     .venv/bin/python benchmarks/coarse_benchmark.py                 # boxes only
     .venv/bin/python benchmarks/coarse_benchmark.py --masks         # boxes and visible masks
     .venv/bin/python benchmarks/coarse_benchmark.py --variants gmm grid576 mask+edges --masks
+    .venv/bin/python benchmarks/coarse_benchmark.py --masks --variants default --seed 1   # other random draws
 "default" is the estimator's defaults: GMM sampling (2 x 104) and the local search; "gmm", "grid*" are
 the paper's sampling alone (no search), "search*" the default with that many rounds; all of these use
 the default scorer. The others name the cues the scorer weighs (with the default sampling and search);
@@ -24,7 +25,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -163,6 +164,7 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", default=["default", "gmm", "grid576"], choices=sorted(VARIANTS))
     parser.add_argument("--limit", type=int, default=None, help="only the first N instances")
     parser.add_argument("--coarse-checkpoint", type=Path, default=None, help="coarse model for the learned variant")
+    parser.add_argument("--seed", type=int, default=0, help="the random draws of the GMM and the search")
     args = parser.parse_args()
     dataset = BopDataset(args.dataset)
     meshes = MeshLibrary(dataset.models_dir())
@@ -174,6 +176,7 @@ def main() -> None:
         table.add_column(col, justify="right")
     for name in args.variants:
         config, weights = VARIANTS[name]
+        config = replace(config, seed=args.seed)
         if weights in ("learned", "learned+mask"):
             scorer = make_scorer("learned", args.coarse_checkpoint)
             scorer = scorer if weights == "learned" else LearnedAndMask(scorer)
