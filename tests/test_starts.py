@@ -13,7 +13,7 @@ from genflow_cli.io.bop import read_camera, read_scene_gt
 from genflow_cli.io.images import read_rgb
 from genflow_cli.io.meshes import MeshLibrary
 from genflow_cli.refine.backend import FlowEstimate
-from genflow_cli.refine.refiner import Refiner
+from genflow_cli.refine.refiner import RefineResult, Refiner
 from genflow_cli.refine.starts import START_ANGLE_DEG, START_DEPTH_MM, MultiStartRefiner, start_offsets, start_poses
 from cli_helpers import genflow
 
@@ -79,6 +79,35 @@ def test_each_pose_keeps_the_start_that_fits_best():
         assert rotation_error_deg(pose[:3, :3], true[:3, :3]) < 0.1
         assert np.linalg.norm(pose[:3, 3] - true[:3, 3]) < 0.5
     assert len(result.status) == len(result.scores) == len(result.certainty) == 2
+
+
+class FixedFits:
+    """An inner refiner that leaves every start where it is and rates them as told: the pick among
+    the starts is then down to their fits and the prior against moving far."""
+
+    backend = None
+
+    def __init__(self, fits):
+        self.fits = np.asarray(fits, np.float64)
+
+    def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False):
+        fits = np.tile(self.fits, len(poses) // len(self.fits))
+        return RefineResult(poses, fits, ["ok"] * len(poses), np.zeros(len(poses)), fits, np.zeros(len(poses)))
+
+
+class Round:
+    def __init__(self, diameter):
+        self.diameter = diameter
+
+
+def test_a_start_that_moved_far_must_fit_better_by_the_move_prior():
+    # start 8 is 40 mm nearer the camera and fits 0.1 better than the pose itself (start 0)
+    fits = [0.5, 0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 0.6]
+    refiner = MultiStartRefiner(FixedFits(fits), starts=9)
+    pose = a_pose()
+    for diameter, kept in ((200.0, 8), (50.0, 0)):  # 0.3 (40 / d)^2 = 0.012 or 0.192
+        result = refiner.refine(None, None, [Round(diameter)], pose[None])
+        np.testing.assert_allclose(result.poses[0], start_poses(pose, 9)[kept])
 
 
 def test_starts_below_one_are_an_input_error(tmp_path):

@@ -5,8 +5,8 @@
     best distinct rotations ─► local search (search.py; beyond the paper) ─► all by score ─► the top n
     go to the refiner
 
-Every hypothesis of a detection is rendered in one batch, in one crop around the detection's box, and
-scored in one call. The crop is the scorer's `crop_size` where it has one (the learned model's
+Each step's hypotheses (the M, the GMM's M, each round of the search) are rendered in one batch, in
+one crop around the detection's box, and scored in one call. The crop is the scorer's `crop_size` where it has one (the learned model's
 training size, 224), else the config's.
 """
 
