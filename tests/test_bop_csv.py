@@ -13,7 +13,7 @@ from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.detections import Detection, write_detections
 from genflow_cli.io.results import read_results
 
-FAST = ["--hypotheses", "1", "--iterations", "1"]
+FAST = ["--hypotheses", "1", "--iterations", "1", "--coarse-search", "0"]  # these tests are about the files
 
 
 @pytest.fixture(scope="module")

@@ -178,7 +178,8 @@ def test_train_command_resumes_and_its_checkpoint_scores_in_estimate(tmp_path):
 
     result = genflow("estimate", EXAMPLE / "rgb", "--meshes", EXAMPLE / "models", "--camera", EXAMPLE / "camera.json",
                      "--detections", EXAMPLE / "detections.json", "--out", tmp_path / "poses.csv", "--hypotheses", "1",
-                     "--iterations", "1", "--backend", "classical", "--scorer", "learned", "--coarse-checkpoint", out)
+                     "--iterations", "1", "--backend", "classical", "--scorer", "learned", "--coarse-checkpoint", out,
+                     "--coarse-search", "1")
     assert result.returncode == 0, result.stderr
 
 
