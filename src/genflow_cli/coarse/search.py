@@ -22,7 +22,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..geometry.se3 import rotation_error_deg
+from .rotations import geodesic_deg
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,7 @@ def distinct(rotations: np.ndarray, order: np.ndarray, count: int, separation_de
     `separation_deg` from every one taken before it."""
     taken: list[int] = []
     for i in order:
-        if not taken or rotation_error_deg(rotations[taken], rotations[i][None]).min() >= separation_deg:
+        if not taken or geodesic_deg(rotations[taken], rotations[i][None]).min() >= separation_deg:
             taken.append(int(i))
             if len(taken) == count:
                 break
