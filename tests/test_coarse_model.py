@@ -176,6 +176,12 @@ def test_train_command_resumes_and_its_checkpoint_scores_in_estimate(tmp_path):
     steps = [json.loads(line)["step"] for line in (tmp_path / "c.log.jsonl").read_text().splitlines()]
     assert steps[-1] == 3
 
+    smaller = tmp_path / "s.pt"  # a checkpoint fine-tuned at another crop size keeps its network, takes the new size
+    result = genflow("train", "coarse", "--out", smaller, "--from", out, *TRAIN[2:-4], "--steps", "1", "--input-size", "32")
+    assert result.returncode == 0, result.stderr
+    tuned = read_checkpoint(smaller)
+    assert tuned["config"] == {**second["config"], "input_size": 32} and tuned["steps_before"] == 3
+
     result = genflow("estimate", EXAMPLE / "rgb", "--meshes", EXAMPLE / "models", "--camera", EXAMPLE / "camera.json",
                      "--detections", EXAMPLE / "detections.json", "--out", tmp_path / "poses.csv", "--hypotheses", "1",
                      "--iterations", "1", "--backend", "classical", "--scorer", "learned", "--coarse-checkpoint", out,

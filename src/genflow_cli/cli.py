@@ -324,7 +324,7 @@ def train_coarse_command(
     hypotheses: int = typer.Option(4, "--hypotheses", help="Labelled hypotheses per detection (half positive)."),
     lr: float = typer.Option(3e-4, "--lr", help="Peak learning rate (AdamW)."),
     blocks: int = typer.Option(16, "--blocks", help="EfficientNet-Lite0 blocks kept (16: all, the paper-size model; fewer: faster on CPUs)."),
-    input_size: int = typer.Option(224, "--input-size", help="Crop and render side in pixels (224: the paper's)."),
+    input_size: Optional[int] = typer.Option(None, "--input-size", help="Crop and render side in pixels (default 224, the paper's; with --from, the checkpoint's)."),
     resume: bool = typer.Option(False, "--resume", help="Go on from NAME.train.pt."),
     start_from: Optional[Path] = typer.Option(None, "--from", help="Start from this coarse checkpoint instead of ImageNet."),
     device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),

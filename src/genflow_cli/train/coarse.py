@@ -9,7 +9,7 @@ is what `--scorer learned --coarse-checkpoint` loads, coarse.train.pt adds the o
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch.nn.functional as F
@@ -33,7 +33,7 @@ class CoarseTrainConfig:
     warmup: int = 200
     decay_fraction: float = 0.2
     blocks: int = ALL_BLOCKS  # network size for a new run (a resumed one keeps its own)
-    input_size: int = 224
+    input_size: int | None = None  # 224 for a new run; with start_from, the checkpoint's unless given
     objects: int = 256
     seed: int = 0
     workers: int = 1
@@ -49,7 +49,7 @@ def train_coarse(out: Path, config: CoarseTrainConfig, resume: bool = False, dev
     start from instead of ImageNet, with a fresh optimizer and step 0."""
     if not 1 <= config.blocks <= ALL_BLOCKS:
         raise InputError(None, f"--blocks must be 1 .. {ALL_BLOCKS}")
-    if config.input_size < 32 or config.input_size % 32:
+    if config.input_size is not None and (config.input_size < 32 or config.input_size % 32):
         raise InputError(None, "--input-size must be a multiple of 32 (Lite0's stride)")
     if config.hypotheses < 2:
         raise InputError(None, "--hypotheses must be at least 2 (a positive and a negative)")
@@ -62,8 +62,11 @@ class _CoarseRun(TrainingRun):
     def __init__(self, out: Path, config: CoarseTrainConfig, resume: bool, place: Distributed, console: Console,
                  start_from: Path | None = None):
         super().__init__(out, config, place, console)
-        self.start(CoarseNet, read_checkpoint, CoarseNetConfig(blocks=config.blocks, input_size=config.input_size),
+        self.start(CoarseNet, read_checkpoint, CoarseNetConfig(blocks=config.blocks, input_size=config.input_size or 224),
                    resume, start_from)
+        if start_from is not None and not resume and config.input_size:
+            # the network pools its features: a checkpoint fine-tunes at another crop size as it is
+            self.net.config = replace(self.net.config, input_size=config.input_size)
         self.validation = (CoarseValidationSet.make(config.val_size, self.net.config.input_size, config.seed,
                                                     config.hypotheses) if place.main else None)
 
