@@ -16,8 +16,9 @@ box-derived translation within 0.1 d, each alone; AR_MSSD and AR_MSPD of the top
 "default" is the estimator's defaults: GMM sampling (2 x 104) and the local search; "gmm", "grid*" are
 the paper's sampling alone (no search), "search*" the default with that many rounds; all of these use
 the default scorer. The others name the cues the scorer weighs (with the default sampling and search);
-"learned" is the coarse model (`--coarse-checkpoint`, default: the shipped one), GMM sampling;
-"learned+mask" averages its probability with the mask's IoU.
+"learned" is the coarse model (`--coarse-checkpoint`, default: the shipped one) with the default
+sampling and search, "learned-gmm" the same without the search; "learned+mask" averages its
+probability with the mask's IoU ("-gmm": without the search).
 """
 
 from __future__ import annotations
@@ -70,7 +71,9 @@ VARIANTS = {  # (config, scorer weights with a mask, scorer weights with a box o
     "edges+colour": (CoarseConfig(), {"edges": 1.0, "colour": 0.5}),
     "colour": (CoarseConfig(), {"colour": 1.0}),
     "learned": (CoarseConfig(), "learned"),
+    "learned-gmm": (CoarseConfig(search=PAPER), "learned"),
     "learned+mask": (CoarseConfig(), "learned+mask"),
+    "learned+mask-gmm": (CoarseConfig(search=PAPER), "learned+mask"),
 }
 
 

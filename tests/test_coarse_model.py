@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from scipy.spatial.transform import Rotation
 
 from cli_helpers import assert_one_line_error, genflow
 from genflow_cli.coarse.estimator import CoarseEstimator
@@ -189,13 +190,28 @@ def test_train_command_resumes_and_its_checkpoint_scores_in_estimate(tmp_path):
     assert result.returncode == 0, result.stderr
 
 
-def test_scorer_learned_without_a_checkpoint_is_one_line(tmp_path):
+def test_scorer_learned_with_a_missing_checkpoint_is_one_line(tmp_path):
+    result = genflow("estimate", EXAMPLE / "rgb", "--meshes", EXAMPLE / "models", "--camera", EXAMPLE / "camera.json",
+                     "--detections", EXAMPLE / "detections.json", "--out", tmp_path / "poses.csv", "--scorer", "learned",
+                     "--coarse-checkpoint", tmp_path / "none.pt")
+    assert_one_line_error(result, "none.pt", "no such coarse model checkpoint")
+
+
+def test_the_shipped_model_ranks_the_truth_above_other_viewpoints():
+    """On held-out synthetic detections (objects it never saw), the shipped model scores the true rotation at the
+    box's translation above most random viewpoints at theirs: what the coarse stage asks of it."""
     from genflow_cli.coarse.learned import DEFAULT_CHECKPOINT
 
-    def estimate(*extra):
-        return genflow("estimate", EXAMPLE / "rgb", "--meshes", EXAMPLE / "models", "--camera", EXAMPLE / "camera.json",
-                       "--detections", EXAMPLE / "detections.json", "--out", tmp_path / "poses.csv", "--scorer", "learned", *extra)
-
-    assert_one_line_error(estimate("--coarse-checkpoint", tmp_path / "none.pt"), "none.pt", "no such coarse model checkpoint")
-    if not DEFAULT_CHECKPOINT.is_file():  # until one ships
-        assert_one_line_error(estimate(), "coarse.pt", "no trained coarse model is installed")
+    assert DEFAULT_CHECKPOINT.is_file() and DEFAULT_CHECKPOINT.stat().st_size < 30e6
+    scorer = LearnedScorer()
+    data = CoarseValidationSet.make(4, scorer.crop_size, seed=7, hypotheses=2)
+    estimator, rng = CoarseEstimator(scorer), np.random.default_rng(0)
+    beaten = []
+    for d in data.detections:
+        model = data.sampler.generator.objects[d.obj_index]
+        rotations = np.concatenate([d.pose_gt[None, :3, :3], Rotation.random(48, random_state=rng).as_matrix()])
+        poses = np.tile(np.eye(4), (len(rotations), 1, 1))
+        poses[:, :3, :3], poses[:, :3, 3] = rotations, data.sampler.box_translations(d, rotations)
+        scores = estimator.score_poses(d.rgb, d.K, model, d.bbox, None, poses)
+        beaten.append(np.mean(scores[0] > scores[1:]))
+    assert np.mean(beaten) > 0.9, beaten  # the shipped model: 0.99; ImageNet weights alone: 0.32
