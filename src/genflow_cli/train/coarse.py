@@ -62,7 +62,7 @@ class _CoarseRun(TrainingRun):
     def __init__(self, out: Path, config: CoarseTrainConfig, resume: bool, place: Distributed, console: Console,
                  start_from: Path | None = None):
         super().__init__(out, config, place, console)
-        self.start(CoarseNet, read_checkpoint, CoarseNetConfig(blocks=config.blocks, input_size=config.input_size or 224),
+        self.start(CoarseNet, read_checkpoint, CoarseNetConfig(blocks=config.blocks, input_size=config.input_size or CoarseNetConfig.input_size),
                    resume, start_from)
         if start_from is not None and not resume and config.input_size:
             # the network pools its features: a checkpoint fine-tunes at another crop size as it is
