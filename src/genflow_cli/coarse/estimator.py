@@ -7,7 +7,7 @@
 
 Each step's hypotheses (the M, the GMM's M, each round of the search) are rendered in one batch, in
 one crop around the detection's box, and scored in one call. The crop is the scorer's `crop_size`
-where it has one (the learned model's training size, 224), else the config's.
+where it has one (the size the learned model was trained at), else the config's.
 """
 
 from __future__ import annotations
