@@ -7,7 +7,7 @@ TORCH ?= torch==2.13.0
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.genflow-installed
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench assets clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -34,6 +34,11 @@ test: setup
 
 bench: setup
 	$(BIN)/python benchmarks/table.py
+
+# Real photographs, material textures and household meshes for training (Debian packages, as root;
+# into $GENFLOW_ASSETS or ~/.cache/genflow/assets). Training uses them when present; nothing else needs them.
+assets: setup
+	$(BIN)/python scripts/collect_assets.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -294,6 +294,7 @@ def train_refiner_command(
     device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
     workers: int = typer.Option(1, "--workers", help="Processes making samples."),
     objects: int = typer.Option(256, "--objects", help="Procedural training objects."),
+    without: str = typer.Option("", "--without", help="World features to leave out of the training samples, comma-separated: photos, meshes, lighting, camera, clutter, grey-cad (photos and meshes need `make assets`)."),
     seed: int = typer.Option(0, "--seed"),
     val_every: int = typer.Option(500, "--val-every", help="Steps between validations (and checkpoints)."),
     val_size: int = typer.Option(32, "--val-size", help="Validation samples (held-out procedural objects)."),
@@ -304,11 +305,13 @@ def train_refiner_command(
 
     Example: genflow train refiner --out out/genflow.pt --steps 20000
     """
+    from .synth.world import World
     from .train.refiner import TrainConfig, train_refiner
 
     if min(steps, batch, val_size, val_every, checkpoint_every) < 1 or workers < 0:
         raise InputError(None, "--steps, --batch, --val-size, --val-every and --checkpoint-every must be at least 1, --workers at least 0")
-    config = TrainConfig(steps=steps, batch=batch, lr=lr, preset=preset, objects=objects, seed=seed, workers=workers,
+    World.without(without)  # a bad name is one line before anything starts
+    config = TrainConfig(steps=steps, batch=batch, lr=lr, preset=preset, objects=objects, seed=seed, without=without, workers=workers,
                          val_every=val_every, val_size=val_size, checkpoint_every=checkpoint_every, pose_start=pose_start)
     if resume and start_from is not None:
         raise InputError(start_from, "--from starts a new run; --resume goes on with one: give one of them")
@@ -330,6 +333,7 @@ def train_coarse_command(
     device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
     workers: int = typer.Option(1, "--workers", help="Processes making samples."),
     objects: int = typer.Option(256, "--objects", help="Procedural training objects."),
+    without: str = typer.Option("", "--without", help="World features to leave out of the training samples, comma-separated: photos, meshes, lighting, camera, clutter, grey-cad (photos and meshes need `make assets`)."),
     seed: int = typer.Option(0, "--seed"),
     val_every: int = typer.Option(500, "--val-every", help="Steps between validations (and checkpoints)."),
     val_size: int = typer.Option(16, "--val-size", help="Validation detections (held-out procedural objects), each ranked over its 2M hypotheses."),
@@ -339,14 +343,16 @@ def train_coarse_command(
 
     Example: genflow train coarse --out out/coarse.pt --steps 20000
     """
+    from .synth.world import World
     from .train.coarse import CoarseTrainConfig, train_coarse
 
     if min(steps, batch, val_size, val_every, checkpoint_every) < 1 or workers < 0:
         raise InputError(None, "--steps, --batch, --val-size, --val-every and --checkpoint-every must be at least 1, --workers at least 0")
     if resume and start_from is not None:
         raise InputError(start_from, "--from starts a new run; --resume goes on with one: give one of them")
+    World.without(without)
     config = CoarseTrainConfig(steps=steps, batch=batch, hypotheses=hypotheses, lr=lr, blocks=blocks, input_size=input_size,
-                               objects=objects, seed=seed, workers=workers, val_every=val_every, val_size=val_size,
+                               objects=objects, seed=seed, without=without, workers=workers, val_every=val_every, val_size=val_size,
                                checkpoint_every=checkpoint_every)
     scores = train_coarse(out, config, resume=resume, device=device, console=stderr, start_from=start_from)
     typer.echo(f"wrote {out}: " + "  ".join(f"{k} {v:.3f}" for k, v in scores.items()))

@@ -69,6 +69,125 @@ void main() {
 """
 
 
+PHOTO_VERTEX_SHADER = """
+#version 330
+uniform mat4 mv;
+uniform mat4 proj;
+uniform mat4 light_proj;  // camera frame -> the shadow map's clip space
+in vec3 in_pos;
+in vec3 in_normal;
+in vec3 in_color;
+in vec2 in_uv;
+out vec3 v_pos;
+out vec3 v_normal;
+out vec3 v_color;
+out vec2 v_uv;
+out vec4 v_shadow;
+void main() {
+    vec4 p = mv * vec4(in_pos, 1.0);
+    v_pos = p.xyz;
+    v_normal = mat3(mv) * in_normal;
+    v_color = in_color;
+    v_uv = vec2(in_uv.x, 1.0 - in_uv.y);
+    v_shadow = light_proj * p;
+    gl_Position = proj * p;
+}
+"""
+
+# Per-fragment Blinn-Phong with the width of a GGX lobe of the material's roughness, energy-normalised;
+# metals tint their highlight with the albedo and have no diffuse part. The first light casts shadows
+# (a shadow map, 3 x 3 percentage-closer filtering).
+PHOTO_FRAGMENT_SHADER = """
+#version 330
+const int MAX_LIGHTS = 3;
+uniform bool textured;
+uniform sampler2D tex;
+uniform float instance_id;
+uniform int n_lights;
+uniform vec3 light_dirs[MAX_LIGHTS];    // where each light travels, camera frame, unit
+uniform vec3 light_colors[MAX_LIGHTS];  // colour times intensity
+uniform vec3 ambient;
+uniform float roughness;
+uniform float metalness;
+uniform bool shadows;
+uniform sampler2D shadow_map;
+uniform float shadow_bias;
+in vec3 v_pos;
+in vec3 v_normal;
+in vec3 v_color;
+in vec2 v_uv;
+in vec4 v_shadow;
+layout(location = 0) out vec4 out_color;
+layout(location = 1) out vec2 out_z_id;
+float lit_fraction() {
+    vec3 s = v_shadow.xyz / v_shadow.w * 0.5 + 0.5;
+    if (s.x < 0.0 || s.x > 1.0 || s.y < 0.0 || s.y > 1.0) return 1.0;
+    float z = min(s.z, 1.0) - shadow_bias;  // beyond the casters' range: still behind them
+    vec2 texel = 1.0 / vec2(textureSize(shadow_map, 0));
+    float sum = 0.0;
+    for (int dx = -1; dx <= 1; ++dx)
+        for (int dy = -1; dy <= 1; ++dy)
+            sum += z > texture(shadow_map, s.xy + vec2(dx, dy) * texel).r ? 0.0 : 1.0;
+    return sum / 9.0;
+}
+void main() {
+    vec3 albedo = textured ? texture(tex, v_uv).rgb : v_color;
+    vec3 n = normalize(v_normal);
+    vec3 view = normalize(-v_pos);
+    if (dot(n, view) < 0.0) n = -n;  // two-sided, as the plain shader
+    float a = max(roughness * roughness, 0.02);
+    float shininess = min(2.0 / (a * a) - 2.0, 4000.0);
+    vec3 f0 = mix(vec3(0.04), albedo, metalness);
+    vec3 color = ambient * albedo * (1.0 - 0.5 * metalness);
+    for (int i = 0; i < n_lights; ++i) {
+        vec3 l = -light_dirs[i];
+        float lambert = max(dot(n, l), 0.0);
+        if (lambert <= 0.0) continue;
+        float visible = (i == 0 && shadows) ? lit_fraction() : 1.0;
+        float highlight = pow(max(dot(n, normalize(l + view)), 0.0), shininess) * (shininess + 8.0) / 8.0;
+        color += visible * lambert * light_colors[i] * (albedo * (1.0 - metalness) + f0 * highlight);
+    }
+    out_color = vec4(color, 1.0);
+    out_z_id = vec2(v_pos.z, instance_id);
+}
+"""
+
+SHADOW_VERTEX_SHADER = """
+#version 330
+uniform mat4 mvp;
+in vec3 in_pos;
+void main() { gl_Position = mvp * vec4(in_pos, 1.0); }
+"""
+
+SHADOW_FRAGMENT_SHADER = """
+#version 330
+void main() {}
+"""
+
+SHADOW_MAP_SIZE = 1024
+MAX_LIGHTS = 3
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """Photo-like light for `Renderer.render_scene`: one to MAX_LIGHTS directional lights (the first
+    casts shadows where `shadows`), each with a colour times intensity, and a coloured ambient.
+    Directions are where the light travels, in the camera frame."""
+
+    directions: tuple[tuple[float, float, float], ...]
+    colors: tuple[tuple[float, float, float], ...]
+    ambient: tuple[float, float, float] = (0.3, 0.3, 0.3)
+    shadows: bool = True
+
+
+@dataclass(frozen=True)
+class Material:
+    """Surface response under `Lighting`: roughness in (0, 1] (small = sharp highlights), metalness in [0, 1]."""
+
+    roughness: float = 0.6
+    metalness: float = 0.0
+
+
 @dataclass(frozen=True)
 class Light:
     """Ambient + Lambert lighting; `direction` is where the light travels, in the camera frame."""
@@ -144,14 +263,21 @@ class _GpuMesh:
     """A model's buffers on the GPU and its bounding sphere, tied to the model by a weak reference."""
 
     model: weakref.ref
-    vao: moderngl.VertexArray
+    vaos: dict  # program's glo -> its VertexArray over the same buffers (one per shader program)
     buffers: tuple
+    layout: list  # vertex_array content: [(vbo, format, *attribute names)]
     texture: moderngl.Texture | None
     center: np.ndarray  # (3,) mm, model frame
     radius: float
 
+    def vao(self, ctx: moderngl.Context, program: moderngl.Program) -> moderngl.VertexArray:
+        if program.glo not in self.vaos:  # attributes a program does not use are skipped
+            self.vaos[program.glo] = ctx.vertex_array(program, self.layout, self.buffers[1], index_element_size=4,
+                                                      skip_errors=True)
+        return self.vaos[program.glo]
+
     def release(self) -> None:
-        for obj in (self.vao, *self.buffers, self.texture):
+        for obj in (*self.vaos.values(), *self.buffers, self.texture):
             if obj is not None:
                 obj.release()
 
@@ -184,6 +310,8 @@ class Renderer:
         self.gl_renderer = self.ctx.info["GL_RENDERER"]
         self.max_size = min(self.ctx.info["GL_MAX_TEXTURE_SIZE"], self.ctx.info["GL_MAX_RENDERBUFFER_SIZE"])
         self.program = self.ctx.program(vertex_shader=VERTEX_SHADER, fragment_shader=FRAGMENT_SHADER)
+        self._photo: tuple[moderngl.Program, moderngl.Program, moderngl.Framebuffer] | None = None  # made on first use
+        self._shadow_bias = 0.0  # set by each shadow pass, in shadow-map depth units
         self.n_uploads = 0  # meshes uploaded so far: tests check that a model is uploaded once
         self._meshes: dict[int, _GpuMesh] = {}
         self._fbos: dict[tuple[int, int], tuple[moderngl.Framebuffer, int]] = {}
@@ -215,11 +343,10 @@ class Renderer:
         vbo = self.ctx.buffer(data.tobytes())
         ibo = self.ctx.buffer(faces.astype(np.int32).tobytes())
         layout = " ".join(f"{a.shape[1]}f" for a in attributes)
-        vao = self.ctx.vertex_array(self.program, [(vbo, layout, *names)], ibo, index_element_size=4)
         lo, hi = model.vertices.min(0), model.vertices.max(0)
         center = (lo + hi) / 2.0
         radius = float(np.linalg.norm(model.vertices - center, axis=1).max())
-        gpu = _GpuMesh(weakref.ref(model), vao, (vbo, ibo), texture, center.astype(np.float64), radius)
+        gpu = _GpuMesh(weakref.ref(model), {}, (vbo, ibo), [(vbo, layout, *names)], texture, center.astype(np.float64), radius)
         self._meshes[id(model)] = gpu
         self.n_uploads += 1
         return gpu
@@ -261,15 +388,77 @@ class Renderer:
         self.program["ambient"].value = float(light.ambient)
         self.program["diffuse"].value = float(light.diffuse)
 
-    def _draw(self, gpu: _GpuMesh, pose: np.ndarray, proj: np.ndarray, instance_id: int = 1) -> None:
-        self.program["mv"].write(np.ascontiguousarray(pose.T, np.float32))
-        self.program["proj"].write(np.ascontiguousarray(proj.T, np.float32))
-        self.program["instance_id"].value = float(instance_id)
-        self.program["textured"].value = gpu.texture is not None
+    def _draw(self, gpu: _GpuMesh, pose: np.ndarray, proj: np.ndarray, instance_id: int = 1,
+              program: moderngl.Program | None = None) -> None:
+        program = program or self.program
+        program["mv"].write(np.ascontiguousarray(pose.T, np.float32))
+        program["proj"].write(np.ascontiguousarray(proj.T, np.float32))
+        program["instance_id"].value = float(instance_id)
+        program["textured"].value = gpu.texture is not None
         if gpu.texture is not None:
             gpu.texture.use(0)
-            self.program["tex"].value = 0
-        gpu.vao.render(moderngl.TRIANGLES)
+            program["tex"].value = 0
+        gpu.vao(self.ctx, program).render(moderngl.TRIANGLES)
+
+    def _photo_programs(self) -> tuple[moderngl.Program, moderngl.Program, moderngl.Framebuffer]:
+        """(lit program, shadow-depth program, shadow framebuffer), made on first use."""
+        if self._photo is None:
+            lit = self.ctx.program(vertex_shader=PHOTO_VERTEX_SHADER, fragment_shader=PHOTO_FRAGMENT_SHADER)
+            depth = self.ctx.program(vertex_shader=SHADOW_VERTEX_SHADER, fragment_shader=SHADOW_FRAGMENT_SHADER)
+            shadow_map = self.ctx.depth_texture((SHADOW_MAP_SIZE, SHADOW_MAP_SIZE))
+            shadow_map.compare_func = ""  # read raw depths; the shader compares them itself
+            shadow_map.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            shadow_map.repeat_x = shadow_map.repeat_y = False
+            self._photo = (lit, depth, self.ctx.framebuffer(depth_attachment=shadow_map))
+        return self._photo
+
+    def _shadow_pass(self, gpus, poses: np.ndarray, casters: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """Draw the casters' depth as seen along `direction` (camera frame) into the shadow map;
+        returns the (4, 4) camera-frame -> shadow clip transform. An orthographic light fitted
+        around the casters' bounding spheres: a directional light's shadows."""
+        _, depth_program, fbo = self._photo_programs()
+        d = direction / np.linalg.norm(direction)
+        helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        u = np.cross(d, helper)
+        u /= np.linalg.norm(u)
+        basis = np.stack([u, np.cross(d, u), d])
+        centers = np.array([basis @ (p[:3, :3] @ g.center + p[:3, 3]) for g, p in zip(gpus, poses)])[casters]
+        radii = np.array([SPHERE_MARGIN * g.radius for g in gpus])[casters]
+        lo, hi = (centers - radii[:, None]).min(0), (centers + radii[:, None]).max(0)
+        half = max(float((hi[:2] - lo[:2]).max()) / 2, 1e-3)
+        mid = (lo + hi) / 2
+        depth_span = max(float(hi[2] - lo[2]), 1e-3)
+        scale = np.diag([1 / half, 1 / half, 2 / depth_span, 1.0])
+        shift = np.eye(4)
+        shift[:3, 3] = [-mid[0], -mid[1], -lo[2] - depth_span / 2]
+        rotate = np.eye(4)
+        rotate[:3, :3] = basis
+        light_proj = scale @ shift @ rotate
+        fbo.use()
+        fbo.clear(depth=1.0)
+        self.ctx.viewport = (0, 0, SHADOW_MAP_SIZE, SHADOW_MAP_SIZE)
+        for index in np.flatnonzero(casters):
+            depth_program["mvp"].write(np.ascontiguousarray((light_proj @ poses[index]).T, np.float32))
+            gpus[index].vao(self.ctx, depth_program).render(moderngl.TRIANGLES)
+        self._shadow_bias = 2.0 * max(2.0, 0.004 * depth_span) / depth_span  # depth units for a few mm
+        return light_proj
+
+    def _set_lighting(self, program: moderngl.Program, lighting: Lighting, light_proj: np.ndarray | None) -> None:
+        n = min(len(lighting.directions), MAX_LIGHTS)
+        if n < 1 or len(lighting.colors) < n:
+            raise ValueError("Lighting needs one to three directions, each with a colour")
+        directions = [np.asarray(d, np.float64) / np.linalg.norm(d) for d in lighting.directions[:n]]
+        pad = [(0.0, 0.0, 1.0)] * (MAX_LIGHTS - n)
+        program["n_lights"].value = n
+        program["light_dirs"].value = [tuple(float(v) for v in d) for d in directions] + pad
+        program["light_colors"].value = [tuple(float(v) for v in c) for c in lighting.colors[:n]] + pad
+        program["ambient"].value = tuple(float(v) for v in lighting.ambient)
+        program["shadows"].value = light_proj is not None
+        program["light_proj"].write(np.ascontiguousarray((light_proj if light_proj is not None else np.eye(4)).T, np.float32))
+        if light_proj is not None:
+            self._photo_programs()[2].depth_attachment.use(1)
+            program["shadow_map"].value = 1
+            program["shadow_bias"].value = float(self._shadow_bias)
 
     @staticmethod
     def _depth_range(gpu: _GpuMesh, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -327,11 +516,17 @@ class Renderer:
         height: int,
         light: Light | None = None,
         background: np.ndarray | None = None,
+        lighting: Lighting | None = None,
+        materials: list[Material] | None = None,
+        casters: np.ndarray | None = None,
     ) -> SceneOutput:
         """Render several objects (one pose each) into one image, z-buffered against each other.
 
         All objects share one near/far range so that the depth test compares them correctly.
-        `background` (H, W, 3) uint8, if given, shows where no object is.
+        `background` (H, W, 3) uint8, if given, shows where no object is. With `lighting` (and a
+        `materials` entry per model) the image is shaded like a photo instead of by `light`:
+        highlights, several coloured lights, and shadows cast by the models that `casters` (bool per
+        model, default all) marks; a support plane should not be a caster.
         """
         poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
         if len(poses) != len(models):
@@ -351,10 +546,24 @@ class Renderer:
                 far = ranges[visible, 1].max()
                 near = max(ranges[visible, 0].min(), NEAR_FRACTION * far)
                 proj = opengl_projection(K, width, height, near, far)[0]
-                self._set_light(light)
+                program = self.program
+                if lighting is None:
+                    self._set_light(light)
+                else:
+                    program = self._photo_programs()[0]
+                    casters = np.ones(len(models), bool) if casters is None else np.asarray(casters, bool)
+                    light_proj = None
+                    if lighting.shadows and casters.any():
+                        light_proj = self._shadow_pass(gpus, poses, casters, np.asarray(lighting.directions[0], np.float64))
+                        fbo.use()
+                    self._set_lighting(program, lighting, light_proj)
                 self.ctx.viewport = viewport
                 for index in np.flatnonzero(visible):
-                    self._draw(gpus[index], poses[index], proj, int(index) + 1)
+                    if lighting is not None:
+                        material = materials[index] if materials is not None else Material()
+                        program["roughness"].value = float(material.roughness)
+                        program["metalness"].value = float(material.metalness)
+                    self._draw(gpus[index], poses[index], proj, int(index) + 1, program)
             fbo.read_into(rgb, viewport, components=3, attachment=0, alignment=1)
             fbo.read_into(z_id, viewport, components=2, attachment=1, dtype="f4")
         instance = z_id[..., 1].astype(np.int16) - 1

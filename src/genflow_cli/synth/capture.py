@@ -35,12 +35,15 @@ def capture(renderer: Renderer, scene: Scene, view: View, background: np.ndarray
     models = [p.model for p in scene.placements] + [scene.floor]
     world = np.stack([p.pose for p in scene.placements] + [np.eye(4)])
     poses = view.world_to_camera @ world
-    out = renderer.render_scene(models, poses, view.K, view.width, view.height, view.light, background)
+    materials = [p.material for p in scene.placements] + [scene.floor_material]
+    casters = np.array([True] * len(scene.placements) + [False])  # the floor receives shadows only
+    out = renderer.render_scene(models, poses, view.K, view.width, view.height, view.light, background,
+                                lighting=view.lighting, materials=materials, casters=casters)
     rgb, depth = out.rgb, out.depth
     if sensor is not None:
         x0, y0, x1, y1 = window if window is not None else (0, 0, view.width, view.height)
         if x1 > x0 and y1 > y0:
-            rgb[y0:y1, x0:x1] = sensor.apply_rgb(rng, rgb[y0:y1, x0:x1])
+            rgb[y0:y1, x0:x1] = sensor.apply_rgb(rng, rgb[y0:y1, x0:x1], (x0, y0), (view.width, view.height))
             depth[y0:y1, x0:x1] = sensor.apply_depth(rng, depth[y0:y1, x0:x1])
     units = np.round(depth.astype(np.float64) / depth_scale)
     depth_u16 = np.where(units <= np.iinfo(np.uint16).max, units, 0).astype(np.uint16)

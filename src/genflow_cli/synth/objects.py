@@ -294,10 +294,11 @@ def bake_colors(uv: np.ndarray, texture: np.ndarray) -> np.ndarray:
 
 
 def procedural_object(rng: np.random.Generator, obj_id: int, path: str | Path = "procedural",
-                      diameter_range=DIAMETER_RANGE_MM) -> ObjectModel:
+                      diameter_range=DIAMETER_RANGE_MM, photos: bool = False) -> ObjectModel:
     """A new random textured object in millimetres, centred on its bounding box.
 
-    The diameter is drawn log-uniformly in `diameter_range` (mm).
+    The diameter is drawn log-uniformly in `diameter_range` (mm); `photos`: prints from the
+    collected photographs and textures too (textures.object_texture).
     """
     mesh = shape_mesh(random_shape(rng))
     vertices = np.asarray(mesh.vertices, np.float64)
@@ -309,7 +310,7 @@ def procedural_object(rng: np.random.Generator, obj_id: int, path: str | Path = 
     # charts from the faces' mean vertex normal: smoother than face normals, so chart borders are too
     smooth_normals = np.asarray(mesh.vertex_normals)[mesh.faces].mean(1)
     source, uv, faces = box_uv(vertices, np.asarray(mesh.faces), smooth_normals)
-    texture = object_texture(rng, 2 * TILE, 3 * TILE)
+    texture = object_texture(rng, 2 * TILE, 3 * TILE, photos)
     split = trimesh.Trimesh(vertices[source], faces, process=False)
     points, _ = trimesh.sample.sample_surface(split, N_SURFACE_POINTS, seed=int(rng.integers(2**31)))
     return ObjectModel(

@@ -5,7 +5,8 @@ convex hull on which it is statically stable (its centre of mass projects inside
 by a random angle about the vertical. Objects never interpenetrate: their footprints, circles
 around their vertical axes, are placed by rejection sampling without overlap (no physics engine).
 A view is a camera (K near real ones, a viewpoint on a sphere around the scene looking at it, some
-roll) and a directional light from above with a random colour and ambient level.
+roll) and a directional light from above with a random colour and ambient level; in the photo-like
+world (world.py) also one to three coloured lights with shadows and a material for every object.
 """
 
 from __future__ import annotations
@@ -19,11 +20,14 @@ import trimesh
 from scipy.spatial import ConvexHull
 
 from ..io.meshes import ObjectModel
-from ..render import Light
+from ..render import Light, Lighting, Material
 from .textures import floor_texture
 
 PACKING = 0.45  # fraction of the scene disk covered by footprints
 FOOTPRINT_GAP_MM = 5.0
+CLUTTER_PACKING = 0.7  # tabletop clutter: objects nearly touching
+CLUTTER_GAP_MM = 0.5
+METAL_PROB = 0.15
 PLACEMENT_TRIES = 60
 ELEVATION_DEG = (20.0, 80.0)
 ROLL_DEG = 20.0
@@ -115,6 +119,7 @@ class Placement:
     model: ObjectModel
     pose: np.ndarray
     annotated: bool = True
+    material: Material = Material()
 
 
 @dataclass
@@ -125,13 +130,14 @@ class Scene:
     floor: ObjectModel
     center: np.ndarray  # (3,) world, mm: the middle of the annotated objects
     radius: float  # mm, the disk around `center` that holds every footprint
+    floor_material: Material = Material(roughness=0.8)
 
 
-def floor_model(rng: np.random.Generator) -> ObjectModel:
-    """A square at z = 0 of 3 to 4 m, its texture repeated every 15 to 60 cm."""
+def floor_model(rng: np.random.Generator, photos: bool = False) -> ObjectModel:
+    """A square at z = 0 of 3 to 4 m, its texture (textures.floor_texture) repeated every 15 to 60 cm."""
     size = rng.uniform(*FLOOR_SIZE_MM)
     repeats = size / rng.uniform(150.0, 600.0)
-    texture = floor_texture(rng)
+    texture = floor_texture(rng, photos=photos)
     s = size / 2
     vertices = np.array([[-s, -s, 0], [s, -s, 0], [s, s, 0], [-s, s, 0]], np.float32)
     uv = np.array([[0, 0], [repeats, 0], [repeats, repeats], [0, repeats]], np.float32)
@@ -157,24 +163,33 @@ def _resting_pose(rng: np.random.Generator, model: ObjectModel) -> tuple[np.ndar
     return R, float(np.linalg.norm(rotated[:, :2], axis=1).max()), float(rotated[:, 2].min())
 
 
+def random_material(rng: np.random.Generator) -> Material:
+    """Roughness from glossy to matte; one object in METAL_PROB is metallic."""
+    metal = rng.random() < METAL_PROB
+    return Material(roughness=float(rng.uniform(0.15, 0.9)), metalness=float(rng.uniform(0.5, 1.0)) if metal else 0.0)
+
+
 def make_scene(rng: np.random.Generator, objects: list[ObjectModel], distractors: list[ObjectModel] = (),
-               floor: ObjectModel | None = None) -> Scene:
+               floor: ObjectModel | None = None, packing: float = PACKING, gap_mm: float = FOOTPRINT_GAP_MM,
+               materials: bool = False) -> Scene:
     """Place `objects` (annotated) and `distractors` (not) on a floor without overlaps; a new floor
     unless one is given (reusing floors spares texture uploads when scenes are made by the thousand).
 
-    Footprints go into a disk sized so that they cover about PACKING of it; an object that finds no
-    free spot in PLACEMENT_TRIES draws grows the disk by 10% and tries again.
+    Footprints go into a disk sized so that they cover about `packing` of it, `gap_mm` apart; an
+    object that finds no free spot in PLACEMENT_TRIES draws grows the disk by 10% and tries again.
+    With `materials`, each object and the floor get a random material (for photo-like lighting;
+    without, the default one and no draws, so that procedural scenes stay what they were).
     """
     items = [(m, True) for m in objects] + [(m, False) for m in distractors]
     order = rng.permutation(len(items))
     rests = [_resting_pose(rng, items[i][0]) for i in order]
-    radius = float(np.sqrt(sum(r * r for _, r, _ in rests) / PACKING))
+    radius = float(np.sqrt(sum(r * r for _, r, _ in rests) / packing))
     placed: list[tuple[np.ndarray, float]] = []
     placements = []
     for index, (R, r, z_min) in zip(order, rests):
         model, annotated = items[index]
         while True:
-            spot = _free_spot(rng, placed, r, radius)
+            spot = _free_spot(rng, placed, r, radius, gap_mm)
             if spot is not None:
                 break
             radius *= 1.1
@@ -182,32 +197,35 @@ def make_scene(rng: np.random.Generator, objects: list[ObjectModel], distractors
         pose = np.eye(4)
         pose[:3, :3] = R
         pose[:3, 3] = [spot[0], spot[1], -z_min]  # lowest point on the plane
-        placements.append(Placement(model, pose, annotated))
+        placements.append(Placement(model, pose, annotated, random_material(rng) if materials else Material()))
     annotated_xy = np.array([p.pose[:2, 3] for p in placements if p.annotated] or [[0.0, 0.0]])
     center = np.array([*annotated_xy.mean(0), 0.0])
     extent = max(float(np.linalg.norm(xy - center[:2])) + r for xy, r in placed) if placed else 100.0
-    return Scene(placements, floor if floor is not None else floor_model(rng), center, extent)
+    floor_material = Material(roughness=float(rng.uniform(0.35, 1.0))) if materials else Material(roughness=0.8)
+    return Scene(placements, floor if floor is not None else floor_model(rng), center, extent, floor_material)
 
 
-def _free_spot(rng, placed, r, radius):
+def _free_spot(rng, placed, r, radius, gap_mm):
     for _ in range(PLACEMENT_TRIES):
         rho = np.sqrt(rng.random()) * max(radius - r, 0.0)
         phi = rng.uniform(0, 2 * np.pi)
         spot = np.array([rho * np.cos(phi), rho * np.sin(phi)])
-        if all(np.linalg.norm(spot - q) >= r + rq + FOOTPRINT_GAP_MM for q, rq in placed):
+        if all(np.linalg.norm(spot - q) >= r + rq + gap_mm for q, rq in placed):
             return spot
     return None
 
 
 @dataclass
 class View:
-    """One camera on a scene: K (3, 3), world-to-camera pose (4, 4), the light in camera frame."""
+    """One camera on a scene: K (3, 3), world-to-camera pose (4, 4), the light in camera frame, and
+    the photo-like lighting that replaces it where set."""
 
     K: np.ndarray
     world_to_camera: np.ndarray
     light: Light
     width: int
     height: int
+    lighting: Lighting | None = None
 
 
 def random_intrinsics(rng: np.random.Generator, width: int, height: int, fx_range=FX_RANGE) -> np.ndarray:
@@ -250,11 +268,41 @@ def random_light(rng: np.random.Generator, world_to_camera: np.ndarray) -> Light
     )
 
 
+def _travel(azimuth: float, elevation_deg: float) -> np.ndarray:
+    """World direction of light coming from `azimuth` at `elevation_deg` above the plane."""
+    elevation = np.radians(elevation_deg)
+    return -np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+
+
+def _tint(rng: np.random.Generator, spread: float) -> np.ndarray:
+    """A light's colour: warm to cool along the black-body line, a little off it, max channel 1."""
+    warmth = rng.uniform(-1.0, 1.0)
+    color = np.array([1.0 + 0.25 * warmth, 1.0, 1.0 - 0.3 * warmth]) * (1.0 + rng.uniform(-spread, spread, 3))
+    return color / color.max()
+
+
+def random_lighting(rng: np.random.Generator, world_to_camera: np.ndarray) -> Lighting:
+    """A key light from above (25 to 85 degrees up) that casts shadows four times in five, up to two
+    weaker fill lights from anywhere above the horizon, and an ambient of another tint."""
+    n = int(rng.choice([1, 2, 3], p=[0.4, 0.4, 0.2]))
+    R = world_to_camera[:3, :3]
+    key = rng.uniform(0.6, 1.1)
+    directions = [R @ _travel(rng.uniform(0, 2 * np.pi), rng.uniform(25.0, 85.0))]
+    colors = [key * _tint(rng, 0.05)]
+    for _ in range(n - 1):
+        directions.append(R @ _travel(rng.uniform(0, 2 * np.pi), rng.uniform(5.0, 80.0)))
+        colors.append(rng.uniform(0.15, 0.6) * key * _tint(rng, 0.1))
+    ambient = rng.uniform(0.08, 0.45) * _tint(rng, 0.15)
+    return Lighting(tuple(tuple(float(v) for v in d) for d in directions), tuple(tuple(float(v) for v in c) for c in colors),
+                    tuple(float(v) for v in ambient), shadows=bool(rng.random() < 0.8))
+
+
 def random_view(rng: np.random.Generator, scene: Scene, width: int, height: int, target: np.ndarray | None = None,
-                fx_range=FX_RANGE, azimuth: float | None = None, elevation_deg=ELEVATION_DEG) -> View:
+                fx_range=FX_RANGE, azimuth: float | None = None, elevation_deg=ELEVATION_DEG,
+                photo_lighting: bool = False) -> View:
     """A camera looking at the scene (or at `target`, world mm) from `elevation_deg` above the
     plane (from `azimuth`, radians about world z, if given), far enough that the scene's disk spans
-    about FILL of the image."""
+    about FILL of the image; with `photo_lighting`, lit by `random_lighting` too."""
     K = random_intrinsics(rng, width, height, fx_range)
     if target is None:
         offset = rng.normal(0.0, 0.15 * scene.radius, 2)
@@ -266,4 +314,5 @@ def random_view(rng: np.random.Generator, scene: Scene, width: int, height: int,
     distance = float(np.clip(max(distance, 2.0 * scene.radius), *DISTANCE_MM))
     eye = target + distance * np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
     world_to_camera = look_at(eye, np.asarray(target, np.float64), np.radians(rng.uniform(-ROLL_DEG, ROLL_DEG)))
-    return View(K, world_to_camera, random_light(rng, world_to_camera), width, height)
+    light = random_light(rng, world_to_camera)
+    return View(K, world_to_camera, light, width, height, random_lighting(rng, world_to_camera) if photo_lighting else None)

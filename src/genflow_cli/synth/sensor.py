@@ -1,4 +1,5 @@
-"""Camera imperfections added to clean renders: blur, noise, colour jitter, depth noise and holes.
+"""Camera imperfections added to clean renders: vignetting, blur, white balance, colour jitter, noise,
+gamma, JPEG, and depth noise and holes.
 
 Renders are too clean: a network trained on them alone meets sharp, noise-free edges that no camera
 delivers. Each effect is applied with a probability and a random strength, drawn from the caller's
@@ -8,7 +9,7 @@ the BOP visibility statistics are computed from the depth image as written, as t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -32,6 +33,16 @@ class SensorEffects:
     hue_shift_deg: float = 8.0
     noise_prob: float = 0.5
     noise_std: tuple[float, float] = (1.0, 6.0)  # 8-bit levels
+    # the camera's own effects, off unless asked for (CAMERA_EFFECTS): with them off, no draws are
+    # made for them, so that data made before they existed is made again the same
+    vignette_prob: float = 0.0
+    vignette_strength: tuple[float, float] = (0.1, 0.45)  # brightness lost in the image's corners
+    white_balance_prob: float = 0.0
+    white_balance: tuple[float, float] = (0.85, 1.15)  # per-channel gain
+    gamma_prob: float = 0.0
+    gamma: tuple[float, float] = (0.8, 1.25)
+    jpeg_prob: float = 0.0
+    jpeg_quality: tuple[int, int] = (30, 95)
     depth_noise_prob: float = 0.9
     depth_noise_k: tuple[float, float] = (0.5e-6, 2.5e-6)  # 1 mm std at 1 m is k = 1e-6
     edge_holes_prob: float = 0.7
@@ -39,18 +50,32 @@ class SensorEffects:
     holes_prob: float = 0.5
     holes_fraction: tuple[float, float] = (0.0, 0.05)  # of the image, in blobs
 
-    def apply_rgb(self, rng: np.random.Generator, rgb: np.ndarray) -> np.ndarray:
-        """(H, W, 3) uint8 -> uint8 with blur, motion blur, colour jitter and noise (each maybe)."""
+    def apply_rgb(self, rng: np.random.Generator, rgb: np.ndarray, origin: tuple[int, int] = (0, 0),
+                  image_size: tuple[int, int] | None = None) -> np.ndarray:
+        """(H, W, 3) uint8 -> uint8 with vignetting, blur, motion blur, white balance, colour jitter,
+        noise, gamma and JPEG compression (each maybe). `rgb` may be a window of a larger image
+        (width, height) = `image_size` at `origin` (x, y): the vignette is the whole image's."""
         image = rgb.astype(np.float32)
+        if self.vignette_prob > 0 and rng.random() < self.vignette_prob:
+            image = image * _vignette(rgb.shape[:2], origin, image_size or rgb.shape[1::-1], rng.uniform(*self.vignette_strength))
         if rng.random() < self.blur_prob:
             image = cv2.GaussianBlur(image, (0, 0), rng.uniform(*self.blur_sigma))
         if rng.random() < self.motion_blur_prob:
             image = _motion_blur(image, int(rng.integers(*self.motion_blur_length, endpoint=True)), rng.uniform(0, 180))
+        if self.white_balance_prob > 0 and rng.random() < self.white_balance_prob:
+            image = image * rng.uniform(*self.white_balance, 3).astype(np.float32)
         if rng.random() < self.jitter_prob:
             image = self._jitter(rng, image)
         if rng.random() < self.noise_prob:
             image = image + rng.normal(0.0, rng.uniform(*self.noise_std), image.shape).astype(np.float32)
-        return np.clip(image + 0.5, 0, 255).astype(np.uint8)
+        if self.gamma_prob > 0 and rng.random() < self.gamma_prob:
+            image = 255.0 * (np.clip(image, 0, 255) / 255.0) ** np.float32(rng.uniform(*self.gamma))
+        out = np.clip(image + 0.5, 0, 255).astype(np.uint8)
+        if self.jpeg_prob > 0 and rng.random() < self.jpeg_prob:
+            quality = int(rng.integers(*self.jpeg_quality, endpoint=True))
+            _, data = cv2.imencode(".jpg", np.ascontiguousarray(out[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
+            out = np.ascontiguousarray(cv2.imdecode(data, cv2.IMREAD_COLOR)[..., ::-1])
+        return out
 
     def _jitter(self, rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
         image = image * rng.uniform(*self.brightness)
@@ -85,6 +110,24 @@ class SensorEffects:
             out[noise > np.quantile(noise, 1.0 - fraction)] = 0
         out[~valid] = 0
         return np.maximum(out, 0)
+
+
+CAMERA_PROBS = {"vignette_prob": 0.4, "white_balance_prob": 0.7, "gamma_prob": 0.5, "jpeg_prob": 0.5}
+
+
+def with_camera_effects(sensor: SensorEffects) -> SensorEffects:
+    """`sensor` with the camera's own effects (vignetting, white balance, gamma, JPEG) turned on."""
+    return replace(sensor, **CAMERA_PROBS)
+
+
+def _vignette(shape, origin, image_size, strength: float) -> np.ndarray:
+    """(h, w, 1) gain: cos^4-like fall-off with the distance from the image centre, `strength` lost at
+    the corners."""
+    h, w = shape
+    width, height = image_size
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    r2 = ((u + origin[0] - (width - 1) / 2) ** 2 + (v + origin[1] - (height - 1) / 2) ** 2) / ((width / 2) ** 2 + (height / 2) ** 2)
+    return (1.0 - np.float32(strength) * r2)[..., None]
 
 
 def _motion_blur(image: np.ndarray, length: int, angle_deg: float) -> np.ndarray:

@@ -1,9 +1,10 @@
-"""Procedural textures for objects, floors and backgrounds, drawn from a NumPy Generator.
+"""Textures for objects, floors and backgrounds, drawn from a NumPy Generator.
 
-No texture set can be downloaded here, so the pictures are made: fractal noise, stripes, checkers,
-colour patches, text-like marks (cv2.putText), and crops of the sample photographs that
-scikit-image ships in its wheel (`skimage.data`, read from the package, never fetched). Every
-function is deterministic for a given Generator state.
+Made ones (fractal noise, stripes, checkers, colour patches, text-like marks with cv2.putText), crops
+of the sample photographs that scikit-image ships in its wheel (`skimage.data`), and, with
+`photos=True` where `make assets` has collected them, crops of real photographs and material
+textures (synth/assets.py). Every function is deterministic for a given Generator state and asset
+folder.
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ import string
 import cv2
 import numpy as np
 
+from .assets import random_asset_image
+
 # Photographs in scikit-image's wheel (no download); grey ones are tinted when used.
 PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field", "retina", "brick", "grass",
           "gravel", "camera", "moon", "coins", "text", "page")
@@ -21,6 +24,7 @@ FLOOR_PHOTOS = ("brick", "grass", "gravel", "coffee", "moon", "coins")
 FONTS = (cv2.FONT_HERSHEY_SIMPLEX, cv2.FONT_HERSHEY_DUPLEX, cv2.FONT_HERSHEY_COMPLEX, cv2.FONT_HERSHEY_TRIPLEX,
          cv2.FONT_HERSHEY_PLAIN, cv2.FONT_HERSHEY_SCRIPT_SIMPLEX)
 MARK_CHARS = string.ascii_uppercase + string.digits + "-/%&"
+ASSET_SHARE = 0.75  # of photographic textures, where collected assets are used
 
 
 @functools.cache
@@ -119,9 +123,15 @@ def patches_texture(rng, height, width) -> np.ndarray:
     return image
 
 
-def photo_texture(rng, height, width, names=PHOTOS) -> np.ndarray:
-    """A random crop of a sample photograph, resized, flipped or not, grey ones tinted."""
-    source = photo(str(rng.choice(names)))
+def photo_texture(rng, height, width, names=PHOTOS, assets: tuple[str, ...] = ()) -> np.ndarray:
+    """A random crop of a photograph, resized, flipped or not, grey ones tinted: a scikit-image
+    sample among `names`, or (three times in four where there are any) a collected image of one of
+    the asset kinds in `assets`."""
+    source = None
+    if assets and rng.random() < ASSET_SHARE:
+        source = random_asset_image(rng, str(assets[int(rng.integers(len(assets)))]))
+    if source is None:
+        source = photo(str(rng.choice(names)))
     h, w = source.shape[:2]
     side = rng.uniform(0.3, 1.0)
     ch, cw = max(8, int(h * side)), max(8, int(w * side))
@@ -160,32 +170,35 @@ def add_marks(rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
 PROCEDURAL = (noise_texture, stripes_texture, checkers_texture, patches_texture)
 
 
-def object_texture(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
-    """(H, W, 3) uint8: a procedural or photographic base, often with text-like marks on it."""
-    if rng.random() < 0.25:
-        image = photo_texture(rng, height, width)
+def object_texture(rng: np.random.Generator, height: int, width: int, photos: bool = False) -> np.ndarray:
+    """(H, W, 3) uint8: a procedural or photographic base, often with text-like marks on it
+    (with `photos`, half of them photographic, from the collected assets where there are any)."""
+    if rng.random() < (0.5 if photos else 0.25):
+        image = photo_texture(rng, height, width, assets=("textures", "photos") if photos else ())
     else:
         image = PROCEDURAL[rng.integers(len(PROCEDURAL))](rng, height, width)
     image = to_uint8(image)
     return add_marks(rng, image) if rng.random() < 0.6 else image
 
 
-def floor_texture(rng: np.random.Generator, size: int = 512) -> np.ndarray:
-    """A square texture for the support plane (wood-like, tiles, noise or a photo), mirrored into
-    2 x 2 so that it repeats without seams."""
-    kind, half = rng.integers(4), size // 2
+def floor_texture(rng: np.random.Generator, size: int = 512, photos: bool = False) -> np.ndarray:
+    """A square texture for the support plane (wood-like, tiles, noise or a photo; with `photos`,
+    mostly the collected material textures), mirrored into 2 x 2 so that it repeats without seams."""
+    half = size // 2
+    kind = 0 if photos and rng.random() < 0.6 else rng.integers(4)
     if kind == 0:
-        image = photo_texture(rng, half, half, FLOOR_PHOTOS)
+        image = photo_texture(rng, half, half, FLOOR_PHOTOS, assets=("textures",) if photos else ())
     else:
         image = (stripes_texture, checkers_texture, noise_texture)[kind - 1](rng, half, half)
     image = np.vstack([np.hstack([image, image[:, ::-1]]), np.hstack([image[::-1], image[::-1, ::-1]])])
     return to_uint8(image)
 
 
-def background_image(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
-    """(H, W, 3) uint8 shown where no surface is: mostly photographs, sometimes a pattern."""
-    if rng.random() < 0.6:
-        image = photo_texture(rng, height, width)
+def background_image(rng: np.random.Generator, width: int, height: int, photos: bool = False) -> np.ndarray:
+    """(H, W, 3) uint8 shown where no surface is: mostly photographs (with `photos`, the collected
+    ones where there are any), sometimes a pattern."""
+    if rng.random() < (0.85 if photos else 0.6):
+        image = photo_texture(rng, height, width, assets=("photos", "textures") if photos else ())
     else:
         image = PROCEDURAL[rng.integers(len(PROCEDURAL))](rng, height, width)
     return to_uint8(image)

@@ -18,6 +18,7 @@ from rich.console import Console
 from ..coarse.network import ALL_BLOCKS, CoarseNet, CoarseNetConfig, read_checkpoint, save_checkpoint
 from ..errors import InputError
 from ..refine.network import images_to_tensor
+from ..synth.world import World
 from .coarse_data import CoarseDataConfig, CoarseValidationSet, coarse_loader
 from .coarse_validation import validate_coarse
 from .loop import Distributed, TrainingRun, learning_rate, train
@@ -36,6 +37,7 @@ class CoarseTrainConfig:
     input_size: int | None = None  # 224 for a new run; with start_from, the checkpoint's unless given
     objects: int = 256
     seed: int = 0
+    without: str = ""  # world features turned off (synth/world.py), comma-separated
     workers: int = 1
     log_every: int = 10
     checkpoint_every: int = 100
@@ -72,7 +74,7 @@ class _CoarseRun(TrainingRun):
 
     def batches(self):
         c = self.config
-        data = CoarseDataConfig(c.batch, c.objects, self.net.config.input_size, c.hypotheses, c.seed)
+        data = CoarseDataConfig(c.batch, c.objects, self.net.config.input_size, c.hypotheses, c.seed, World.without(c.without))
         return coarse_loader(data, c.workers, self.place.rank, self.step)
 
     def train_step(self, batch: dict) -> dict[str, float]:

@@ -15,6 +15,7 @@ import torch
 
 from ..synth.coarse_samples import CROP_SIZE, HYPOTHESES, CoarseSampler, SyntheticDetection, stack_coarse
 from ..synth.samples import SampleGenerator
+from ..synth.world import World
 from .data import VALIDATION_SEED_OFFSET, SampleStream, stream_loader, to_tensors
 
 STREAM_COARSE_TRAIN, STREAM_COARSE_VALIDATION = 13, 14
@@ -27,6 +28,7 @@ class CoarseDataConfig:
     crop_size: int = CROP_SIZE
     hypotheses: int = HYPOTHESES  # per detection, half of them positive
     seed: int = 0
+    world: World = World()
 
 
 class CoarseStream(SampleStream):
@@ -34,7 +36,7 @@ class CoarseStream(SampleStream):
 
     def drawer(self):
         c = self.config
-        sampler = CoarseSampler(SampleGenerator(n_procedural=c.objects, seed=c.seed), c.crop_size, c.hypotheses)
+        sampler = CoarseSampler(SampleGenerator(n_procedural=c.objects, seed=c.seed, world=c.world), c.crop_size, c.hypotheses)
         return lambda rng: to_tensors(sampler.batch(c.batch, rng))
 
 

@@ -17,6 +17,7 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from ..synth.samples import SampleGenerator, stack_samples
+from ..synth.world import World
 
 STREAM_TRAIN, STREAM_VALIDATION = 11, 12
 VALIDATION_SEED_OFFSET = 1_000_003  # validation objects: another procedural pool altogether
@@ -28,6 +29,7 @@ class DataConfig:
     objects: int = 256  # procedural training objects
     crop_size: int = 128
     seed: int = 0
+    world: World = World()  # the validation sets keep World.procedural(), comparable across runs
 
 
 def to_tensors(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
@@ -57,7 +59,7 @@ class SampleStream(IterableDataset):
     def drawer(self):
         """rng -> one batch; made in the process that draws (a worker), with everything it needs."""
         c = self.config
-        generator = SampleGenerator(n_procedural=c.objects, seed=c.seed, crop_size=c.crop_size)
+        generator = SampleGenerator(n_procedural=c.objects, seed=c.seed, crop_size=c.crop_size, world=c.world)
         return lambda rng: with_models(generator, generator.batch(c.batch, rng))
 
 

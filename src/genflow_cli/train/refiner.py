@@ -20,6 +20,7 @@ from rich.console import Console
 
 from ..errors import InputError
 from ..refine.network import PRESETS, GenFlowNet, images_to_tensor, read_checkpoint, save_checkpoint
+from ..synth.world import World
 from .data import DataConfig, ValidationSet, sample_loader
 from .loop import Distributed, TrainingRun, learning_rate, train
 from .losses import refiner_loss
@@ -39,6 +40,7 @@ class TrainConfig:
     preset: str = "small"
     objects: int = 256
     seed: int = 0
+    without: str = ""  # world features turned off (synth/world.py), comma-separated
     workers: int = 1
     log_every: int = 10
     checkpoint_every: int = 100
@@ -71,7 +73,7 @@ class _Run(TrainingRun):
 
     def batches(self):
         c = self.config
-        data = DataConfig(c.batch, c.objects, self.net.config.crop_size, c.seed)
+        data = DataConfig(c.batch, c.objects, self.net.config.crop_size, c.seed, World.without(c.without))
         return sample_loader(data, c.workers, self.place.rank, self.step)
 
     def train_step(self, batch: dict) -> dict[str, float]:

@@ -1,0 +1,49 @@
+"""What the training world holds: switches over the procedural minimum, one per kind of realism.
+
+The procedural world (blobs with made-up prints on made-up floors, one Lambert light, blur and noise)
+is what `World.procedural()` gives, and what the validation sets keep using, so that validation
+figures stay comparable across runs. The default world adds, where each is available:
+  photos    the collected photographs and material textures (synth/assets.py) as backgrounds,
+            floors and object prints
+  meshes    the collected household models as distractors and training targets
+  lighting  photo-like light on the observed side: highlights of random roughness and metalness,
+            one to three coloured lights, coloured ambient, cast shadows (the refiner's renders keep
+            their plain headlight, as at test time)
+  camera    the camera's vignetting, white balance, gamma and JPEG, beyond blur, noise and jitter
+  clutter   tabletop clutter: many distractors close together, the camera more often behind one
+  grey-cad  a share of samples whose rendered model is untextured grey while the observed object
+            is printed (users' CAD often has no colour)
+`--without a,b` on `genflow train` turns features off, for the ablation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from ..errors import InputError
+
+FEATURES = ("photos", "meshes", "lighting", "camera", "clutter", "grey-cad")
+GREY_CAD_SHARE = 0.2
+
+
+@dataclass(frozen=True)
+class World:
+    photos: bool = True
+    meshes: bool = True
+    lighting: bool = True
+    camera: bool = True
+    clutter: bool = True
+    grey_cad: float = GREY_CAD_SHARE  # share of samples
+
+    @classmethod
+    def procedural(cls) -> "World":
+        return cls(photos=False, meshes=False, lighting=False, camera=False, clutter=False, grey_cad=0.0)
+
+    @classmethod
+    def without(cls, names: str) -> "World":
+        """The default world less the comma-separated FEATURES in `names` ("" = all on)."""
+        off = [n.strip() for n in names.split(",") if n.strip()]
+        unknown = [n for n in off if n not in FEATURES]
+        if unknown:
+            raise InputError(None, f"--without {', '.join(unknown)}: the world's features are {', '.join(FEATURES)}")
+        return replace(cls(), **{("grey_cad" if n == "grey-cad" else n): (0.0 if n == "grey-cad" else False) for n in off})

@@ -1,0 +1,175 @@
+"""The training world's realism: collected assets, photo-like lighting, the camera's effects, clutter
+and untextured CAD (synth/world.py). Assets are made here in a temporary folder: no test needs
+`make assets`."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from genflow_cli.errors import InputError
+from genflow_cli.render import Light, Lighting, Material, get_renderer
+from genflow_cli.synth import assets
+from genflow_cli.synth.samples import SampleGenerator
+from genflow_cli.synth.sensor import SensorEffects, with_camera_effects
+from genflow_cli.synth.textures import background_image
+from genflow_cli.synth.world import World
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+import collect_assets  # noqa: E402
+
+MAGENTA = (200, 30, 220)
+
+
+@pytest.fixture
+def asset_dir(tmp_path, monkeypatch):
+    """A tiny asset folder: one magenta photo, one texture, one vertex-coloured box mesh."""
+    rng = np.random.default_rng(0)
+    (tmp_path / "photos").mkdir()
+    (tmp_path / "textures").mkdir()
+    (tmp_path / "meshes").mkdir()
+    photo = np.clip(np.array(MAGENTA[::-1], np.float64) + rng.normal(0, 10, (300, 400, 3)), 0, 255).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "photos" / "00000.jpg"), photo)
+    cv2.imwrite(str(tmp_path / "textures" / "00000.jpg"), photo[:, ::-1])
+    box = trimesh.creation.box((60.0, 40.0, 30.0))
+    box.visual.vertex_colors = np.tile([10, 200, 10, 255], (len(box.vertices), 1))
+    box.export(tmp_path / "meshes" / "00000.ply")
+    monkeypatch.setenv(assets.ASSETS_ENV, str(tmp_path))
+    assets.asset_files.cache_clear()
+    yield tmp_path
+    assets.asset_files.cache_clear()
+
+
+def test_world_without_parses_features_and_rejects_unknown_ones():
+    world = World.without("photos, grey-cad")
+    assert not world.photos and world.grey_cad == 0.0 and world.lighting and world.clutter
+    assert World.without("") == World()
+    with pytest.raises(InputError, match="features are"):
+        World.without("photos,sparkle")
+
+
+def test_missing_asset_folder_leaves_the_procedural_world(tmp_path, monkeypatch):
+    monkeypatch.setenv(assets.ASSETS_ENV, str(tmp_path / "nothing-here"))
+    assets.asset_files.cache_clear()
+    try:
+        assert assets.asset_files("photos") == ()
+        assert assets.random_asset_image(np.random.default_rng(0), "photos") is None
+        image = background_image(np.random.default_rng(0), 64, 48, photos=True)
+        assert image.shape == (48, 64, 3)
+    finally:
+        assets.asset_files.cache_clear()
+
+
+def test_backgrounds_come_from_collected_photos(asset_dir):
+    """With photos on, most backgrounds are crops of the collected photo (magenta here)."""
+    magenta = 0
+    for seed in range(12):
+        image = background_image(np.random.default_rng(seed), 80, 60, photos=True).reshape(-1, 3).mean(0)
+        magenta += bool(np.abs(image - MAGENTA).max() < 40)
+    assert magenta >= 5  # 0.85 photographic x 0.75 from the assets, of 12
+
+
+def test_household_meshes_join_the_pool_and_grey_cad_renders_grey(asset_dir):
+    generator = SampleGenerator(n_procedural=3, seed=0, crop_size=64, world=World(grey_cad=1.0))
+    assert len(generator.objects) == 4
+    box = generator.objects[3]
+    assert 40.0 <= box.diameter <= 300.0  # scaled to a random size
+    assert np.allclose(box.colors[:, 1], 200 / 255, atol=0.02)  # its own vertex colours
+    grey = generator.rendered_model(0, np.random.default_rng(0))
+    assert grey.texture is None and np.ptp(grey.colors) == 0
+    sample = generator.sample(np.random.default_rng(1))
+    shown = sample.render_rgb[sample.render_mask].astype(int)
+    assert len(shown) and (np.ptp(shown, axis=1) <= 1).all()  # R = G = B: the grey copy
+    assert sample.rgb[sample.mask_visib].astype(int).std(0).max() > 5  # the photo side is textured
+
+
+def test_clutter_fills_the_scene():
+    clutter = SampleGenerator(n_procedural=6, seed=0, world=replace(World.procedural(), clutter=True))
+    plain = SampleGenerator(n_procedural=6, seed=0)
+    rng_a, rng_b = np.random.default_rng(3), np.random.default_rng(3)
+    n_clutter = [len(clutter.stage(rng_a).scene.placements) for _ in range(6)]
+    n_plain = [len(plain.stage(rng_b).scene.placements) for _ in range(6)]
+    assert min(n_clutter) >= 5 and max(n_plain) <= 5
+
+
+def _sphere_on_floor():
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=40.0)
+    from genflow_cli.io.meshes import ObjectModel
+
+    def model(mesh, color):
+        v = np.asarray(mesh.vertices, np.float32)
+        return ObjectModel(1, Path("m"), v, np.asarray(mesh.faces, np.int32), np.asarray(mesh.vertex_normals, np.float32),
+                           np.tile(np.asarray(color, np.float32), (len(v), 1)), diameter=80.0)
+
+    floor = trimesh.Trimesh([[-400, -400, 0], [400, -400, 0], [400, 400, 0], [-400, 400, 0]], [[0, 1, 2], [0, 2, 3]])
+    return model(sphere, (0.5, 0.3, 0.2)), model(floor, (0.6, 0.6, 0.6))
+
+
+def test_photo_lighting_casts_shadows_and_highlights_and_keeps_geometry():
+    sphere, floor = _sphere_on_floor()
+    renderer = get_renderer()
+    # camera 600 mm above the floor looking straight down (world z up -> camera z down)
+    camera = np.diag([1.0, -1.0, -1.0, 1.0])
+    camera[2, 3] = 600.0
+    sphere_pose = camera.copy()
+    sphere_pose[:3, 3] = camera[:3, :3] @ np.array([0.0, 0.0, 40.0]) + camera[:3, 3]
+    poses = np.stack([sphere_pose, camera])
+    K = np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]])
+    travel = camera[:3, :3] @ np.array([-1.0, 0.0, -1.0]) / np.sqrt(2)  # from +x, 45 degrees up
+    lit = Lighting((tuple(travel),), ((1.0, 1.0, 1.0),), (0.2, 0.2, 0.2), shadows=True)
+
+    def shot(lighting, materials):
+        return renderer.render_scene([sphere, floor], poses, K, 320, 240, lighting=lighting, materials=materials,
+                                     casters=np.array([True, False]))
+
+    matte = [Material(0.9), Material(0.9)]
+    shadowed = shot(lit, matte)
+    unshadowed = shot(replace(lit, shadows=False), matte)
+    plain = renderer.render_scene([sphere, floor], poses, K, 320, 240, Light())
+    assert np.array_equal(shadowed.instance, plain.instance) and np.allclose(shadowed.depth, plain.depth)
+    # the shadow falls on the floor away from the light (-x: image left of the sphere)
+    floor_px = shadowed.instance == 1
+    lum_s = shadowed.rgb.astype(float).mean(2)
+    lum_u = unshadowed.rgb.astype(float).mean(2)
+    band = floor_px.copy()
+    band[:, 160 - 40:] = False
+    band[:110] = False
+    band[130:] = False
+    assert band.sum() > 50 and (lum_u[band] - lum_s[band]).mean() > 20
+    right = floor_px.copy()
+    right[:, :200] = False
+    assert np.abs(lum_u[right] - lum_s[right]).max() < 2  # no shadow towards the light
+    glossy = shot(replace(lit, shadows=False), [Material(0.15), Material(0.9)])
+    on_sphere = glossy.instance == 0
+    assert glossy.rgb[on_sphere].max() > unshadowed.rgb[on_sphere].max() + 30
+
+
+def test_camera_effects_vignette_and_jpeg():
+    flat = np.full((120, 160, 3), 160, np.uint8)
+    only_vignette = replace(SensorEffects(), blur_prob=0, motion_blur_prob=0, jitter_prob=0, noise_prob=0,
+                            vignette_prob=1.0, vignette_strength=(0.4, 0.4))
+    out = only_vignette.apply_rgb(np.random.default_rng(0), flat).astype(float)
+    assert out[60, 80].mean() > 155 and out[0, 0].mean() < 110
+    # a window of a bigger image gets that image's vignette, not its own
+    window = only_vignette.apply_rgb(np.random.default_rng(0), flat[:60, :80], (0, 0), (160, 120)).astype(float)
+    assert np.allclose(window, out[:60, :80], atol=1)
+    camera = with_camera_effects(SensorEffects())
+    assert camera.jpeg_prob > 0 and SensorEffects().jpeg_prob == 0
+    jpeg_only = replace(SensorEffects(), blur_prob=0, motion_blur_prob=0, jitter_prob=0, noise_prob=0,
+                        jpeg_prob=1.0, jpeg_quality=(20, 20))
+    pattern = np.random.default_rng(1).integers(0, 255, (64, 64, 3)).astype(np.uint8)
+    assert np.abs(jpeg_only.apply_rgb(np.random.default_rng(0), pattern).astype(int) - pattern).mean() > 10
+
+
+def test_licence_of_takes_the_last_matching_paragraph():
+    rules = [(["*"], "GPL-2+"), (["abstract/Elephants.jpg"], "CC-BY-SA-4.0"), (["Scopia/*"], "CC-BY-3.0")]
+    assert collect_assets.licence_of(rules, "/usr/share/backgrounds/mate/abstract/Elephants.jpg") == "CC-BY-SA-4.0"
+    assert collect_assets.licence_of(rules, "/usr/share/backgrounds/mate/nature/Dune.jpg") == "GPL-2+"
+    assert collect_assets.licence_of(rules, "scopia/wardrobe1/wardrobe1.obj") == "CC-BY-3.0"
+    assert collect_assets.licence_of([], "x") == "see the package's copyright file"
