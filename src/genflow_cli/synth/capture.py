@@ -31,21 +31,29 @@ def capture(renderer: Renderer, scene: Scene, view: View, background: np.ndarray
             sensor: SensorEffects | None = None, depth_scale: float = DEPTH_SCALE,
             window: tuple[int, int, int, int] | None = None) -> Capture:
     """Render the scene (its objects and floor) from `view` and apply sensor effects if given, to
-    the whole image or only inside `window` (x0, y0, x1, y1), where a caller uses only that part."""
+    the whole image or, where a caller uses only that part, inside `window` (x0, y0, x1, y1) alone:
+    only the window is rendered then (a whole render's pixels to within rounding, at a fraction of the cost),
+    and the rest of the image is the background, with no depth and no instance."""
     models = [p.model for p in scene.placements] + [scene.floor]
     world = np.stack([p.pose for p in scene.placements] + [np.eye(4)])
     poses = view.world_to_camera @ world
     materials = [p.material for p in scene.placements] + [scene.floor_material]
     casters = np.array([True] * len(scene.placements) + [False])  # the floor receives shadows only
-    out = renderer.render_scene(models, poses, view.K, view.width, view.height, view.light, background,
-                                lighting=view.lighting, materials=materials, casters=casters)
-    rgb, depth = out.rgb, out.depth
-    if sensor is not None:
-        x0, y0, x1, y1 = window if window is not None else (0, 0, view.width, view.height)
-        if x1 > x0 and y1 > y0:
+    x0, y0, x1, y1 = window if window is not None else (0, 0, view.width, view.height)
+    rgb = np.array(background, np.uint8, copy=True)
+    depth = np.zeros((view.height, view.width), np.float32)
+    instance = np.full((view.height, view.width), -1, np.int16)
+    if x1 > x0 and y1 > y0:
+        K = view.K.copy()
+        K[0, 2] -= x0
+        K[1, 2] -= y0
+        out = renderer.render_scene(models, poses, K, x1 - x0, y1 - y0, view.light, background[y0:y1, x0:x1],
+                                    lighting=view.lighting, materials=materials, casters=casters)
+        rgb[y0:y1, x0:x1], depth[y0:y1, x0:x1] = out.rgb, out.depth
+        instance[y0:y1, x0:x1] = np.where(out.instance == len(scene.placements), -1, out.instance)
+        if sensor is not None:
             rgb[y0:y1, x0:x1] = sensor.apply_rgb(rng, rgb[y0:y1, x0:x1], (x0, y0), (view.width, view.height))
             depth[y0:y1, x0:x1] = sensor.apply_depth(rng, depth[y0:y1, x0:x1])
     units = np.round(depth.astype(np.float64) / depth_scale)
     depth_u16 = np.where(units <= np.iinfo(np.uint16).max, units, 0).astype(np.uint16)
-    instance = np.where(out.instance == len(scene.placements), -1, out.instance).astype(np.int16)
     return Capture(rgb, depth_u16, depth_u16.astype(np.float32) * np.float32(depth_scale), instance, poses[:-1])
