@@ -299,6 +299,7 @@ def train_refiner_command(
     val_every: int = typer.Option(500, "--val-every", help="Steps between validations (and checkpoints)."),
     val_size: int = typer.Option(32, "--val-size", help="Validation samples (held-out procedural objects)."),
     checkpoint_every: int = typer.Option(100, "--checkpoint-every"),
+    max_minutes: float = typer.Option(0.0, "--max-minutes", help="Stop, checkpointed, after this many minutes of wall time (0: run to --steps)."),
     pose_start: int = typer.Option(2000, "--pose-start", help="Steps before the pose loss ramps in (over as many again)."),
 ) -> None:
     """Train the GenFlow refiner; runs under torchrun for several processes or GPUs.
@@ -312,7 +313,8 @@ def train_refiner_command(
         raise InputError(None, "--steps, --batch, --val-size, --val-every and --checkpoint-every must be at least 1, --workers at least 0")
     World.without(without)  # a bad name is one line before anything starts
     config = TrainConfig(steps=steps, batch=batch, lr=lr, preset=preset, objects=objects, seed=seed, without=without, workers=workers,
-                         val_every=val_every, val_size=val_size, checkpoint_every=checkpoint_every, pose_start=pose_start)
+                         val_every=val_every, val_size=val_size, checkpoint_every=checkpoint_every, pose_start=pose_start,
+                         max_minutes=max_minutes)
     if resume and start_from is not None:
         raise InputError(start_from, "--from starts a new run; --resume goes on with one: give one of them")
     scores = train_refiner(out, config, resume=resume, device=device, console=stderr, start_from=start_from)
@@ -338,6 +340,7 @@ def train_coarse_command(
     val_every: int = typer.Option(500, "--val-every", help="Steps between validations (and checkpoints)."),
     val_size: int = typer.Option(16, "--val-size", help="Validation detections (held-out procedural objects), each ranked over its 2M hypotheses."),
     checkpoint_every: int = typer.Option(100, "--checkpoint-every"),
+    max_minutes: float = typer.Option(0.0, "--max-minutes", help="Stop, checkpointed, after this many minutes of wall time (0: run to --steps)."),
 ) -> None:
     """Train the coarse model (is this hypothesis within the refiner's reach?); runs under torchrun for several processes or GPUs.
 
@@ -353,7 +356,7 @@ def train_coarse_command(
     World.without(without)
     config = CoarseTrainConfig(steps=steps, batch=batch, hypotheses=hypotheses, lr=lr, blocks=blocks, input_size=input_size,
                                objects=objects, seed=seed, without=without, workers=workers, val_every=val_every, val_size=val_size,
-                               checkpoint_every=checkpoint_every)
+                               checkpoint_every=checkpoint_every, max_minutes=max_minutes)
     scores = train_coarse(out, config, resume=resume, device=device, console=stderr, start_from=start_from)
     typer.echo(f"wrote {out}: " + "  ".join(f"{k} {v:.3f}" for k, v in scores.items()))
 

@@ -43,6 +43,7 @@ class CoarseTrainConfig:
     checkpoint_every: int = 100
     val_every: int = 500
     val_size: int = 16
+    max_minutes: float = 0.0  # stop, checkpointed, after this much wall time (0: none)
 
 
 def train_coarse(out: Path, config: CoarseTrainConfig, resume: bool = False, device: str = "auto",

@@ -47,6 +47,7 @@ class TrainConfig:
     val_every: int = 500
     val_size: int = 32
     val_iterations: int = 2
+    max_minutes: float = 0.0  # stop, checkpointed, after this much wall time (0: none)
 
 
 def pose_weight(c: TrainConfig, step: int) -> float:
