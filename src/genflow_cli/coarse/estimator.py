@@ -20,6 +20,7 @@ from ..eval.errors import extreme_points
 from ..geometry.camera import crop_around_box
 from ..io.meshes import ObjectModel
 from ..render import get_renderer
+from ..timing import stage
 from .proxy import coarse_proxy
 from .gmm import K_DEFAULT, gmm_rotations
 from .rotations import M_DEFAULT, spacing_deg, super_fibonacci
@@ -112,5 +113,7 @@ class CoarseEstimator:
 
     def _score(self, view: CoarseView, model: ObjectModel, poses: np.ndarray, K_crop) -> np.ndarray:
         S = self.crop_size
-        out = get_renderer().render(self._prepare(model)[1], poses, K_crop, S, S)
-        return self.scorer.score(view, Renders(out.rgb, out.mask))
+        with stage("coarse.render"):
+            out = get_renderer().render(self._prepare(model)[1], poses, K_crop, S, S)
+        with stage("coarse.score"):
+            return self.scorer.score(view, Renders(out.rgb, out.mask))

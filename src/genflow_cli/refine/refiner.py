@@ -21,6 +21,7 @@ from ..geometry.camera import blank_outside, crop_around_pose
 from ..geometry.flow import lift, pixel_grid, project_points
 from ..geometry.pnp import solve_pnp
 from ..io.meshes import ObjectModel
+from ..timing import stage
 from .backend import CropBatch, FlowBackend, FlowEstimate
 from .rendering import render_crops
 from .score import EdgeField, alignment_score
@@ -130,7 +131,8 @@ class Refiner:
     def _batch(self, image, depth, K, models, poses, gt_poses, masks=None) -> CropBatch:
         crops = [crop_around_pose(m.points, p, K, self.crop_size) for m, p in zip(models, poses)]
         Ks = np.stack([c.K(K) for c in crops])
-        rgb, rdepth = render_crops(models, poses, Ks, self.crop_size)
+        with stage("refine.render"):
+            rgb, rdepth = render_crops(models, poses, Ks, self.crop_size)
         masks = [None] * len(crops) if masks is None else masks
         return CropBatch(
             observed=np.stack([c.apply(image) if m is None else blank_outside(c.apply(image), c.apply(m, nearest=True))
@@ -145,14 +147,17 @@ class Refiner:
 
     def _scores(self, batch: CropBatch, fields: list[EdgeField], rgb: np.ndarray, rdepth: np.ndarray) -> np.ndarray:
         observed_depth = batch.observed_depth if batch.observed_depth is not None else [None] * len(fields)
-        return np.array([alignment_score(f, r, d, o) for f, r, d, o in zip(fields, rgb, rdepth, observed_depth)])
+        with stage("refine.score"):
+            return np.array([alignment_score(f, r, d, o) for f, r, d, o in zip(fields, rgb, rdepth, observed_depth)])
 
     def _improves(self, batch: CropBatch, models, candidates, consistency, from_depth) -> np.ndarray:
         """For a guarded backend: does each candidate raise the alignment score (a flow update must
         also be small and explain the flow rigidly; one the sensor's depth chose need not)?"""
-        fields = [EdgeField(o) for o in batch.observed]
+        with stage("refine.score"):
+            fields = [EdgeField(o) for o in batch.observed]
         before = self._scores(batch, fields, batch.rendered_rgb, batch.rendered_depth)
-        rgb, rdepth = render_crops(models, candidates, batch.K, self.crop_size)
+        with stage("refine.render"):
+            rgb, rdepth = render_crops(models, candidates, batch.K, self.crop_size)
         after = self._scores(batch, fields, rgb, rdepth)
         trusted = np.array([within_trust_region(p, c, m.diameter) for p, c, m in zip(batch.poses, candidates, models)])
         flow_ok = (after > before + SCORE_MARGIN) & (consistency >= MIN_CONSISTENCY) & trusted
@@ -160,17 +165,20 @@ class Refiner:
 
     def _update(self, batch: CropBatch, models: list[ObjectModel]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """One outer iteration: (candidate poses, which to keep, which diverged, mean certainty)."""
-        estimate = self.backend.estimate(batch)
-        points, targets, weights = correspondences(batch, estimate)
-        Ks, current = torch.as_tensor(batch.K), torch.as_tensor(batch.poses)
-        consistency = None
-        if self.backend.guarded:
-            candidates, consistency = (x.numpy() for x in robust_pnp(points, targets, weights, Ks, current))
-        else:
-            candidates = solve_pnp(points, targets, weights, Ks, current, iterations=PNP_ITERATIONS).numpy()
+        with stage("refine.flow"):
+            estimate = self.backend.estimate(batch)
+        with stage("refine.pnp"):
+            points, targets, weights = correspondences(batch, estimate)
+            Ks, current = torch.as_tensor(batch.K), torch.as_tensor(batch.poses)
+            consistency = None
+            if self.backend.guarded:
+                candidates, consistency = (x.numpy() for x in robust_pnp(points, targets, weights, Ks, current))
+            else:
+                candidates = solve_pnp(points, targets, weights, Ks, current, iterations=PNP_ITERATIONS).numpy()
         from_depth = np.zeros(len(models), bool)
         if self.depth_refiner is not None and batch.observed_depth is not None:
-            refined, from_depth = self.depth_refiner.refine(batch, estimate, candidates, models)
+            with stage("refine.depth"):
+                refined, from_depth = self.depth_refiner.refine(batch, estimate, candidates, models)
             for j, model in enumerate(models):  # a depth pose that jumps is dropped for the flow's
                 if from_depth[j] and diverged(batch.poses[j], refined[j], model.diameter):
                     refined[j], from_depth[j] = candidates[j], False
@@ -219,8 +227,13 @@ class Refiner:
             poses[idx[keep]] = candidates[keep]
             accepted[idx[keep]] += 1
         final = self._batch(image, depth, K, models, poses, gt_poses, masks)
-        scores = self._scores(final, [EdgeField(o) for o in final.observed], final.rendered_rgb, final.rendered_depth)
-        rated = mean_certainty(final, self.backend.estimate(final)) if final_certainty else None
+        with stage("refine.score"):
+            fields = [EdgeField(o) for o in final.observed]
+        scores = self._scores(final, fields, final.rendered_rgb, final.rendered_depth)
+        rated = None
+        if final_certainty:
+            with stage("refine.flow"):
+                rated = mean_certainty(final, self.backend.estimate(final))
         return RefineResult(poses, scores, status, accepted, certainty, rated)
 
 
