@@ -17,6 +17,7 @@ import argparse
 import datetime
 import json
 import resource
+import sys
 import time
 from pathlib import Path
 
@@ -25,6 +26,7 @@ from rich.table import Table
 
 from estimate_benchmark import ROOT, write_gt_detections
 from genflow_cli.cli import app
+from genflow_cli.errors import InputError
 from genflow_cli.eval import evaluate
 from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.results import read_results
@@ -59,8 +61,11 @@ def main() -> None:
     csv.unlink(missing_ok=True)
     stage.reset()
     started = time.perf_counter()
-    app(["bop-csv", str(args.dataset), "--detections", str(detections), "--out-dir", str(args.out), "--dataset-name", "profile",
-         "--targets", str(args.out / "targets.json"), *extra], standalone_mode=False)
+    try:
+        app(["bop-csv", str(args.dataset), "--detections", str(detections), "--out-dir", str(args.out), "--dataset-name", "profile",
+             "--targets", str(args.out / "targets.json"), *extra], standalone_mode=False)
+    except InputError as error:
+        sys.exit(f"genflow: error: {error}")
     wall = time.perf_counter() - started
     rows = read_results(csv)
     per_image = {(r.scene_id, r.im_id): r.time for r in rows}

@@ -16,6 +16,7 @@ from rich.console import Console
 from rich.logging import RichHandler
 
 from . import __version__
+from .device import DEVICE_HELP, resolve_device
 from .errors import InputError
 from .io.bop import BopDataset
 from .io.meshes import MeshLibrary
@@ -65,11 +66,13 @@ IterationsOpt = typer.Option(5, "--iterations", help="Outer refinement iteration
 ScorerOpt = typer.Option("classical", "--scorer", help="Coarse scorer of the hypotheses (and of the refined ones): classical (mask, edges, colour; weights-free) or learned (the coarse model, at its checkpoint's crop size; one ships).")
 CoarseCheckpointOpt = typer.Option(None, "--coarse-checkpoint", help="Coarse-model checkpoint for --scorer learned (default: the shipped one).")
 CoarseSearchOpt = typer.Option(8, "--coarse-search", help="Rounds of local search around the best distinct coarse hypotheses, 96 renders each (0: the paper's 2M = 208 only).")
+DeviceOpt = typer.Option("auto", "--device", help=DEVICE_HELP)
 RefineInMaskOpt = typer.Option(True, "--refine-in-mask/--refine-whole-crop", help="Where a detection has a mask, the refiner sees the image blanked outside it (default) or the whole crop.")
 
 
 def _pose_estimator(backend: str, iterations: int, checkpoint: Optional[Path], hypotheses: int, scorer: str = "classical",
-                    coarse_checkpoint: Optional[Path] = None, refine_in_mask: bool = True, coarse_search: int = 8):
+                    coarse_checkpoint: Optional[Path] = None, refine_in_mask: bool = True, coarse_search: int = 8,
+                    device: str = "auto"):
     from .coarse.estimator import CoarseConfig, CoarseEstimator
     from .coarse.scorer import make_scorer
     from .coarse.search import SearchConfig
@@ -82,8 +85,9 @@ def _pose_estimator(backend: str, iterations: int, checkpoint: Optional[Path], h
         raise InputError(None, "--coarse-search must be 0 or more")
     if backend == "oracle":
         raise InputError(None, "the oracle backend is for `genflow refine --dataset` only")
-    coarse = CoarseEstimator(make_scorer(scorer, coarse_checkpoint), CoarseConfig(search=SearchConfig(rounds=coarse_search)))
-    return PoseEstimator(coarse, make_refiner(backend, iterations, checkpoint), hypotheses, refine_in_mask)
+    where = resolve_device(device)
+    coarse = CoarseEstimator(make_scorer(scorer, coarse_checkpoint, where), CoarseConfig(search=SearchConfig(rounds=coarse_search)))
+    return PoseEstimator(coarse, make_refiner(backend, iterations, checkpoint, device=where), hypotheses, refine_in_mask)
 
 
 @app.command()
@@ -104,6 +108,7 @@ def estimate(
     coarse_search: int = CoarseSearchOpt,
     refine_in_mask: bool = RefineInMaskOpt,
     mesh_units: str = UnitsOpt,
+    device: str = DeviceOpt,
 ) -> None:
     """Estimate the 6D pose of every detected object: coarse hypotheses, refinement, BOP CSV.
 
@@ -111,7 +116,7 @@ def estimate(
     """
     from .pipeline import run_estimate
 
-    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask, coarse_search)
+    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask, coarse_search, device)
     library = MeshLibrary(meshes, mesh_units)
     jobs = prepare_jobs(images, camera, detections, library, depth)
     written = run_estimate([j for j in jobs if j.detections], library, estimator, out, viz)
@@ -138,6 +143,7 @@ def refine(
     starts: int = typer.Option(9, "--starts", help="Refine each pose from this many starts around it (the pose, 15-degree turns about the camera axes, 40 mm shifts in depth) and keep the best fitting (1 = the pose alone; each start costs a refinement)."),
     viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for per-image pictures: initial (red) and refined (green) contours."),
     mesh_units: str = UnitsOpt,
+    device: str = DeviceOpt,
 ) -> None:
     """Refine given initial poses with the render-and-compare loop (flow, weighted PnP; RGB-D adds depth alignment).
 
@@ -149,7 +155,7 @@ def refine(
 
     if (images is None) == (dataset is None):
         raise InputError(None, "give either IMAGES (with --meshes and --camera) or --dataset")
-    refiner = make_refiner(backend, iterations, checkpoint, starts)
+    refiner = make_refiner(backend, iterations, checkpoint, starts, resolve_device(device))
     if dataset is not None:
         bop = BopDataset(dataset, split)
         library = MeshLibrary(meshes or bop.models_dir(), mesh_units)
@@ -186,6 +192,7 @@ def bop_csv(
     coarse_checkpoint: Optional[Path] = CoarseCheckpointOpt,
     coarse_search: int = CoarseSearchOpt,
     refine_in_mask: bool = RefineInMaskOpt,
+    device: str = DeviceOpt,
 ) -> None:
     """Run over every target image of a BOP dataset and write a challenge submission CSV (resumable).
 
@@ -196,7 +203,7 @@ def bop_csv(
 
     bop = BopDataset(dataset_dir, split)
     name = results_filename(method, str(dataset_name or Path(dataset_dir).resolve().name), split)
-    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask, coarse_search)
+    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask, coarse_search, device)
     library = MeshLibrary(bop.models_dir())
     jobs = prepare_bop_jobs(bop, detections, library, targets, bop24, use_depth=depth)
     out = out_dir / name

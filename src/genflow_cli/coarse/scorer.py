@@ -97,8 +97,9 @@ class ClassicalScorer:
 SCORERS = ("classical", "learned")
 
 
-def make_scorer(kind: str, checkpoint=None) -> Scorer:
-    """The scorer for a name, as the CLI offers them; `checkpoint` for learned (default: the shipped one)."""
+def make_scorer(kind: str, checkpoint=None, device="cpu") -> Scorer:
+    """The scorer for a name, as the CLI offers them; `checkpoint` for learned (default: the shipped
+    one), which runs on `device`."""
     if kind not in SCORERS:
         raise InputError(None, f"unknown scorer {kind!r}: use one of {', '.join(SCORERS)}")
     if kind == "classical":
@@ -107,4 +108,4 @@ def make_scorer(kind: str, checkpoint=None) -> Scorer:
         return ClassicalScorer()
     from .learned import LearnedScorer
 
-    return LearnedScorer(checkpoint)
+    return LearnedScorer(checkpoint, device)

@@ -237,10 +237,11 @@ class Refiner:
         return RefineResult(poses, scores, status, accepted, certainty, rated)
 
 
-def make_refiner(backend: str, iterations: int = ITERATIONS, checkpoint=None, starts: int = 1):
+def make_refiner(backend: str, iterations: int = ITERATIONS, checkpoint=None, starts: int = 1, device="cpu"):
     """The refiner for a backend name, as the CLI offers them; `checkpoint` for genflow (default: the
-    shipped one); `starts` > 1 refines each pose from that many starts around it (`starts.py`). The
-    crop is the size the backend asks for (a network's training crop), else 256."""
+    shipped one), whose network runs on `device`; `starts` > 1 refines each pose from that many
+    starts around it (`starts.py`). The crop is the size the backend asks for (a network's training
+    crop), else 256."""
     from ..errors import InputError
     from .classical import ClassicalBackend
     from .depth import DepthRefiner
@@ -257,6 +258,6 @@ def make_refiner(backend: str, iterations: int = ITERATIONS, checkpoint=None, st
         raise InputError(None, "--starts must be at least 1")
     if checkpoint is not None and backend != "genflow":
         raise InputError(checkpoint, "--checkpoint is for --backend genflow")
-    flow = GenFlowBackend(checkpoint) if backend == "genflow" else backends[backend]()
+    flow = GenFlowBackend(checkpoint, device) if backend == "genflow" else backends[backend]()
     refiner = Refiner(flow, iterations, getattr(flow, "crop_size", CROP_SIZE), depth_refiner=DepthRefiner())
     return refiner if starts == 1 else MultiStartRefiner(refiner, starts)

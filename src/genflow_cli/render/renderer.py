@@ -282,17 +282,27 @@ class _GpuMesh:
                 obj.release()
 
 
+_egl_device: int | None = None  # the EGL device to open (device.resolve_device sets the CUDA device's)
+
+
+def prefer_egl_device(index: int) -> None:
+    """Open the renderer on EGL device `index` (a GPU's), if it is not made yet."""
+    global _egl_device
+    _egl_device = index
+
+
 def _create_context() -> moderngl.Context:
     """A headless OpenGL 3.3+ context through EGL; Mesa may need the surfaceless platform."""
+    options = {} if _egl_device is None or "GLCONTEXT_DEVICE_INDEX" in os.environ else {"device_index": _egl_device}
     try:
-        return moderngl.create_standalone_context(backend="egl", require=330)
+        return moderngl.create_standalone_context(backend="egl", require=330, **options)
     except Exception as first:
         if os.environ.get("EGL_PLATFORM"):
             error = first
         else:
             os.environ["EGL_PLATFORM"] = "surfaceless"
             try:
-                return moderngl.create_standalone_context(backend="egl", require=330)
+                return moderngl.create_standalone_context(backend="egl", require=330, **options)
             except Exception as second:
                 error = second
     raise RuntimeError(
