@@ -15,12 +15,13 @@ import numpy as np
 EDGE_SIGMA_PX = 3.0
 ORIENTATION_BINS = 8  # edges are matched only to observed edges of similar orientation (22.5 deg bins)
 DEPTH_TOLERANCE_MM = 10.0
+CANNY_LOW, CANNY_HIGH = 40, 100
 
 
-def _edges(grey: np.ndarray, low: int = 40, high: int = 100) -> tuple[np.ndarray, np.ndarray]:
+def _edges(grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Canny edges and their gradient orientation in [0, pi)."""
     blurred = cv2.GaussianBlur(grey, (3, 3), 0)
-    edges = cv2.Canny(blurred, low, high) > 0
+    edges = cv2.Canny(blurred, CANNY_LOW, CANNY_HIGH) > 0
     gx = cv2.Sobel(blurred, cv2.CV_32F, 1, 0)
     gy = cv2.Sobel(blurred, cv2.CV_32F, 0, 1)
     return edges, np.mod(np.arctan2(gy, gx), np.pi)
@@ -45,12 +46,17 @@ class EdgeField:
 
     def score(self, rendered_rgb: np.ndarray, rendered_mask: np.ndarray) -> float:
         grey = cv2.cvtColor(rendered_rgb, cv2.COLOR_RGB2GRAY)
-        grey = np.where(rendered_mask, grey, 0).astype(np.uint8)  # the silhouette is an edge too
-        edges, theta = _edges(grey)
-        ys, xs = np.nonzero(edges)
+        grey[~rendered_mask] = 0  # the silhouette is an edge too
+        blurred = cv2.GaussianBlur(grey, (3, 3), 0)
+        ys, xs = np.nonzero(cv2.Canny(blurred, CANNY_LOW, CANNY_HIGH))
         if len(xs) == 0:
             return 0.0
-        d = np.minimum(self.distance[_orientation_bin(theta[ys, xs]), ys, xs], 10 * EDGE_SIGMA_PX)  # no edges: huge
+        # the gradient's orientation at the edge pixels alone (as _edges gives it everywhere): the
+        # coarse stage scores some 1000 renders per detection
+        gx = cv2.Sobel(blurred, cv2.CV_32F, 1, 0)[ys, xs]
+        gy = cv2.Sobel(blurred, cv2.CV_32F, 0, 1)[ys, xs]
+        bins = _orientation_bin(np.mod(np.arctan2(gy, gx), np.pi))
+        d = np.minimum(self.distance[bins, ys, xs], 10 * EDGE_SIGMA_PX)  # no edges: huge
         return float(np.exp(-(d**2) / (2 * EDGE_SIGMA_PX**2)).mean())
 
 
