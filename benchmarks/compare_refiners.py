@@ -7,6 +7,8 @@ noise draws; prints AR_MSSD / AR_MSPD per set and their means over the draws.
 
     .venv/bin/python benchmarks/compare_refiners.py src/genflow_cli/refine/weights/genflow.pt training/refiner/genflow.pt
     .venv/bin/python benchmarks/compare_refiners.py A.pt B.pt --seeds 0 1 2 --heldout out/heldout202
+    .venv/bin/python benchmarks/compare_refiners.py A.pt --grey   # the refiner renders untextured grey copies of
+                                                                  # the models (CAD without colour), the photos stay
 
 The held-out set is made if missing (`genflow synth OUT --procedural 8 --scenes 3 --images-per-scene 3
 --objects-per-scene 5 --seed 202 --sensor-effects`, as the earlier figures used).
@@ -38,14 +40,30 @@ def make_heldout(path: Path) -> None:
                     "--images-per-scene", "3", "--objects-per-scene", "5", "--seed", "202", "--sensor-effects"], check=True)
 
 
-def refine(dataset: Path, checkpoint: Path, seed: int, work: Path) -> tuple[float, float]:
-    """(AR_MSSD, AR_MSPD) of one checkpoint on one noise draw."""
+def grey_models(models: Path, out: Path) -> Path:
+    """Copies of a models folder without colour or texture (the renderer shades them a uniform grey),
+    with its models_info.json."""
+    import shutil
+
+    import trimesh
+
+    out.mkdir(parents=True, exist_ok=True)
+    for path in sorted(models.glob("obj_*.ply")):
+        mesh = trimesh.load(path, process=False)
+        trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(out / path.name)
+    shutil.copy(models / "models_info.json", out / "models_info.json")
+    return out
+
+
+def refine(dataset: Path, checkpoint: Path, seed: int, work: Path, meshes: Path | None = None) -> tuple[float, float]:
+    """(AR_MSSD, AR_MSPD) of one checkpoint on one noise draw (rendering `meshes` if given)."""
     data = BopDataset(dataset)
     work.mkdir(parents=True, exist_ok=True)
     init, out = work / f"init{seed}.csv", work / f"refined{seed}.csv"
     write_results(init, perturbed_truth(data, seed))
     subprocess.run([sys.executable, "-m", "genflow_cli", "refine", "--dataset", str(dataset), "--init", str(init), "--out", str(out),
-                    "--backend", "genflow", "--checkpoint", str(checkpoint), "--starts", "1", "--no-depth"],
+                    "--backend", "genflow", "--checkpoint", str(checkpoint), "--starts", "1", "--no-depth",
+                    *(["--meshes", str(meshes)] if meshes else [])],
                    check=True, stdout=subprocess.DEVNULL)
     report = evaluate(read_results(out), data, vsd=False)
     return report.ar_mssd, report.ar_mspd
@@ -57,12 +75,16 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--heldout", type=Path, default=HELDOUT)
     parser.add_argument("--lmo", type=Path, default=LMO_DEV)
+    parser.add_argument("--grey", action="store_true", help="render untextured grey copies of the models")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "compare_refiners")
     args = parser.parse_args()
     if not (args.heldout / "test").exists() and not (args.heldout / "train_pbr").exists():
         make_heldout(args.heldout)
     sets = {"lmo-dev": args.lmo, "held-out synthetic": args.heldout}
-    table = Table(title="Refinement from the paper's noise, RGB, one start (AR_MSSD / AR_MSPD)")
+    grey = {name: grey_models(BopDataset(path).models_dir(), args.out / "grey" / name.replace(" ", "_")) if args.grey else None
+            for name, path in sets.items()}
+    table = Table(title="Refinement from the paper's noise, RGB, one start (AR_MSSD / AR_MSPD)"
+                        + (", the models rendered untextured grey" if args.grey else ""))
     table.add_column("checkpoint")
     for name in sets:
         for seed in args.seeds:
@@ -71,7 +93,7 @@ def main() -> None:
     for k, checkpoint in enumerate(args.checkpoints):
         cells = []
         for name, dataset in sets.items():
-            scores = [refine(dataset, checkpoint, seed, args.out / f"{k}" / name.replace(" ", "_")) for seed in args.seeds]
+            scores = [refine(dataset, checkpoint, seed, args.out / f"{k}" / name.replace(" ", "_"), grey[name]) for seed in args.seeds]
             cells += [f"{a:.3f} / {b:.3f}" for a, b in scores]
             mean = np.mean(scores, axis=0)
             cells.append(f"[bold]{mean[0]:.3f} / {mean[1]:.3f}[/bold]")
