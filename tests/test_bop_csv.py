@@ -1,5 +1,6 @@
 """`genflow bop-csv` on a small generated BOP dataset: file name, BOP'19 instance filtering, BOP'24
-mode, resume, and one unreadable image skipped while the rest is written."""
+mode, resume, and an image cut short refused before the run, one that does not decode skipped while
+the rest is written."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import shutil
 import cv2
 import pytest
 
-from cli_helpers import assert_one_line_error, genflow
+from cli_helpers import assert_one_line_error, damage_png_pixels, genflow
 from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.detections import Detection, write_detections
 from genflow_cli.io.results import read_results
@@ -58,11 +59,18 @@ def test_bop24_mode_keeps_every_detection_and_names_the_dataset(dataset, tmp_pat
     assert len(read_results(tmp_path / "genflow_mine-test.csv")) == 6
 
 
-def test_an_unreadable_image_is_reported_and_skipped(dataset, tmp_path):
+def test_an_image_cut_short_stops_the_run_before_it_starts_and_one_that_does_not_decode_is_skipped(dataset, tmp_path):
     broken = tmp_path / "synthset"
     shutil.copytree(dataset, broken)
     image = next((broken / "test" / "000000" / "rgb").iterdir())
-    image.write_bytes(image.read_bytes()[:100])  # header intact (size checks pass), pixels gone
+    whole = image.read_bytes()
+    image.write_bytes(whole[:100])  # header intact, the rest gone: found by the checks, nothing computed
+    assert_one_line_error(genflow("bop-csv", broken, "--detections", broken / "detections.json", "--out-dir", tmp_path / "cut"),
+                          image.name, "cut short")
+    assert not (tmp_path / "cut" / "genflow_synthset-test.csv").exists()
+
+    image.write_bytes(whole)
+    damage_png_pixels(image)  # looks whole, does not decode: found when its turn comes
     result = genflow("bop-csv", broken, "--detections", broken / "detections.json", "--out-dir", tmp_path / "out", *FAST)
     assert result.returncode == 1
     assert "skipped" in result.stderr and image.name in result.stderr

@@ -34,7 +34,6 @@ from genflow_cli.io.bop import (
 )
 from genflow_cli.io.results import (
     PoseEstimate,
-    ResultsWriter,
     check_consistent_times,
     format_result_line,
     parse_results_filename,
@@ -42,6 +41,7 @@ from genflow_cli.io.results import (
     results_filename,
     write_results,
 )
+from genflow_cli.io.streaming import ResultsWriter, ResumableWriter
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 LMO = SHARED / "data" / "lmo-dev"
@@ -72,7 +72,7 @@ def dataset(tmp_path: Path) -> Path:
     root = tmp_path / "ds"
     write_camera(root / "camera.json", CameraInfo(K, 0.1, 64, 48))
     s1 = root / "test" / "000001"
-    write_scene_camera(s1 / "scene_camera.json", {0: CameraInfo(K, 0.1), 4: CameraInfo(K * 2, 1.0)})
+    write_scene_camera(s1 / "scene_camera.json", {0: CameraInfo(K, 0.1), 4: CameraInfo(np.diag([2.0, 2.0, 1.0]) @ K, 1.0)})
     write_scene_gt(
         s1 / "scene_gt.json",
         {0: [GtInstance(1, rot(1), [10.0, 20.0, 700.0]), GtInstance(3, rot(2), [0.5, -1.0, 900.0])], 4: [GtInstance(1, rot(3), [0, 0, 800])]},
@@ -189,56 +189,69 @@ def test_missing_results_file(tmp_path):
         read_results(tmp_path / "nope.csv")
 
 
-def test_writer_appends_and_resumes(tmp_path):
+def by_image(ests):
+    """The estimates as commits: [((scene_id, im_id), rows), ...] in order."""
+    out = {}
+    for e in ests:
+        out.setdefault((e.scene_id, e.im_id), []).append(e)
+    return list(out.items())
+
+
+def test_a_new_file_appears_whole_and_a_rerun_resumes(tmp_path):
     ests = estimates()
-    path = tmp_path / "out" / "genflow_lmo-test.csv"
+    path = tmp_path / "genflow_lmo-test.csv"
+    path.write_text("the previous run's file\n")
     with ResultsWriter(path) as w:
-        w.write(ests[0])
-        # written and flushed row by row: readable while the run goes on
-        assert len(read_results(path)) == 1
-        w.write(ests[1])
-    with ResultsWriter(path, resume=True) as w:
-        assert w.existing == ests[:2]
-        assert w.done_images == {(2, 3)}
-        w.write_many(ests[2:])
+        for key, rows in by_image(ests):
+            w.commit(rows, key)
+            # committed image by image beside the file, which stays as it was until the end
+            assert path.read_text() == "the previous run's file\n"
+            assert len(read_results(w.partial)) == len(rows) * w.images
+    assert read_results(path) == ests and not list(tmp_path.glob("*.partial"))
+
+    resumable = tmp_path / "resumed" / "genflow_lmo-test.csv"
+    resumable.parent.mkdir()
+    with ResumableWriter(resumable) as w:
+        key, rows = by_image(ests)[0]
+        w.commit(rows, key)
+    with ResumableWriter(resumable) as w:
+        assert w.done == {(2, 3)}
+        key, rows = by_image(ests)[1]
+        w.commit(rows, key)
+    assert read_results(resumable) == ests
+    assert resumable.read_text().count("scene_id,im_id") == 1  # header written once
+
+
+def test_resume_on_toolkit_file_without_journal_redoes_its_last_image(tmp_path):
+    ests = estimates()
+    path = tmp_path / "m_lmo-test.csv"
+    path.write_text("scene_id,im_id,obj_id,score,R,t,time\n" + "\n".join(format_result_line(e) for e in ests))
+    with ResumableWriter(path) as w:
+        assert w.done == {(2, 3)}  # image 4 may have been cut short: its rows are dropped and it is done again
+        w.commit(ests[3:], (2, 4))
     assert read_results(path) == ests
-    assert path.read_text().count("scene_id,im_id") == 1  # header written once
-    with ResultsWriter(path, resume=False) as w:
-        assert w.existing == []
-    assert read_results(path) == []
 
 
-def test_resume_on_toolkit_file_without_final_newline(tmp_path):
+def test_resume_drops_an_image_cut_short_by_a_crash(tmp_path):
     ests = estimates()
     path = tmp_path / "m_lmo-test.csv"
-    path.write_text("scene_id,im_id,obj_id,score,R,t,time\n" + format_result_line(ests[0]))
-    with ResultsWriter(path) as w:
-        assert w.existing == ests[:1]
-        w.write(ests[1])
-    assert read_results(path) == ests[:2]
-
-
-def test_resume_drops_row_cut_short_by_a_crash(tmp_path):
-    ests = estimates()
-    path = tmp_path / "m_lmo-test.csv"
-    write_results(path, ests[:2])
-    with path.open("a") as f:
-        f.write(format_result_line(ests[2])[:25])  # crash mid-row
-    with pytest.raises(InputError, match="line 4"):
+    with ResumableWriter(path) as w:
+        w.commit(ests[:3], (2, 3))
+    with path.open("a") as f:  # a crash after two whole rows of image 4 and part of its third
+        f.write("".join(format_result_line(e) + "\n" for e in ests[3:5]) + format_result_line(ests[5])[:25])
+    with pytest.raises(InputError, match="line 7"):
         read_results(path)
-    with ResultsWriter(path) as w:
-        assert w.existing == ests[:2]
-        w.write(ests[2])
-    assert read_results(path) == ests[:3]
+    with ResumableWriter(path) as w:
+        assert w.done == {(2, 3)}
+        w.commit(ests[3:], (2, 4))
+    assert read_results(path) == ests
 
 
 def test_time_must_be_the_same_for_one_image(tmp_path):
     e = estimates()[0]
     other = PoseEstimate(e.scene_id, e.im_id, 9, 0.3, e.R, e.t, e.time + 1.0)
-    with ResultsWriter(tmp_path / "m_lmo-test.csv") as w:
-        w.write(e)
-        with pytest.raises(ValueError, match="differs"):
-            w.write(other)
+    with pytest.raises(InputError, match="different times"):
+        write_results(tmp_path / "m_lmo-test.csv", [e, other])
     with pytest.raises(InputError, match="different times"):
         check_consistent_times([e, other], "x.csv")
     check_consistent_times([e, PoseEstimate(2, 3, 9, 0.3, e.R, e.t, -1)])  # -1 = unknown, fine

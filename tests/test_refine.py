@@ -17,7 +17,7 @@ from genflow_cli.io.results import PoseEstimate, read_results, write_results
 from genflow_cli.refine.backend import FlowEstimate
 from genflow_cli.refine.oracle import OracleBackend
 from genflow_cli.refine.refiner import STATUS_DIVERGED, Refiner
-from cli_helpers import genflow
+from cli_helpers import damage_png_pixels, genflow
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "lmo"
 
@@ -215,13 +215,13 @@ def test_depth_alignment_does_not_turn_what_the_depth_cannot_see(scene):
 
 
 def test_one_bad_image_is_reported_and_skipped(tmp_path, scene):
-    """A run over a folder where one image is cut short: the others are refined and written."""
+    """A run over a folder where one image's pixels do not decode: the others are refined and written."""
     _, _, models, _, initial = scene
     images = tmp_path / "rgb"
     images.mkdir()
     shutil.copy(EXAMPLE / "rgb" / "000003.png", images / "000003.png")
-    data = (EXAMPLE / "rgb" / "000003.png").read_bytes()
-    (images / "000004.png").write_bytes(data[: len(data) // 3])  # header intact, pixels cut off
+    shutil.copy(EXAMPLE / "rgb" / "000003.png", images / "000004.png")
+    damage_png_pixels(images / "000004.png")  # the file looks whole, its pixels do not decode
     init = tmp_path / "init.csv"
     pose = initial[0]
     write_results(init, [PoseEstimate(2, im_id, models[0].obj_id, 1.0, pose[:3, :3], pose[:3, 3]) for im_id in (3, 4)])

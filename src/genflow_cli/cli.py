@@ -1,12 +1,14 @@
 """The `genflow` command: one thin Typer function per subcommand, the work lives in the modules.
 
 `main()` is the console script. It turns every `InputError` into one line on stderr and exit code 2,
-so that bad input never shows a traceback.
+so that bad input never shows a traceback, and Ctrl-C into one line and exit code 130. Exit code 1:
+the run went on past images it had to skip (each one reported).
 """
 
 from __future__ import annotations
 
 import logging
+import signal
 import sys
 from pathlib import Path
 from typing import Optional
@@ -17,13 +19,14 @@ from rich.logging import RichHandler
 
 from . import __version__
 from .device import DEVICE_HELP, resolve_device
-from .errors import InputError
+from .errors import InputError, Interrupted
 from .io.bop import BopDataset
 from .io.meshes import MeshLibrary
 from .pipeline import prepare_jobs
 from .viz import draw_poses
 
 EXIT_INPUT_ERROR = 2
+EXIT_INTERRUPTED = 130
 
 app = typer.Typer(
     name="genflow",
@@ -369,9 +372,25 @@ def train_coarse_command(
 
 
 def main() -> None:
-    """Console-script entry point: bad input becomes one line and exit code 2."""
+    """Console-script entry point: bad input (and a file the system will not read or write) becomes
+    one line and exit code 2; Ctrl-C one line saying what was kept, and exit code 130 (128 + SIGINT),
+    as shells report a command stopped by it."""
+    previous = signal.signal(signal.SIGINT, _interrupt)
     try:
         app()
     except InputError as exc:
         typer.echo(f"genflow: error: {exc}", err=True)
         sys.exit(EXIT_INPUT_ERROR)
+    except OSError as exc:
+        where = f"{exc.filename}: " if exc.filename else ""
+        typer.echo(f"genflow: error: {where}{exc.strerror or exc}", err=True)
+        sys.exit(EXIT_INPUT_ERROR)
+    except Interrupted as exc:
+        typer.echo(f"genflow: interrupted{': ' + str(exc) if str(exc) else ''}", err=True)
+        sys.exit(EXIT_INTERRUPTED)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _interrupt(signum, frame) -> None:
+    raise Interrupted()

@@ -1,7 +1,8 @@
-"""The one error type that the CLI turns into a one-line message and exit code 2.
+"""The error types that the CLI turns into one line: `InputError` (exit code 2) and `Interrupted` (130).
 
 Anything a user can get wrong (a missing file, malformed JSON, an unknown obj_id, an image of the
-wrong size) raises `InputError` naming the file and the problem, so that no traceback reaches them.
+wrong size, an output that cannot be written) raises `InputError` naming the file and the problem, so
+that no traceback reaches them.
 """
 
 from __future__ import annotations
@@ -16,3 +17,9 @@ class InputError(Exception):
         self.path = None if path is None else Path(path)
         self.message = message
         super().__init__(f"{self.path}: {message}" if self.path is not None else message)
+
+
+class Interrupted(BaseException):
+    """Ctrl-C (SIGINT), raised by the handler that `cli.main` installs; the message says what the run
+    kept. A BaseException, so that the `except Exception` that skips one bad image does not take it for
+    one; and not a KeyboardInterrupt, which Typer turns into a silent exit."""

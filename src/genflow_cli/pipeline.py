@@ -1,7 +1,10 @@
 """Runs over many images: gathers and checks every input before the first pose is computed.
 
-A run that would fail on image 900 because the camera file lacks its K, or because a detection names
-an object without a mesh, fails here instead, in a second, with one line naming the file.
+A run that would fail on image 900 because the camera file lacks its K, because a detection names
+an object without a mesh, or because an image file is cut short, fails here instead, in a second,
+with one line naming the file; so do outputs that could not be written or would overwrite an input.
+What can only go wrong later (pixels that do not decode, a pose that comes out non-finite) costs its
+image alone: it is reported and skipped, and the run exits 1 at the end.
 """
 
 from __future__ import annotations
@@ -12,13 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, Interrupted
 from .geometry.camera import box_iou, projected_box
-from .io.bop import BopDataset, CameraInfo, camera_of, read_camera_file
-from .io.detections import Detection, load_detections, match_images
-from .io.images import image_size, list_images, read_depth, read_rgb
+from .io.bop import BopDataset, CameraInfo, camera_of, read_camera_file, rotation_problem
+from .io.detections import Detection, load_detections, match_images, usable_detections
+from .io.images import check_depth, check_image, list_images, read_depth, read_rgb
 from .io.meshes import MeshLibrary
-from .io.results import PoseEstimate, ResultsWriter, read_results
+from .io.outputs import check_not_input, check_output_file, check_output_folder
+from .io.results import PoseEstimate, read_result_rows
+from .io.streaming import ResultsWriter, ResumableWriter
 
 log = logging.getLogger("genflow")
 
@@ -36,6 +41,7 @@ class ImageJob:
     initial: list[PoseEstimate] = field(default_factory=list)  # refine: the poses to start from
     truth: list[np.ndarray | None] = field(default_factory=list)  # refine: GT pose per initial pose, if known
     inst_counts: dict[int, int] | None = None  # bop-csv, BOP'19: estimates to keep per object
+    sources: tuple[Path, ...] = ()  # the files its camera, detections and poses came from (outputs must not be these)
 
     @property
     def K(self) -> np.ndarray:
@@ -50,6 +56,16 @@ def check_image_size(image: Path, size: tuple[int, int], camera: CameraInfo, cam
     """An image must have the size its camera was calibrated at (when the camera file says it)."""
     if camera.width is not None and camera.height is not None and size != (camera.width, camera.height):
         raise InputError(image, f"image is {size[0]}x{size[1]} but the camera ({camera_path.name}) is {camera.width}x{camera.height}")
+
+
+def _checked_image(image: Path, camera: CameraInfo, camera_path: Path, depth: Path | None) -> tuple[int, int]:
+    """(width, height) of an image whose file is whole, of its camera's size, and whose depth image
+    (if any) is 16-bit and of the same size: all that can be known before its pixels are read."""
+    size = check_image(image)
+    check_image_size(image, size, camera, camera_path)
+    if depth is not None:
+        check_depth(depth, size)
+    return size
 
 
 def _depth_folder(depth: str | Path | None) -> Path | None:
@@ -76,12 +92,23 @@ def _scene_id(detections: list[Detection], detections_path: Path) -> int:
     return scenes.pop() if scenes else 0
 
 
+def _ids(values) -> str:
+    """A short list of ids for a message: '3, 4, 7' or '0 .. 1213 (900 of them)'."""
+    values = sorted(set(values))
+    return ", ".join(map(str, values)) if len(values) <= 6 else f"{values[0]} .. {values[-1]} ({len(values)} of them)"
+
+
 def check_meshes(obj_ids: set[int], meshes: MeshLibrary, source: Path) -> None:
     """Every obj_id that `source` names has a mesh, and every such mesh loads (they are needed anyway)."""
     for obj_id in sorted(obj_ids):
         if obj_id not in meshes:
             raise InputError(source, f"obj_id {obj_id} has no mesh in {meshes.folder} (have {meshes.obj_ids})")
         meshes.get(obj_id)
+
+
+def _no_usable_detections(path: Path, jobs: list[ImageJob]) -> None:
+    if not any(j.detections for j in jobs):
+        raise InputError(path, "every detection for these images was skipped (the lines above say why)")
 
 
 def prepare_jobs(
@@ -98,7 +125,12 @@ def prepare_jobs(
     all_detections = load_detections(detections_path)
     matched, unmatched = match_images(all_detections, image_paths)
     if not matched:
-        raise InputError(detections_path, f"no detection matches any of the {len(image_paths)} input images")
+        named = sorted({d.image for d in all_detections if d.image is not None})
+        wanted = f"images {', '.join(named[:4])}" if named else f"image_ids {_ids(d.im_id for d in all_detections)}"
+        numbers = [i for i in map(_im_id, image_paths) if i is not None]
+        given = f"numbers {_ids(numbers)}" if len(numbers) == len(image_paths) else ", ".join(p.name for p in image_paths[:4])
+        raise InputError(detections_path, f"no detection matches any of the {len(image_paths)} input images: the detections "
+                                          f"are for {wanted}, the images are {given}")
     if unmatched:
         log.info("%d detections are for other images and are left out", len(unmatched))
     used = [d for dets in matched.values() for d in dets]
@@ -110,28 +142,33 @@ def prepare_jobs(
     for index, image in enumerate(image_paths):
         im_id = _im_id(image)
         cam = camera_of(cameras, im_id, camera_path)
-        check_image_size(image, image_size(image), cam, camera_path)
+        depth_path = None if depth_dir is None else _depth_for(depth_dir, image)
+        width, height = _checked_image(image, cam, camera_path, depth_path)
         jobs.append(
             ImageJob(
                 path=image,
                 scene_id=scene_id,
                 im_id=index if im_id is None else im_id,
                 camera=cam,
-                depth_path=None if depth_dir is None else _depth_for(depth_dir, image),
-                detections=matched.get(image, []),
+                depth_path=depth_path,
+                detections=usable_detections(matched.get(image, []), width, height),
+                sources=(camera_path, detections_path),
             )
         )
+    _no_usable_detections(detections_path, jobs)
     return jobs
 
 
-def _read_initial(init: Path, meshes: MeshLibrary) -> dict[tuple[int, int], list[PoseEstimate]]:
-    rows = read_results(init)
+def _read_initial(init: Path, meshes: MeshLibrary) -> dict[tuple[int, int], list[tuple[int, PoseEstimate]]]:
+    """The poses to refine by (scene_id, im_id), each with its line: every row finite, a rotation,
+    in front of the camera and of an object with a mesh."""
+    rows = read_result_rows(init, in_front=True)
     if not rows:
         raise InputError(init, "holds no poses")
-    check_meshes({e.obj_id for e in rows}, meshes, init)
-    by_image: dict[tuple[int, int], list[PoseEstimate]] = {}
-    for e in rows:
-        by_image.setdefault((e.scene_id, e.im_id), []).append(e)
+    check_meshes({e.obj_id for _, e in rows}, meshes, init)
+    by_image: dict[tuple[int, int], list[tuple[int, PoseEstimate]]] = {}
+    for n, e in rows:
+        by_image.setdefault((e.scene_id, e.im_id), []).append((n, e))
     return by_image
 
 
@@ -146,23 +183,29 @@ def prepare_refine_folder(
     by_image = _read_initial(init, meshes)
     matched = match_images(load_detections(detections), image_paths)[0] if detections is not None else {}
     scenes = {s for s, _ in by_image}
-    by_im_id = {i: rows for (_, i), rows in by_image.items()}
+    by_im_id = {i: [e for _, e in rows] for (_, i), rows in by_image.items()}
     if len(scenes) > 1:
         raise InputError(init, f"poses span scenes {sorted(scenes)}: refine one scene folder at a time, or use --dataset")
     cameras = read_camera_file(camera_path)
     depth_dir = _depth_folder(depth)
+    sources = tuple(p for p in (camera_path, init, None if detections is None else Path(detections)) if p is not None)
     jobs = []
     for image in image_paths:
         im_id = _im_id(image)
         if im_id not in by_im_id:
             continue
         cam = camera_of(cameras, im_id, camera_path)
-        check_image_size(image, image_size(image), cam, camera_path)
+        depth_path = None if depth_dir is None else _depth_for(depth_dir, image)
+        width, height = _checked_image(image, cam, camera_path, depth_path)
         rows = by_im_id[im_id]
-        jobs.append(ImageJob(image, rows[0].scene_id, im_id, cam, None if depth_dir is None else _depth_for(depth_dir, image),
-                             detections=matched.get(image, []), initial=rows, truth=[None] * len(rows)))
+        jobs.append(ImageJob(image, rows[0].scene_id, im_id, cam, depth_path,
+                             detections=usable_detections(matched.get(image, []), width, height),
+                             initial=rows, truth=[None] * len(rows), sources=sources))
     if not jobs:
-        raise InputError(init, f"no pose matches any of the {len(image_paths)} input images (rows are matched by image number)")
+        raise InputError(init, f"no pose is for any of the {len(image_paths)} input images: the rows are for image ids "
+                               f"{_ids(by_im_id)}, matched to images by their file's number")
+    if len(jobs) < len(by_im_id):
+        log.info("poses of %d images are for other images than these and are left out", len(by_im_id) - len(jobs))
     return jobs
 
 
@@ -183,6 +226,13 @@ def _bop_detections(detections: str | Path) -> dict[tuple[int, int], list[Detect
     return found
 
 
+def _dataset_sources(dataset: BopDataset, scene_id: int, *files: Path | str | None) -> tuple[Path, ...]:
+    """The dataset's files that a job of `scene_id` reads, and `files`."""
+    scene = dataset.scene_dir(scene_id)
+    own = [dataset.root / "camera.json", scene / "scene_camera.json", scene / "scene_gt.json", scene / "scene_gt_info.json"]
+    return tuple(own) + tuple(Path(f) for f in files if f is not None)
+
+
 def prepare_refine_dataset(dataset: BopDataset, init: str | Path, meshes: MeshLibrary, use_depth: bool = True,
                            detections: str | Path | None = None) -> list[ImageJob]:
     """Refinement jobs for the images of a BOP dataset that the CSV has rows for, with their depth
@@ -191,13 +241,22 @@ def prepare_refine_dataset(dataset: BopDataset, init: str | Path, meshes: MeshLi
     init = Path(init)
     found = _bop_detections(detections) if detections is not None else {}
     jobs = []
-    for (scene_id, im_id), rows in sorted(_read_initial(init, meshes).items()):
-        gts = dataset.gt(scene_id, im_id) if (dataset.scene_dir(scene_id) / "scene_gt.json").is_file() else []
+    for (scene_id, im_id), numbered in sorted(_read_initial(init, meshes).items()):
+        rows = [e for _, e in numbered]
+        try:
+            image = dataset.image_path(scene_id, im_id)
+        except InputError as exc:
+            raise InputError(init, f"line {numbered[0][0]}: scene {scene_id} image {im_id} is not in the dataset "
+                                   f"({exc})") from None
+        gt_file = dataset.scene_dir(scene_id) / "scene_gt.json"
+        gts = dataset.scene_gt(scene_id).get(im_id, []) if gt_file.is_file() else []
         depth_path = dataset.depth_path(scene_id, im_id) if use_depth and dataset.has_depth(scene_id, im_id) else None
-        image, camera = dataset.image_path(scene_id, im_id), dataset.image_camera(scene_id, im_id)
-        check_image_size(image, image_size(image), camera, dataset.scene_dir(scene_id) / "scene_camera.json")
-        jobs.append(ImageJob(image, scene_id, im_id, camera, depth_path, detections=found.get((scene_id, im_id), []),
-                             initial=rows, truth=[_nearest_truth(e, gts) for e in rows]))
+        camera = dataset.image_camera(scene_id, im_id)
+        width, height = _checked_image(image, camera, dataset.scene_dir(scene_id) / "scene_camera.json", depth_path)
+        jobs.append(ImageJob(image, scene_id, im_id, camera, depth_path,
+                             detections=usable_detections(found.get((scene_id, im_id), []), width, height),
+                             initial=rows, truth=[_nearest_truth(e, gts) for e in rows],
+                             sources=_dataset_sources(dataset, scene_id, init, detections)))
     return jobs
 
 
@@ -209,11 +268,12 @@ def prepare_bop_jobs(dataset: BopDataset, detections: str | Path, meshes: MeshLi
 
     detections_path = Path(detections)
     if targets is not None:
+        targets_path = Path(targets)
         target_list = read_targets(targets)
     else:
-        path = dataset.targets_path("bop24" if bop24 else "bop19")
-        if not path.is_file():
-            raise InputError(path, "targets file not found (give --targets)")
+        targets_path = dataset.targets_path("bop24" if bop24 else "bop19")
+        if not targets_path.is_file():
+            raise InputError(targets_path, "targets file not found (give --targets)")
         target_list = dataset.targets("bop24" if bop24 else "bop19")
     by_image: dict[tuple[int, int], dict[int, int]] = {}
     for t in target_list:
@@ -230,47 +290,91 @@ def prepare_bop_jobs(dataset: BopDataset, detections: str | Path, meshes: MeshLi
             continue
         check_meshes({d.obj_id for d in dets}, meshes, detections_path)
         image, camera = dataset.image_path(scene_id, im_id), dataset.image_camera(scene_id, im_id)
-        check_image_size(image, image_size(image), camera, dataset.scene_dir(scene_id) / "scene_camera.json")
         depth_path = dataset.depth_path(scene_id, im_id) if use_depth and dataset.has_depth(scene_id, im_id) else None
-        jobs.append(ImageJob(image, scene_id, im_id, camera, depth_path, detections=dets, inst_counts=None if bop24 else counts))
+        width, height = _checked_image(image, camera, dataset.scene_dir(scene_id) / "scene_camera.json", depth_path)
+        jobs.append(ImageJob(image, scene_id, im_id, camera, depth_path, detections=usable_detections(dets, width, height),
+                             inst_counts=None if bop24 else counts,
+                             sources=_dataset_sources(dataset, scene_id, detections_path, targets_path)))
     if not jobs:
-        raise InputError(detections_path, f"no detection matches any of the {len(by_image)} target images")
+        raise InputError(detections_path, f"no detection is for any of the {len(by_image)} target images: the detections are "
+                                          f"for scenes {_ids(s for s, _ in found)}, the targets for scenes {_ids(s for s, _ in by_image)}"
+                                          f" (images {_ids(i for _, i in by_image)}); are they of another dataset or split?")
+    _no_usable_detections(detections_path, jobs)
     return jobs
 
 
-def run_jobs(jobs: list[ImageJob], label: str, work, out: str | Path, resume: bool = False) -> int:
-    """Run `work(job, image, depth) -> rows` over the jobs, writing each image's rows (time = its
+def viz_path(viz: str | Path, job: ImageJob) -> Path:
+    """Where a job's picture goes in the --viz folder."""
+    return Path(viz) / f"{job.scene_id:06d}_{job.im_id:06d}.png"
+
+
+def _check_outputs(jobs: list[ImageJob], meshes: MeshLibrary, out: Path, viz: str | Path | None) -> None:
+    """Before any work: the CSV and the pictures can be written, and none of them is an input."""
+    mesh_files = [*meshes.paths.values(), meshes.folder / "models_info.json", meshes.folder / "objects.json"]
+    inputs = {
+        "an input image": [j.path for j in jobs],
+        "a depth image": [j.depth_path for j in jobs],
+        "an input file": {p for j in jobs for p in j.sources} | set(mesh_files),
+    }
+    check_output_file(out, inputs)
+    if viz is not None:
+        check_output_folder(viz)
+        for job in jobs:
+            check_not_input(viz_path(viz, job), inputs)
+
+
+def _pose_problem(row: PoseEstimate) -> str | None:
+    """Why a pose that the work made must not be written (it would be a silent wrong result)."""
+    problem = rotation_problem(row.R)
+    if problem is None and not (np.isfinite(row.t).all() and np.isfinite(row.score)):
+        problem = "t or the score is not finite"
+    return problem
+
+
+def run_jobs(jobs: list[ImageJob], meshes: MeshLibrary, label: str, work, out: str | Path, resume: bool = False,
+             viz: str | Path | None = None) -> int:
+    """Run `work(job, image, depth) -> rows` over the jobs, committing each image's rows (time = its
     wall seconds) as soon as they are made. One image that fails is reported and skipped; with
-    `resume`, images that the CSV already holds are skipped. Returns the number of images written."""
+    `resume`, images that the CSV already holds are skipped. Ctrl-C stops the run with the images
+    done kept (`Interrupted` says where). Returns the number of images written."""
     import time
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+    out = Path(out)
+    _check_outputs(jobs, meshes, out, viz)
     written = 0
-    with ResultsWriter(out, resume=resume) as writer, Progress(
+    with ResumableWriter(out) if resume else ResultsWriter(out) as writer, Progress(
         TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
         TextColumn("{task.fields[last]}"), transient=False,
     ) as progress:
-        done = writer.done_images if resume else set()
         task = progress.add_task(label, total=len(jobs), last="")
-        for job in jobs:
-            if (job.scene_id, job.im_id) in done:
-                progress.advance(task)
+        try:
+            for job in jobs:
+                key = (job.scene_id, job.im_id)
+                if key in writer.done:
+                    progress.advance(task)
+                    written += 1
+                    continue
+                start = time.perf_counter()
+                try:
+                    image = read_rgb(job.path)
+                    depth = None if job.depth_path is None else read_depth(job.depth_path, job.camera.depth_scale)
+                    rows = work(job, image, depth)
+                    for row in rows:
+                        problem = _pose_problem(row)
+                        if problem is not None:
+                            raise ValueError(f"the pose of obj_id {row.obj_id} came out wrong ({problem})")
+                except Exception as exc:  # one bad image must not end a long run
+                    log.error("scene %d image %d (%s) skipped: %s", job.scene_id, job.im_id, job.path.name, exc)
+                    progress.advance(task)
+                    continue
+                seconds = time.perf_counter() - start
+                writer.commit([replace(row, time=seconds) for row in rows], key)
                 written += 1
-                continue
-            start = time.perf_counter()
-            try:
-                image = read_rgb(job.path)
-                depth = None if job.depth_path is None else read_depth(job.depth_path, job.camera.depth_scale)
-                rows = work(job, image, depth)
-            except Exception as exc:  # one bad image must not end a long run
-                log.error("scene %d image %d (%s) skipped: %s", job.scene_id, job.im_id, job.path.name, exc)
-                progress.advance(task)
-                continue
-            seconds = time.perf_counter() - start
-            writer.write_many(replace(row, time=seconds) for row in rows)
-            written += 1
-            progress.update(task, advance=1, last=f"{seconds:.2f} s/image")
+                progress.update(task, advance=1, last=f"{seconds:.2f} s/image")
+        except Interrupted:
+            raise Interrupted(writer.kept()) from None
     return written
 
 
@@ -288,7 +392,9 @@ def detection_masks(job: ImageJob, models, poses: np.ndarray, image_shape: tuple
 
 def run_refine(jobs: list[ImageJob], meshes: MeshLibrary, refiner, out: str | Path, viz: str | Path | None = None) -> int:
     """Refine every job's poses, each within its detection's mask where the job has detections; with
-    `viz`, a picture of initial and refined contours per image."""
+    `viz`, a picture of initial and refined contours per image. The score written is the refiner's
+    alignment score clipped to [0, 1] as the CSV's scores are: with depth the score falls below 0
+    where the sensor contradicts a pose more than it confirms it, and such a pose has no support."""
     from .viz import draw_refinement
 
     def work(job: ImageJob, image: np.ndarray, depth: np.ndarray | None) -> list[PoseEstimate]:
@@ -302,11 +408,11 @@ def run_refine(jobs: list[ImageJob], meshes: MeshLibrary, refiner, out: str | Pa
         masks = detection_masks(job, models, poses, image.shape[:2]) if job.detections else None
         result = refiner.refine(image, job.K, models, poses, depth, truth, masks=masks)
         if viz is not None:
-            draw_refinement(image, job.K, models, poses, result.poses, Path(viz) / f"{job.scene_id:06d}_{job.im_id:06d}.png")
-        return [PoseEstimate(e.scene_id, e.im_id, e.obj_id, float(score), pose[:3, :3], pose[:3, 3])
+            draw_refinement(image, job.K, models, poses, result.poses, viz_path(viz, job))
+        return [PoseEstimate(e.scene_id, e.im_id, e.obj_id, float(np.clip(score, 0, 1)), pose[:3, :3], pose[:3, 3])
                 for e, pose, score in zip(job.initial, result.poses, result.scores)]
 
-    return run_jobs(jobs, "refine", work, out)
+    return run_jobs(jobs, meshes, "refine", work, out, viz=viz)
 
 
 def keep_top_instances(rows: list[PoseEstimate], inst_counts: dict[int, int]) -> list[PoseEstimate]:
@@ -329,8 +435,7 @@ def run_estimate(jobs: list[ImageJob], meshes: MeshLibrary, estimator, out: str 
         if job.inst_counts is not None:
             rows = keep_top_instances(rows, job.inst_counts)
         if viz is not None:
-            draw_estimates(image, job.K, [meshes.get(r.obj_id) for r in rows], [r.pose for r in rows],
-                           Path(viz) / f"{job.scene_id:06d}_{job.im_id:06d}.png")
+            draw_estimates(image, job.K, [meshes.get(r.obj_id) for r in rows], [r.pose for r in rows], viz_path(viz, job))
         return rows
 
-    return run_jobs(jobs, "estimate", work, out, resume)
+    return run_jobs(jobs, meshes, "estimate", work, out, resume, viz)

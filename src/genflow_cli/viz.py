@@ -8,10 +8,13 @@ import cv2
 import numpy as np
 
 from .errors import InputError
-from .io.bop import camera_of, pose_matrix, read_camera_file
-from .io.images import read_rgb
+from .io.bop import camera_of, pose_matrix, read_camera_file, rotation_problem
+from .io.images import check_image, read_rgb
 from .io.meshes import MeshLibrary
-from .io.results import read_results
+from .io.outputs import check_output_file, write_atomic
+from .io.results import read_result_rows
+
+IMAGE_OUT_SUFFIXES = (".png", ".jpg", ".jpeg")  # what --out of `genflow render` is encoded as, by its suffix
 
 # distinct BGR-free RGB colours, cycled per object
 PALETTE = np.array(
@@ -42,11 +45,12 @@ def draw_contours(
 
 
 def _write_png(path: Path, rgb: np.ndarray) -> Path:
+    """Encode by the name's suffix (.png, .jpg) and write the file in one piece."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-        raise InputError(path, "cannot write image (use a .png or .jpg name)")
-    return path
+    ok, encoded = cv2.imencode(path.suffix.lower(), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise InputError(path, f"cannot encode an image as {path.suffix!r}")
+    return write_atomic(path, encoded.tobytes())
 
 
 def draw_refinement(image: np.ndarray, K: np.ndarray, models: list, initial: np.ndarray, refined: np.ndarray, out: Path) -> Path:
@@ -86,8 +90,13 @@ def _poses_to_draw(
             values = []
         if len(values) != 12:
             raise InputError(None, '--pose needs 12 numbers: "r11 r12 r13 r21 r22 r23 r31 r32 r33 tx ty tz"')
+        problem = rotation_problem(np.reshape(values[:9], (3, 3)))
+        if problem is None and not (np.isfinite(values[9:]).all() and values[11] > 0):
+            problem = "t must be finite with z > 0 (in front of the camera)"
+        if problem is not None:
+            raise InputError(None, f"--pose: {problem}")
         return [(obj_id, pose_matrix(np.reshape(values[:9], (3, 3)), values[9:]))]
-    rows = read_results(poses_csv)
+    rows = [row for _, row in read_result_rows(poses_csv, in_front=True)]
     images = sorted({e.im_id for e in rows})
     if im_id is None and len(images) > 1:
         raise InputError(poses_csv, f"holds poses of {len(images)} images: choose one with --im-id")
@@ -115,6 +124,7 @@ def draw_poses(
         im_id = int(image.stem)
     cam = camera_of(read_camera_file(camera), im_id, camera)
     if image is not None:
+        check_image(image)
         picture = read_rgb(image)
         height, width = picture.shape[:2]
         check_image_size(image, (width, height), cam, Path(camera))
@@ -124,6 +134,8 @@ def draw_poses(
         width, height = cam.width, cam.height
     pairs = _poses_to_draw(poses_csv, im_id, obj_id, pose)
     models = [meshes.get(o) for o, _ in pairs]
+    inputs = [image, camera, poses_csv, *meshes.paths.values()]
+    check_output_file(out, {"an input file": inputs}, suffixes=IMAGE_OUT_SUFFIXES)
     scene = get_renderer().render_scene(models, np.stack([T for _, T in pairs]), cam.K, width, height)
     if image is None:
         result = scene.rgb

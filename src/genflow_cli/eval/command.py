@@ -7,7 +7,9 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+from ..errors import InputError
 from ..io.bop import BopDataset, read_targets
+from ..io.outputs import check_output_file
 from ..io.jsonfile import write_json
 from ..io.results import read_results
 from .evaluation import evaluate
@@ -51,6 +53,13 @@ def run_eval(
     targets_file = Path(targets_path) if targets_path is not None else dataset.targets_path()
     targets = read_targets(targets_file)
     results = read_results(results_path)
+    if not results:
+        raise InputError(results_path, "holds no estimates: there is nothing to score (a run that wrote no rows failed)")
+    if json_path is not None:  # before VSD's minutes, not after
+        scene_files = [dataset.scene_dir(s) / name for s in {t.scene_id for t in targets}
+                       for name in ("scene_gt.json", "scene_gt_info.json", "scene_camera.json")]
+        inputs = [results_path, targets_file, dataset.root / "camera.json", dataset.models_dir(eval=True) / "models_info.json"]
+        check_output_file(json_path, {"an input file": inputs + scene_files})
     bar = _VsdProgress(err)
     try:
         report = evaluate(results, dataset, targets, vsd=vsd, results_path=results_path, progress=bar)

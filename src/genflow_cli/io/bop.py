@@ -34,6 +34,7 @@ import numpy as np
 from ..errors import InputError
 from .images import IMAGE_SUFFIXES, read_depth, read_mask, read_rgb
 from .jsonfile import read_json
+from .outputs import write_atomic
 
 TARGETS_FILES = {"bop19": "test_targets_bop19.json", "bop24": "test_targets_bop24.json"}
 
@@ -66,6 +67,26 @@ def pose_matrix(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     pose = np.eye(4)
     pose[:3, :3], pose[:3, 3] = R, t
     return pose
+
+
+# How far R R^T may be from I, and det R from 1. LM-O's own ground truth is off by up to 0.0095 and
+# 0.014 (lmo-dev's 150 poses), so 1e-3 would refuse it; a wrong matrix (zeros, 2R, a reflection) is
+# off by 1 or more.
+ROTATION_TOLERANCE = 0.05
+
+
+def rotation_problem(R: np.ndarray) -> str | None:
+    """What makes a 3x3 matrix not a rotation (non-finite, not orthonormal or a reflection, beyond
+    ROTATION_TOLERANCE), or None. A scaled or zero R renders and scores as something else entirely,
+    so it is refused rather than refined or drawn."""
+    R = np.asarray(R, np.float64).reshape(3, 3)
+    if not np.isfinite(R).all():
+        return "R holds a non-finite number"
+    off = float(np.abs(R @ R.T - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if off > ROTATION_TOLERANCE or abs(det - 1) > ROTATION_TOLERANCE:
+        return f"R is not a rotation (R R^T differs from I by {off:.3g}, det {det:.3g}; a row-major rotation matrix is needed)"
+    return None
 
 
 @dataclass(eq=False)
@@ -212,6 +233,19 @@ def _box(path: Path, value: Any, key: str, where: str) -> tuple[int, int, int, i
 # ----------------------------------------------------------------------------------------------
 
 
+def _check_intrinsics(path: Path, K: np.ndarray, depth_scale: float, where: str) -> None:
+    """A camera that runs with fx = 0 or a NaN writes NaN or 1e50 translations: refuse it instead."""
+    K = np.asarray(K, np.float64).reshape(3, 3)
+    if not np.isfinite(K).all():
+        raise InputError(path, f"{where}: K holds a non-finite number")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError(path, f"{where}: fx and fy must be positive (focal lengths in pixels), got fx={K[0, 0]:g}, fy={K[1, 1]:g}")
+    if K[1, 0] != 0 or list(K[2]) != [0, 0, 1]:
+        raise InputError(path, f"{where}: K must be [fx, 0, cx, 0, fy, cy, 0, 0, 1] (row-major), got {_flat(K)}")
+    if not np.isfinite(depth_scale) or depth_scale <= 0:
+        raise InputError(path, f"{where}: depth_scale must be a positive number (depth value x depth_scale = mm), got {depth_scale:g}")
+
+
 def read_camera(path: str | Path) -> CameraInfo:
     """camera.json: {cx, cy, fx, fy, height, width, [depth_scale]}."""
     path = Path(path)
@@ -225,8 +259,11 @@ def _parse_camera(path: Path, data: Any) -> CameraInfo:
     width = _integer(path, _field(path, data, "width", "camera"), "width", "camera")
     height = _integer(path, _field(path, data, "height", "camera"), "height", "camera")
     depth_scale = _number(path, data.get("depth_scale", 1.0), "depth_scale", "camera")
-    K = [[vals["fx"], 0.0, vals["cx"]], [0.0, vals["fy"], vals["cy"]], [0.0, 0.0, 1.0]]
-    return CameraInfo(K=np.array(K), depth_scale=depth_scale, width=width, height=height)
+    if width <= 0 or height <= 0:
+        raise InputError(path, f"camera: width and height must be positive, got {width}x{height}")
+    K = np.array([[vals["fx"], 0.0, vals["cx"]], [0.0, vals["fy"], vals["cy"]], [0.0, 0.0, 1.0]])
+    _check_intrinsics(path, K, depth_scale, "camera")
+    return CameraInfo(K=K, depth_scale=depth_scale, width=width, height=height)
 
 
 def _parse_scene_camera_entry(path: Path, entry: Any, where: str) -> CameraInfo:
@@ -234,6 +271,7 @@ def _parse_scene_camera_entry(path: Path, entry: Any, where: str) -> CameraInfo:
         raise InputError(path, f"{where}: non-pinhole 'cam_model' cameras are not supported")
     K = _numbers(path, _field(path, entry, "cam_K", where), 9, "cam_K", where)
     depth_scale = _number(path, entry.get("depth_scale", 1.0), "depth_scale", where)
+    _check_intrinsics(path, K, depth_scale, where)
     R = t = None
     if "cam_R_w2c" in entry:
         R = _numbers(path, entry["cam_R_w2c"], 9, "cam_R_w2c", where)
@@ -319,6 +357,41 @@ def read_scene_gt_info(path: str | Path) -> dict[int, list[GtInfo]]:
     return out
 
 
+def _symmetries(path: Path, e: Any, where: str) -> tuple[np.ndarray, list[dict]]:
+    """The symmetries of one models_info.json entry: (S, 4, 4) rigid transforms and continuous axes."""
+    if not isinstance(e, dict):
+        raise InputError(path, f"{where}: expected a JSON object, got {type(e).__name__}")
+    disc = e.get("symmetries_discrete", [])
+    if not isinstance(disc, list):
+        raise InputError(path, f"{where}: 'symmetries_discrete' must be a list of 16-number lists")
+    transforms = np.array([_numbers(path, s, 16, "symmetries_discrete", where) for s in disc]).reshape(-1, 4, 4)
+    for k, T in enumerate(transforms):
+        problem = rotation_problem(T[:3, :3])
+        if problem is None and not (np.isfinite(T).all() and list(T[3]) == [0, 0, 0, 1]):
+            problem = "not a rigid transform (row-major 4x4 with the last row 0 0 0 1)"
+        if problem is not None:
+            raise InputError(path, f"{where}: symmetries_discrete {k}: {problem}")
+    cont = e.get("symmetries_continuous", [])
+    if not isinstance(cont, list):
+        raise InputError(path, f"{where}: 'symmetries_continuous' must be a list")
+    axes = []
+    for s in cont:
+        axis = _numbers(path, _field(path, s, "axis", where), 3, "axis", where)
+        offset = _numbers(path, s.get("offset", [0, 0, 0]), 3, "offset", where)
+        if not (np.isfinite(axis).all() and np.isfinite(offset).all() and np.linalg.norm(axis) > 0):
+            raise InputError(path, f"{where}: a continuous symmetry needs a finite, non-zero 'axis' and a finite 'offset'")
+        axes.append({"axis": axis.tolist(), "offset": offset.tolist()})
+    return transforms, axes
+
+
+def read_symmetries(path: str | Path) -> dict[int, tuple[np.ndarray, list[dict]]]:
+    """{obj_id: (discrete (S, 4, 4), continuous [{axis, offset}])} of a models_info.json, for a mesh
+    folder's models_info, which may hold only what it knows (symmetries, no sizes)."""
+    path = Path(path)
+    data = _int_keyed(path, read_json(path), "obj_id")
+    return {obj_id: _symmetries(path, e, f"object {obj_id}") for obj_id, e in data.items()}
+
+
 def read_models_info(path: str | Path) -> dict[int, ModelInfo]:
     """models_info.json -> {obj_id: ModelInfo}."""
     path = Path(path)
@@ -329,25 +402,9 @@ def read_models_info(path: str | Path) -> dict[int, ModelInfo]:
         diameter = _number(path, _field(path, e, "diameter", w), "diameter", w)
         mins = [_number(path, _field(path, e, f"min_{a}", w), f"min_{a}", w) for a in "xyz"]
         sizes = [_number(path, _field(path, e, f"size_{a}", w), f"size_{a}", w) for a in "xyz"]
-        disc = e.get("symmetries_discrete", [])
-        if not isinstance(disc, list):
-            raise InputError(path, f"{w}: 'symmetries_discrete' must be a list of 16-number lists")
-        disc_arr = np.stack([_numbers(path, s, 16, "symmetries_discrete", w) for s in disc]) if disc else None
-        cont = e.get("symmetries_continuous", [])
-        if not isinstance(cont, list):
-            raise InputError(path, f"{w}: 'symmetries_continuous' must be a list")
-        cont_out = []
-        for s in cont:
-            axis = _numbers(path, _field(path, s, "axis", w), 3, "axis", w)
-            offset = _numbers(path, s.get("offset", [0, 0, 0]), 3, "offset", w)
-            cont_out.append({"axis": axis.tolist(), "offset": offset.tolist()})
-        out[obj_id] = ModelInfo(
-            diameter=diameter,
-            min_xyz=np.array(mins),
-            size_xyz=np.array(sizes),
-            symmetries_discrete=disc_arr.reshape(-1, 4, 4) if disc_arr is not None else np.zeros((0, 4, 4)),
-            symmetries_continuous=cont_out,
-        )
+        discrete, continuous = _symmetries(path, e, w)
+        out[obj_id] = ModelInfo(diameter=diameter, min_xyz=np.array(mins), size_xyz=np.array(sizes),
+                                symmetries_discrete=discrete, symmetries_continuous=continuous)
     return out
 
 
@@ -378,9 +435,7 @@ def read_targets(path: str | Path) -> list[Target]:
 
 def save_bop_json(path: str | Path, content: Any) -> None:
     """Write JSON as the BOP toolkit's save_json: a dict one sorted key per line, a list one element
-    per line, each value compact with sorted keys; no trailing newline."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    per line, each value compact with sorted keys; no trailing newline. In one piece (`write_atomic`)."""
     if isinstance(content, dict):
         items = sorted(content.items(), key=lambda kv: kv[0])
         body = ",\n".join('  "{}": {}'.format(k, json.dumps(v, sort_keys=True)) for k, v in items)
@@ -390,7 +445,7 @@ def save_bop_json(path: str | Path, content: Any) -> None:
         text = "[\n" + body + ("\n" if content else "") + "]"
     else:
         text = json.dumps(content, sort_keys=True)
-    path.write_text(text, encoding="utf-8")
+    write_atomic(path, text)
 
 
 def _flat(a: Any) -> list[float]:

@@ -36,9 +36,10 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 import math
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -47,6 +48,8 @@ import numpy as np
 from ..errors import InputError
 from .bop import save_bop_json
 from .jsonfile import read_text
+
+log = logging.getLogger("genflow")
 
 BOX_CSV_COLUMNS = ("image", "obj_id", "x", "y", "w", "h", "score")
 BOX_CSV_REQUIRED = ("image", "obj_id", "x", "y", "w", "h")
@@ -455,6 +458,31 @@ def match_images(
     return matched, unmatched
 
 
+def usable_detections(detections: Iterable[Detection], width: int, height: int) -> list[Detection]:
+    """The detections of one width x height image that a pose can be made from, boxes clipped to
+    the image. Detections come from another program: one whose score is 0 or below, whose box has no
+    area inside the image or whose mask is empty would become a confident wrong pose, so each is
+    reported ("skipped: ...") and left out. A mask of another size than the image is an InputError
+    (the file is for other images). Masks are decoded here once, so that this is known before a run."""
+    kept = []
+    for d in detections:
+        path, where = d.source
+        x, y, w, h = d.bbox
+        x0, y0, x1, y1 = max(x, 0.0), max(y, 0.0), min(x + w, float(width)), min(y + h, float(height))
+        mask = d.mask((height, width))
+        if d.score <= 0:
+            why = f"its score is {d.score:g} (a detector's 0 or below means no object)"
+        elif x1 - x0 < 1 or y1 - y0 < 1:
+            why = f"its box {[round(v, 1) for v in d.bbox]} has no area inside the {width}x{height} image"
+        elif mask is not None and not mask.any():
+            why = "its mask is empty"
+        else:
+            kept.append(replace(d, bbox=(x0, y0, x1 - x0, y1 - y0)))
+            continue
+        log.warning("%s: %s (obj_id %d): skipped: %s", path, where or "detection", d.obj_id, why)
+    return kept
+
+
 def detection_to_json(d: Detection) -> dict:
     """The BOP'22 JSON entry of a detection (scene_id/im_id required)."""
     if d.scene_id is None or d.im_id is None:
@@ -486,5 +514,6 @@ __all__ = [
     "read_bop_detections",
     "read_box_csv",
     "rle_to_mask",
+    "usable_detections",
     "write_detections",
 ]

@@ -39,6 +39,43 @@ def image_size(path: str | Path) -> tuple[int, int]:
         raise InputError(path, f"cannot read image: {exc}") from None
 
 
+def check_image(path: str | Path) -> tuple[int, int]:
+    """(width, height) of an image whose file is whole, checked without decoding its pixels: a PNG's
+    chunks and their checksums up to its end chunk, a JPEG's end marker. A cut-off file is then found
+    before a run starts, not when its turn comes."""
+    path = Path(path)
+    size = image_size(path)
+    try:
+        with Image.open(path) as im:
+            if im.format == "PNG":
+                im.verify()
+            elif im.format == "JPEG":
+                with open(path, "rb") as f:
+                    f.seek(-2, 2)
+                    if f.read(2) != b"\xff\xd9":
+                        raise OSError("the file ends before the image does")
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+        raise InputError(path, f"image file is damaged or cut short: {exc}") from None
+    return size
+
+
+DEPTH_MODES = ("I;16", "I;16B", "I;16L", "I", "F")  # Pillow's names for 16-bit (older Pillows: "I") and float pixels
+
+
+def check_depth(path: str | Path, size: tuple[int, int]) -> None:
+    """A depth image must be one channel of 16-bit (or float) values, of the size of its RGB image
+    (`size` = (width, height)): an 8-bit or colour file read as depth gives distances that are all wrong."""
+    path = Path(path)
+    found = check_image(path)
+    with Image.open(path) as im:
+        mode = im.mode
+    if mode not in DEPTH_MODES:
+        raise InputError(path, f"depth image has {mode!r} pixels (8-bit or colour); depth must be one channel of "
+                               "16-bit values (BOP: uint16 PNG)")
+    if found != tuple(size):
+        raise InputError(path, f"depth image is {found[0]}x{found[1]} but its RGB image is {size[0]}x{size[1]}")
+
+
 def read_rgb(path: str | Path) -> np.ndarray:
     """(H, W, 3) uint8 RGB; grey images are repeated to three channels, 16-bit ones scaled to 8."""
     path = Path(path)

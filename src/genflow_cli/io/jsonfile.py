@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
+from .outputs import write_atomic
 
 
 def read_text(path: str | Path, missing: str = "file not found") -> str:
@@ -35,7 +36,5 @@ def read_json(path: str | Path) -> Any:
 
 
 def write_json(path: str | Path, data: Any) -> None:
-    """Write JSON the way BOP files look (indented, keys as given)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+    """Write JSON the way BOP files look (indented, keys as given), in one piece (`write_atomic`)."""
+    write_atomic(path, json.dumps(data, indent=2) + "\n")

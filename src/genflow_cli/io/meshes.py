@@ -17,6 +17,7 @@ import numpy as np
 import trimesh
 
 from ..errors import InputError
+from .bop import read_symmetries
 from .jsonfile import read_json
 
 log = logging.getLogger("genflow")
@@ -103,8 +104,10 @@ def diameter_of(vertices: np.ndarray) -> float:
     return float(pdist(pts).max()) if len(pts) > 1 else 0.0
 
 
-def load_mesh(path: str | Path, obj_id: int = 0, units: str = "mm", models_info: dict | None = None) -> ObjectModel:
-    """Load one mesh file into an `ObjectModel` in millimetres."""
+def load_mesh(path: str | Path, obj_id: int = 0, units: str = "mm",
+              symmetries: tuple[np.ndarray, list[dict]] | None = None) -> ObjectModel:
+    """Load one mesh file into an `ObjectModel` in millimetres, with its symmetries (discrete
+    (S, 4, 4) transforms in mm and continuous axes, as `read_symmetries` gives them) if known."""
     path = Path(path)
     if units not in UNIT_TO_MM:
         raise InputError(None, f"unknown mesh unit {units!r}: use one of {', '.join(UNIT_TO_MM)}")
@@ -140,8 +143,7 @@ def load_mesh(path: str | Path, obj_id: int = 0, units: str = "mm", models_info:
     scaled = trimesh.Trimesh(vertices=vertices, faces=mesh.faces, process=False)
     points, _ = trimesh.sample.sample_surface(scaled, N_SURFACE_POINTS, seed=0)
 
-    info = (models_info or {}).get(str(obj_id), {})
-    sym_d = np.asarray(info.get("symmetries_discrete", []), np.float64).reshape(-1, 4, 4)
+    discrete, continuous = symmetries if symmetries is not None else (np.zeros((0, 4, 4)), [])
     return ObjectModel(
         obj_id=obj_id,
         path=path,
@@ -153,8 +155,8 @@ def load_mesh(path: str | Path, obj_id: int = 0, units: str = "mm", models_info:
         texture=texture,
         diameter=diameter,
         points=np.asarray(points, np.float32),
-        symmetries_discrete=sym_d,
-        symmetries_continuous=list(info.get("symmetries_continuous", [])),
+        symmetries_discrete=np.asarray(discrete, np.float64),
+        symmetries_continuous=list(continuous),
     )
 
 
@@ -174,7 +176,7 @@ class MeshLibrary:
                 self.folder, f"no meshes found: expected obj_NNNNNN{{{','.join(MESH_SUFFIXES)}}} files or {MAPPING_FILE}"
             )
         info_path = self.folder / "models_info.json"
-        self.models_info = read_json(info_path) if info_path.is_file() else {}
+        self.symmetries = read_symmetries(info_path) if info_path.is_file() else {}  # checked now, not when a mesh loads
         self._cache: dict[int, ObjectModel] = {}
 
     def _index(self) -> dict[int, Path]:
@@ -205,5 +207,5 @@ class MeshLibrary:
         if obj_id not in self.paths:
             raise InputError(self.folder, f"obj_id {obj_id} has no mesh (have {self.obj_ids})")
         if obj_id not in self._cache:
-            self._cache[obj_id] = load_mesh(self.paths[obj_id], obj_id, self.units, self.models_info)
+            self._cache[obj_id] = load_mesh(self.paths[obj_id], obj_id, self.units, self.symmetries.get(obj_id))
         return self._cache[obj_id]

@@ -11,7 +11,6 @@ on every row of one image; -1 when unknown). File name: ``METHOD_DATASET-SPLIT.c
 
 from __future__ import annotations
 
-import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,8 +19,9 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from ..errors import InputError
-from .bop import ArrayEq, pose_matrix
+from .bop import ArrayEq, pose_matrix, rotation_problem
 from .jsonfile import read_text
+from .outputs import write_atomic
 
 RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 
@@ -51,7 +51,6 @@ class PoseEstimate(ArrayEq):
         return pose_matrix(self.R, self.t)
 
 
-
 def _fmt(x: float) -> str:
     """A float as the toolkit writes it: str() of a Python float (shortest round-trip repr)."""
     return str(float(x))
@@ -73,7 +72,8 @@ def format_result_line(est: PoseEstimate) -> str:
 
 
 def parse_result_line(line: str, path: str | Path | None = None, line_no: int | None = None) -> PoseEstimate:
-    """Parse one CSV row as bop_toolkit's load_bop_results does; InputError naming the line if bad."""
+    """Parse one CSV row as bop_toolkit's load_bop_results does, and check what the toolkit takes on
+    trust: every number finite and R a rotation. InputError naming the line if bad."""
     where = f"line {line_no}" if line_no is not None else "line"
     elems = line.split(",")
     if len(elems) != 7:
@@ -102,6 +102,13 @@ def parse_result_line(line: str, path: str | Path | None = None, line_no: int | 
         time = float(elems[6])
     except ValueError:
         raise InputError(path, f"{where}: time {elems[6].strip()!r} is not a number") from None
+    problem = rotation_problem(np.array(R))
+    if problem is None and not np.isfinite(t).all():
+        problem = "t holds a non-finite number"
+    if problem is None and not (np.isfinite(score) and np.isfinite(time)):
+        problem = "score and time must be finite"
+    if problem is not None:
+        raise InputError(path, f"{where}: {problem}")
     return PoseEstimate(ints[0], ints[1], ints[2], score, np.array(R).reshape(3, 3), np.array(t), time)
 
 
@@ -109,23 +116,43 @@ def _iter_result_lines(path: Path, text: str) -> Iterator[tuple[int, str]]:
     for line_no, line in enumerate(text.splitlines(), start=1):
         if line_no == 1 and RESULTS_HEADER in line:
             continue
+        if line_no == 1 and line.strip() and not line.split(",")[0].strip().lstrip("-").isdigit():
+            # a first line that is not a row is a header, and the toolkit skips only its own
+            raise InputError(path, f"line 1: the header must be {RESULTS_HEADER!r}, got {line.strip()[:80]!r}")
         if not line.strip():
             continue  # the toolkit's writer never leaves blank lines; a trailing one is harmless
         yield line_no, line
 
 
-def read_results(path: str | Path) -> list[PoseEstimate]:
-    """A BOP results CSV (header optional, as for the toolkit). Bad line -> InputError with its number."""
+def read_result_rows(path: str | Path, in_front: bool = False) -> list[tuple[int, PoseEstimate]]:
+    """(line number, row) of a BOP results CSV (header optional, as for the toolkit); a bad line is
+    an InputError with its number. `in_front`: every t must also have z > 0 (poses to refine or
+    draw: an object at or behind the camera projects to nothing)."""
     path = Path(path)
     text = read_text(path, missing="results file not found")
-    return [parse_result_line(line, path, n) for n, line in _iter_result_lines(path, text)]
+    rows = [(n, parse_result_line(line, path, n)) for n, line in _iter_result_lines(path, text)]
+    for n, row in rows:
+        if in_front and row.t[2] <= 0:
+            raise InputError(path, f"line {n}: t's z is {row.t[2]:g} mm: the object must be in front of the camera (z > 0)")
+    return rows
+
+
+def read_results(path: str | Path) -> list[PoseEstimate]:
+    """A BOP results CSV (header optional, as for the toolkit). Bad line -> InputError with its number."""
+    return [row for _, row in read_result_rows(path)]
+
+
+def results_text(estimates: Iterable[PoseEstimate]) -> str:
+    """The lines of `estimates` as the CSV holds them (newline-terminated, no header)."""
+    return "".join(format_result_line(est) + "\n" for est in estimates)
 
 
 def write_results(path: str | Path, estimates: Iterable[PoseEstimate]) -> None:
-    """Write a whole results CSV (header + one row per estimate, newline-terminated)."""
-    with ResultsWriter(path, resume=False) as w:
-        for est in estimates:
-            w.write(est)
+    """Write a whole results CSV (header + one row per estimate, newline-terminated) in one piece:
+    a crash leaves the previous file or the complete new one."""
+    estimates = list(estimates)
+    check_consistent_times(estimates, path)
+    write_atomic(path, RESULTS_HEADER + "\n" + results_text(estimates))
 
 
 def check_consistent_times(estimates: Iterable[PoseEstimate], path: str | Path | None = None) -> None:
@@ -138,91 +165,6 @@ def check_consistent_times(estimates: Iterable[PoseEstimate], path: str | Path |
         if key in times and abs(times[key] - est.time) > 0.001:
             raise InputError(path, f"scene {key[0]} image {key[1]}: rows carry different times")
         times.setdefault(key, est.time)
-
-
-class ResultsWriter:
-    """Append-as-you-go writer of a BOP results CSV; each row is flushed when written.
-
-    resume=True keeps an existing file: its rows are read (available as `existing`, and the images
-    they cover as `done_images`) and new rows are appended. A last line cut short by a crash (no
-    newline and not parseable) is dropped. resume=False starts a fresh file.
-    """
-
-    def __init__(self, path: str | Path, resume: bool = True):
-        self.path = Path(path)
-        self.existing: list[PoseEstimate] = []
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        if resume and self.path.is_file() and self.path.stat().st_size > 0:
-            self._prepare_resume()
-            self._f = open(self.path, "a", encoding="utf-8", newline="\n")
-        else:
-            self._f = open(self.path, "w", encoding="utf-8", newline="\n")
-            self._f.write(RESULTS_HEADER + "\n")
-            self._f.flush()
-        self._times: dict[tuple[int, int], float] = {
-            (e.scene_id, e.im_id): e.time for e in self.existing if e.time >= 0
-        }
-
-    def _prepare_resume(self) -> None:
-        raw = self.path.read_bytes()
-        try:
-            text = raw.decode("utf-8")
-        except UnicodeDecodeError as exc:
-            raise InputError(self.path, f"cannot read: {exc}") from None
-        if text and not text.endswith("\n"):
-            # The toolkit writes no final newline; a crash may leave a row cut short.
-            last_start = text.rfind("\n") + 1
-            last = text[last_start:]
-            complete = (last_start == 0 and RESULTS_HEADER in last) or not last.strip()
-            if not complete:
-                try:
-                    parse_result_line(last, self.path, text.count("\n") + 1)
-                    complete = True
-                except InputError:
-                    complete = False
-            if complete:
-                with open(self.path, "a", encoding="utf-8", newline="\n") as f:
-                    f.write("\n")
-                text += "\n"
-            else:
-                with open(self.path, "r+b") as f:
-                    f.truncate(len(text[:last_start].encode("utf-8")))
-                text = text[:last_start]
-        if not text.strip():
-            with open(self.path, "w", encoding="utf-8", newline="\n") as f:
-                f.write(RESULTS_HEADER + "\n")
-            text = RESULTS_HEADER + "\n"
-        self.existing = [parse_result_line(line, self.path, n) for n, line in _iter_result_lines(self.path, text)]
-
-    @property
-    def done_images(self) -> set[tuple[int, int]]:
-        """(scene_id, im_id) of the images that already have rows."""
-        return {(e.scene_id, e.im_id) for e in self.existing}
-
-    def write(self, est: PoseEstimate) -> None:
-        key = (int(est.scene_id), int(est.im_id))
-        if est.time is not None and est.time >= 0:
-            prev = self._times.setdefault(key, float(est.time))
-            if abs(prev - est.time) > 0.001:
-                raise ValueError(f"scene {key[0]} image {key[1]}: time {est.time} differs from {prev} of earlier rows")
-        self._f.write(format_result_line(est) + "\n")
-        self._f.flush()
-
-    def write_many(self, estimates: Iterable[PoseEstimate]) -> None:
-        for est in estimates:
-            self.write(est)
-
-    def close(self) -> None:
-        if not self._f.closed:
-            self._f.flush()
-            os.fsync(self._f.fileno())
-            self._f.close()
-
-    def __enter__(self) -> "ResultsWriter":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 _NAME_PART = re.compile(r"^[A-Za-z0-9]+$")

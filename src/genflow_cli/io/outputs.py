@@ -1,0 +1,116 @@
+"""Output paths checked before the work starts, and whole files written so that none is ever half there.
+
+A run that computes for an hour and then finds its output folder unwritable, or that writes its
+results over the detections it reads, loses the hour or the input. So every output path is checked
+first (`check_output_file`, `check_output_folder`): not a folder where a file is wanted, its parent a
+folder that can be written, and not one of the run's inputs (compared as files, so that a symlink or
+another spelling of the same path is caught too). Whole files (`write_atomic`) go to a temporary
+name beside the target and are renamed onto it when complete: a crash, a full disk or Ctrl-C leaves
+the previous file or the complete new one, never a part.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Iterable, Mapping
+
+from ..errors import InputError
+
+Inputs = Mapping[str, Iterable["str | Path | None"]]  # what each group of input files is, for the message
+
+
+def _identity(path: Path) -> tuple[int, int] | None:
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def check_not_input(path: str | Path, inputs: Inputs) -> None:
+    """InputError if `path` is (the same file as) one of `inputs`."""
+    path = Path(path)
+    me = _identity(path)
+    if me is None:
+        return  # not there yet, so not an input
+    for role, paths in inputs.items():
+        for p in paths:
+            if p is not None and _identity(Path(p)) == me:
+                raise InputError(path, f"is {role} of this run; an output never overwrites an input: write elsewhere")
+
+
+def _probe(folder: Path) -> None:
+    """Write and remove a file in `folder`: the one check of writability that permissions, read-only
+    mounts and quotas cannot fool."""
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise InputError(folder, f"cannot write here: {exc.strerror or exc}") from None
+
+
+def check_output_folder(folder: str | Path) -> Path:
+    """A folder that outputs will be written into: made if absent, and writable."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise InputError(folder, "is a file, not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise InputError(folder, "cannot make this folder: a part of its path is a file") from None
+    except OSError as exc:
+        raise InputError(folder, f"cannot make this folder: {exc.strerror or exc}") from None
+    _probe(folder)
+    return folder
+
+
+def check_output_file(path: str | Path, inputs: Inputs | None = None, suffixes: tuple[str, ...] | None = None) -> Path:
+    """A file that will be written: not a folder nor a device, not an input, with a known suffix
+    (when `suffixes` are given), in a folder that exists (made if absent) and can be written."""
+    path = Path(path)
+    if suffixes is not None and path.suffix.lower() not in suffixes:
+        raise InputError(path, f"output needs a file name ending in {' or '.join(suffixes)}")
+    if path.is_dir():
+        raise InputError(path, "is a folder: give a file name")
+    if path.exists() and not path.is_file():
+        raise InputError(path, "is not a regular file")
+    check_not_input(path, inputs or {})
+    check_output_folder(path.parent)
+    return path
+
+
+def new_file_mode(path: Path) -> int:
+    """The permissions a file written in place would get: the old file's, else 0666 less the umask
+    (a temporary file is made 0600, and renaming it would keep that)."""
+    try:
+        return path.stat().st_mode & 0o777
+    except OSError:
+        umask = os.umask(0)
+        os.umask(umask)
+        return 0o666 & ~umask
+
+
+def write_atomic(path: str | Path, data: bytes | str) -> Path:
+    """Write a whole file: to a temporary name beside `path` (its folder made if absent), synced,
+    then renamed onto it. Any failure (a full disk, a path through a file) is an InputError naming
+    `path`, which is left as it was."""
+    path = Path(path)
+    if isinstance(data, str):
+        data = data.encode("utf-8")
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, new_file_mode(path))
+        os.replace(tmp, path)
+    except OSError as exc:
+        if tmp is not None and os.path.exists(tmp):
+            os.unlink(tmp)
+        raise InputError(path, f"cannot write: {exc.strerror or exc} (the file is left as it was)") from None
+    return path
