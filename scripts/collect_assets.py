@@ -175,6 +175,22 @@ class Collector:
         print(f"{self.out}: " + ", ".join(f"{n} {k}" for k, n in counts.items()))
 
 
+def vertex_colours(geometry) -> np.ndarray:
+    """(V, 4) uint8: the texture sampled at each vertex where the material has one, else the
+    material's colour (most of these models colour each part by its material alone)."""
+    visual = geometry.visual
+    material = getattr(visual, "material", None)
+    if getattr(material, "image", None) is not None and getattr(visual, "uv", None) is not None:
+        try:
+            return np.asarray(visual.to_color().vertex_colors, np.uint8)
+        except Exception:  # an image trimesh cannot sample: the material's colour below
+            pass
+    colour = getattr(material, "main_color", None)
+    if colour is None and getattr(visual, "kind", None) == "vertex":
+        return np.asarray(visual.vertex_colors, np.uint8)
+    return np.tile(np.asarray(colour if colour is not None else (180, 180, 180, 255), np.uint8), (len(geometry.vertices), 1))
+
+
 def bake(scene) -> "trimesh.Trimesh | None":
     """One mesh with vertex colours (textures sampled at each vertex) at a 100 mm diameter; None if
     empty or too heavy to render by the thousand."""
@@ -184,11 +200,7 @@ def bake(scene) -> "trimesh.Trimesh | None":
     for geometry in scene.dump():
         if not isinstance(geometry, trimesh.Trimesh) or len(geometry.faces) == 0:
             continue
-        try:
-            colours = geometry.visual.to_color().vertex_colors
-        except Exception:
-            colours = np.full((len(geometry.vertices), 4), 180, np.uint8)
-        parts.append(trimesh.Trimesh(geometry.vertices, geometry.faces, vertex_colors=colours, process=False))
+        parts.append(trimesh.Trimesh(geometry.vertices, geometry.faces, vertex_colors=vertex_colours(geometry), process=False))
     if not parts:
         return None
     mesh = trimesh.util.concatenate(parts)
