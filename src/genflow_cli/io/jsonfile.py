@@ -14,6 +14,8 @@ from .outputs import write_atomic
 def read_text(path: str | Path, missing: str = "file not found") -> str:
     """A UTF-8 text file (a byte-order mark is dropped; `.gz` files are unpacked), or InputError."""
     path = Path(path)
+    if path.is_dir():
+        raise InputError(path, "is a folder, not a file")
     if not path.is_file():
         raise InputError(path, missing)
     try:

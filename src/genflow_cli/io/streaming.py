@@ -41,8 +41,9 @@ def _image_rows(rows: list[PoseEstimate], key: tuple[int, int]) -> bytes:
 
 
 def _open(path: Path, mode: str):
+    """The file unbuffered: a write that fails leaves nothing queued that a later flush could add."""
     try:
-        return open(path, mode)
+        return open(path, mode, buffering=0)
     except OSError as exc:
         raise InputError(path, f"cannot write: {exc.strerror or exc}") from None
 
@@ -57,8 +58,9 @@ class _Appender:
     def append(self, data: bytes, why: str) -> None:
         size = self.size
         try:
-            self._f.write(data)
-            self._f.flush()
+            rest = memoryview(data)
+            while rest:
+                rest = rest[self._f.write(rest):]
             os.fsync(self._f.fileno())
         except OSError as exc:
             self.cut_to(size)
@@ -73,7 +75,6 @@ class _Appender:
         try:
             self._f.seek(size)
             self._f.truncate()
-            self._f.flush()
         except OSError:
             pass  # shut as it is: the journal, or the rename that never happens, decides what counts
 
@@ -95,12 +96,17 @@ class ResultsWriter:
         self.done: set[tuple[int, int]] = set()  # a new file has none yet
         try:
             fd, partial = tempfile.mkstemp(dir=self.path.parent, prefix=f"{self.path.name}.", suffix=".partial")
-            f = os.fdopen(fd, "r+b")
+            f = os.fdopen(fd, "r+b", buffering=0)
         except OSError as exc:
             raise InputError(self.path, f"cannot write beside it: {exc.strerror or exc}") from None
         self.partial = Path(partial)
         self._out = _Appender(f, self.partial, 0)
-        self._out.append(HEADER, f"{self.path} is left as it was")
+        try:
+            self._out.append(HEADER, f"{self.path} is left as it was")
+        except InputError:
+            self._out.close()
+            self.partial.unlink()
+            raise
 
     def commit(self, rows: list[PoseEstimate], key: tuple[int, int]) -> None:
         """Add one image's rows, all at once (none is fine)."""
@@ -145,6 +151,7 @@ class ResumableWriter:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.journal_path = self.path.with_name(self.path.name + JOURNAL_SUFFIX)
+        new_journal = not self.journal_path.exists()
         journal = _open(self.journal_path, "a+b")
         try:
             fcntl.flock(journal, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -163,6 +170,8 @@ class ResumableWriter:
             if csv_size == 0:
                 self._csv.append(HEADER, "nothing was written")
         except BaseException:
+            if new_journal and self.journal_path.stat().st_size == 0:
+                self.journal_path.unlink()  # refused before anything was done: leave no trace
             journal.close()
             raise
         self.done = {(e.scene_id, e.im_id) for e in entries}
