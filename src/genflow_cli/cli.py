@@ -268,6 +268,7 @@ def synth(
     height: int = typer.Option(480, "--height"),
     split: str = typer.Option("test", "--split", help="Split folder name (test, train_pbr, ...)."),
     sensor_effects: bool = typer.Option(False, "--sensor-effects/--clean", help="Blur, noise, colour jitter, depth noise and holes."),
+    sequence: bool = typer.Option(False, "--sequence", help="Each scene's images are the frames, in order, of a camera moving smoothly around it (for `genflow track`)."),
     mesh_units: str = UnitsOpt,
 ) -> None:
     """Make a synthetic BOP dataset: RGB-D images of objects on a plane with exact ground truth.
@@ -280,12 +281,100 @@ def synth(
     from .synth.sensor import SensorEffects
 
     config = SynthConfig(scenes, images_per_scene, objects_per_scene, distractors, width, height, split, seed,
-                         SensorEffects() if sensor_effects else None)
+                         SensorEffects() if sensor_effects else None, sequence=sequence)
     objects = prepare(out_dir, config, meshes, procedural if procedural is not None else (0 if meshes else 10), mesh_units)
     with Progress(console=stderr) as progress:
         task = progress.add_task("synth", total=scenes * images_per_scene)
         targets = generate_dataset(out_dir, objects, config, on_image=lambda: progress.advance(task))
     typer.echo(f"wrote {out_dir} ({scenes * images_per_scene} images, {len(targets)} targets)")
+
+
+@app.command()
+def track(
+    frames: Optional[Path] = typer.Argument(None, help="A folder of images in name order, or a video file (or use --dataset)."),
+    out: Path = typer.Option(..., "--out", help="BOP results CSV: a row per object and frame (im_id: the number in the frame's name, else its index; time: seconds for the frame)."),
+    init: Optional[Path] = typer.Option(None, "--init", help="The poses in the first frame (BOP results CSV)."),
+    detections: Optional[Path] = typer.Option(None, "--detections", help="Detections (BOP/CNOS JSON): the first frame's start the tracks when there is no --init, and a lost object is found again from its frame's detection."),
+    meshes: Optional[Path] = typer.Option(None, "--meshes", help="Folder of meshes (default with --dataset: its models/)."),
+    camera: Optional[Path] = typer.Option(None, "--camera", help="camera.json, or scene_camera.json keyed by frame number."),
+    depth: Optional[Path] = typer.Option(None, "--depth", help="Folder of depth PNGs named as the frames (RGB-D)."),
+    dataset: Optional[Path] = typer.Option(None, "--dataset", help="A BOP dataset whose scene --scene is the sequence."),
+    scene: int = typer.Option(0, "--scene", help="With --dataset: the scene to track through."),
+    no_depth: bool = typer.Option(False, "--no-depth", help="With --dataset: ignore the dataset's depth."),
+    iterations: int = typer.Option(2, "--iterations", help="Outer refinement iterations per frame."),
+    lost_certainty: float = typer.Option(0.35, "--lost-certainty", help="An object whose mean certainty over its render falls below this is lost (held, then found again)."),
+    backend: str = BackendOpt,
+    checkpoint: Optional[Path] = CheckpointOpt,
+    viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for a picture of each frame's poses."),
+    video: Optional[Path] = typer.Option(None, "--video", help="An .mp4 of the frames with their poses."),
+    mesh_units: str = UnitsOpt,
+    device: str = DeviceOpt,
+) -> None:
+    """Follow objects through a video or an image sequence: each frame refines the last poses (constant-velocity prediction, one start, few iterations).
+
+    Example: genflow track frames/ --meshes models/ --camera camera.json --init first.csv --out tracked.csv --video tracked.mp4
+    """
+    import time
+
+    from .io.outputs import check_output_file, check_output_folder
+    from .io.results import PoseEstimate, read_results, write_results
+    from .refine.refiner import make_refiner
+    from .track import Overlays, Tracker, TrackConfig, dataset_frames, first_frame_poses, folder_frames
+
+    if (frames is None) == (dataset is None):
+        raise InputError(None, "give either FRAMES (with --meshes and --camera) or --dataset")
+    if init is None and detections is None:
+        raise InputError(None, "give --init (the first frame's poses) or --detections (to estimate them)")
+    if iterations < 1 or not 0 <= lost_certainty <= 1:
+        raise InputError(None, "--iterations must be at least 1 and --lost-certainty within 0..1")
+    where = resolve_device(device)
+    if dataset is not None:
+        bop = BopDataset(dataset)
+        library = MeshLibrary(meshes or bop.models_dir(), mesh_units)
+        sequence, scene_id, inputs = dataset_frames(bop, scene, use_depth=not no_depth), scene, [dataset]
+    else:
+        if meshes is None or camera is None:
+            raise InputError(None, "FRAMES needs --meshes and --camera")
+        library = MeshLibrary(meshes, mesh_units)
+        sequence, scene_id, inputs = folder_frames(frames, camera, depth), 0, [frames, camera, depth]
+    check_output_file(out, {"an input": [*inputs, init, detections, meshes]}, (".csv",))
+    if viz is not None:
+        check_output_folder(viz)
+    if video is not None:
+        check_output_file(video, {"an input": inputs}, (".mp4",))
+    rows_in = read_results(init) if init is not None else None
+    by_image = {}
+    if detections is not None:
+        from .io.detections import load_detections
+
+        for det in load_detections(detections):
+            by_image.setdefault(det.im_id, []).append(det)
+    estimator = _pose_estimator(backend, 5, checkpoint, 10, device=device) if detections is not None else None
+    tracker = Tracker(make_refiner(backend, iterations, checkpoint, 1, where), library, TrackConfig(iterations, lost_certainty), estimator)
+    overlays = Overlays(viz, video)
+    rows, started, objects, lost = [], time.perf_counter(), 0, 0
+    try:
+        for frame in sequence:
+            tick = time.perf_counter()
+            if frame.index == 0:
+                if rows_in is not None:
+                    tracker.start(first_frame_poses(init, rows_in, frame.im_id))
+                else:
+                    found = estimator.estimate(frame.rgb, frame.K, by_image.get(frame.im_id, []), library, frame.depth)
+                    tracker.start([(p.detection.obj_id, p.pose) for p in found])
+            tracked = tracker.step(frame, by_image.get(frame.im_id))
+            seconds = time.perf_counter() - tick
+            rows += [PoseEstimate(scene_id, frame.im_id, t.obj_id, t.score, t.pose[:3, :3], t.pose[:3, 3], seconds) for t in tracked]
+            objects, lost = objects + len(tracked), lost + sum(t.lost for t in tracked)
+            overlays.add(frame, [library.get(t.obj_id) for t in tracked], tracked)
+    finally:
+        overlays.close()
+        if rows:
+            write_results(out, rows)
+    elapsed = time.perf_counter() - started
+    n = len({r.im_id for r in rows})
+    typer.echo(f"wrote {out}: {n} frames, {objects} object-frames ({lost} lost), {n / max(elapsed, 1e-9):.2f} frames/s, "
+               f"{elapsed / max(objects, 1):.3f} s per object and frame", err=True)
 
 
 train_app = typer.Typer(help="Train genflow's networks on synthetic data it makes itself.", no_args_is_help=True)

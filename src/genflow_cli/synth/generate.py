@@ -29,14 +29,14 @@ from ..render import get_renderer
 from .capture import DEPTH_SCALE, capture
 from .gt_info import instance_truth, ray_lengths
 from .objects import procedural_object
-from .scenes import FX_RANGE, make_scene, random_view
+from .scenes import FX_RANGE, make_scene, random_view, sequence_views
 from .sensor import SensorEffects
 from .textures import background_image
 from .writer import SceneWriter, model_info, write_model_ply
 
 log = logging.getLogger("genflow")
 
-STREAM_OBJECT, STREAM_DISTRACTOR, STREAM_SCENE, STREAM_IMAGE = 1, 2, 3, 4
+STREAM_OBJECT, STREAM_DISTRACTOR, STREAM_SCENE, STREAM_IMAGE, STREAM_SEQUENCE = 1, 2, 3, 4, 5
 DISTRACTOR_POOL = 12  # procedural distractors made once per dataset; each scene draws from them
 
 
@@ -56,6 +56,7 @@ class SynthConfig:
     sensor: SensorEffects | None = None
     depth_scale: float = DEPTH_SCALE
     fx_range: tuple[float, float] = FX_RANGE
+    sequence: bool = False  # each scene's images are frames of one smooth camera path (scenes.sequence_views)
 
     def check(self) -> None:
         for name in ("scenes", "images_per_scene", "objects_per_scene", "width", "height"):
@@ -144,9 +145,11 @@ def _write_scene(renderer, writer: SceneWriter, scene_id: int, objects, pool, co
     scene = make_scene(rng, _pick(rng, objects, config.objects_per_scene), _pick(rng, pool, config.distractors))
     background = background_image(rng, config.width, config.height)
     annotated = [i for i, p in enumerate(scene.placements) if p.annotated]
+    path = sequence_views(rng_for(config.seed, STREAM_SEQUENCE, scene_id), scene, config.width, config.height,
+                          config.images_per_scene, config.fx_range) if config.sequence else None
     for im_id in range(config.images_per_scene):
         image_rng = rng_for(config.seed, STREAM_IMAGE, scene_id, im_id)
-        view = random_view(image_rng, scene, config.width, config.height, fx_range=config.fx_range)
+        view = path[im_id] if path else random_view(image_rng, scene, config.width, config.height, fx_range=config.fx_range)
         shot = capture(renderer, scene, view, background, image_rng, config.sensor, config.depth_scale)
         rays = ray_lengths(view.K, config.width, config.height)
         instances, masks, visibs, infos = [], [], [], []

@@ -297,6 +297,41 @@ def random_lighting(rng: np.random.Generator, world_to_camera: np.ndarray) -> Li
                     tuple(float(v) for v in ambient), shadows=bool(rng.random() < 0.8))
 
 
+SEQUENCE_ARC_DEG = (60.0, 140.0)  # a sequence's camera circles the scene this far
+SEQUENCE_BOB_DEG = 10.0  # and rises and falls by this much in elevation
+
+
+def sequence_views(rng: np.random.Generator, scene: Scene, width: int, height: int, frames: int,
+                   fx_range=FX_RANGE) -> list[View]:
+    """`frames` views of a camera moving smoothly around the scene, as a hand-held or robot camera
+    films it: one K and one light (fixed in the world) for all; the azimuth sweeps an arc, the
+    elevation and distance swing slowly, the aim drifts, the roll is constant."""
+    K = random_intrinsics(rng, width, height, fx_range)
+    start = rng.uniform(0, 2 * np.pi)
+    arc = np.radians(rng.uniform(*SEQUENCE_ARC_DEG)) * rng.choice([-1.0, 1.0])
+    elevation0 = rng.uniform(ELEVATION_DEG[0] + SEQUENCE_BOB_DEG, ELEVATION_DEG[1] - SEQUENCE_BOB_DEG)
+    half = min(width, height) / 2
+    distance0 = float(np.clip(max(scene.radius * K[0, 0] / (rng.uniform(*FILL) * half), 2.0 * scene.radius), *DISTANCE_MM))
+    drift = rng.normal(0.0, 0.1 * scene.radius, 2)
+    phase = rng.uniform(0, 2 * np.pi, 3)
+    roll = np.radians(rng.uniform(-ROLL_DEG, ROLL_DEG))
+    key_azimuth, key_elevation = rng.uniform(0, 2 * np.pi), rng.uniform(30.0, 90.0)
+    light = random_light(rng, np.eye(4))  # colour and levels; its direction is set per frame below
+    views = []
+    for k in range(frames):
+        s = k / max(frames - 1, 1)
+        azimuth = start + arc * s
+        elevation = np.radians(elevation0 + SEQUENCE_BOB_DEG * np.sin(2 * np.pi * s + phase[0]))
+        distance = distance0 * (1.0 + 0.1 * np.sin(2 * np.pi * s + phase[1]))
+        aim = scene.center + np.array([*(drift * np.sin(np.pi * s + phase[2])), 0.0])
+        eye = aim + distance * np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+        world_to_camera = look_at(eye, aim, roll)
+        direction = world_to_camera[:3, :3] @ _travel(key_azimuth, key_elevation)
+        views.append(View(K, world_to_camera, Light(tuple(float(v) for v in direction), light.ambient, light.diffuse, light.color),
+                          width, height))
+    return views
+
+
 def random_view(rng: np.random.Generator, scene: Scene, width: int, height: int, target: np.ndarray | None = None,
                 fx_range=FX_RANGE, azimuth: float | None = None, elevation_deg=ELEVATION_DEG,
                 photo_lighting: bool = False) -> View:

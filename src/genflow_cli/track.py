@@ -1,0 +1,216 @@
+"""Following objects through a sequence (`genflow track`), beyond the paper.
+
+A render-and-compare refiner is made for video: from the last frame's pose an object needs one or
+two outer iterations, not a coarse search. Each frame, every tracked object's pose is predicted
+from its last two (constant velocity, in the camera frame: the motion between them applied once
+more), and the objects are refined together in one batch from the predictions, one start each.
+
+An object whose refined render the backend matches poorly (mean certainty below `lost_certainty`)
+is lost: its last confident pose is held, without velocity, and refined again from there next
+frame; where a detection of it is given for the frame, the estimate pipeline (coarse hypotheses and
+refinement) finds it again from that detection.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import InputError
+from .io.bop import BopDataset, camera_of, read_camera_file
+from .io.detections import Detection
+from .io.images import list_images, read_depth, read_rgb
+from .io.meshes import MeshLibrary
+
+ITERATIONS = 2  # outer iterations per frame
+LOST_CERTAINTY = 0.35  # mean certainty over the render below which an object is lost
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm")
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    iterations: int = ITERATIONS
+    lost_certainty: float = LOST_CERTAINTY
+    velocity: bool = True  # constant-velocity prediction (False: refine from the last pose)
+
+
+@dataclass
+class Frame:
+    index: int  # position in the sequence
+    im_id: int  # the number in the file name, else the index
+    name: str
+    rgb: np.ndarray  # (H, W, 3) uint8
+    K: np.ndarray  # (3, 3)
+    depth: np.ndarray | None = None  # (H, W) float32 mm
+
+
+@dataclass
+class Track:
+    """One object being followed: its last confident pose, the one before (for the velocity), and
+    for how many frames in a row it has been lost."""
+
+    obj_id: int
+    pose: np.ndarray
+    previous: np.ndarray | None = None
+    lost: int = 0
+
+
+@dataclass
+class TrackedPose:
+    obj_id: int
+    pose: np.ndarray  # (4, 4) mm
+    score: float  # the backend's mean certainty over the render, in [0, 1] (recovered: the estimate's score)
+    lost: bool
+    recovered: bool = False  # found again from a detection this frame
+
+
+def _number(name: str) -> int | None:
+    digits = re.findall(r"\d+", Path(name).stem)
+    return int(digits[-1]) if digits else None
+
+
+def folder_frames(images: Path, camera: Path, depth: Path | None = None) -> Iterator[Frame]:
+    """The images of a folder in name order (or the frames of a video file), each with its camera
+    (one camera.json, or a scene_camera.json keyed by the frames' numbers) and depth PNG of the same name."""
+    cameras = read_camera_file(camera)
+    if Path(images).suffix.lower() in VIDEO_SUFFIXES:
+        yield from _video_frames(Path(images), cameras, camera)
+        return
+    for index, path in enumerate(list_images(images)):
+        number = _number(path.name)
+        info = camera_of(cameras, number, camera)
+        d = None
+        if depth is not None:
+            found = [p for p in Path(depth).glob(path.stem + ".*")]
+            if not found:
+                raise InputError(Path(depth), f"no depth image named {path.stem}.* for {path.name}")
+            d = read_depth(found[0], info.depth_scale)
+        yield Frame(index, number if number is not None else index, path.name, read_rgb(path), info.K, d)
+
+
+def _video_frames(video: Path, cameras, camera_path: Path) -> Iterator[Frame]:
+    capture = cv2.VideoCapture(str(video))
+    if not capture.isOpened():
+        raise InputError(video, "cannot open the video (OpenCV found no decoder for it)")
+    index = 0
+    try:
+        while True:
+            ok, bgr = capture.read()
+            if not ok:
+                break
+            info = camera_of(cameras, index, camera_path)
+            yield Frame(index, index, f"{video.name}#{index}", cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), info.K)
+            index += 1
+    finally:
+        capture.release()
+    if index == 0:
+        raise InputError(video, "the video has no frames OpenCV can decode")
+
+
+def dataset_frames(dataset: BopDataset, scene_id: int, use_depth: bool = True) -> Iterator[Frame]:
+    """A BOP scene's images in id order (a `genflow synth --sequence` scene is a video)."""
+    for index, im_id in enumerate(dataset.im_ids(scene_id)):
+        info = dataset.image_camera(scene_id, im_id)
+        depth = dataset.load_depth(scene_id, im_id) if use_depth and dataset.has_depth(scene_id, im_id) else None
+        path = dataset.image_path(scene_id, im_id)
+        yield Frame(index, im_id, path.name, read_rgb(path), info.K, depth)
+
+
+def predicted(track: Track, velocity: bool) -> np.ndarray:
+    """Where the object should be this frame: the last motion once more, unless lost or new."""
+    if not velocity or track.previous is None or track.lost:
+        return track.pose
+    motion = track.pose @ np.linalg.inv(track.previous)  # camera frame: pose = motion @ previous
+    return motion @ track.pose
+
+
+class Tracker:
+    """Refines every track each frame from its prediction; `estimator` (a PoseEstimator), when given,
+    finds a lost object again from a detection of it."""
+
+    def __init__(self, refiner, meshes: MeshLibrary, config: TrackConfig = TrackConfig(), estimator=None):
+        self.refiner, self.meshes, self.config, self.estimator = refiner, meshes, config, estimator
+        self.tracks: list[Track] = []
+
+    def start(self, poses: list[tuple[int, np.ndarray]]) -> None:
+        self.tracks = [Track(obj_id, np.asarray(pose, np.float64)) for obj_id, pose in poses]
+
+    def step(self, frame: Frame, detections: list[Detection] | None = None) -> list[TrackedPose]:
+        c = self.config
+        if not self.tracks:
+            return []
+        models = [self.meshes.get(t.obj_id) for t in self.tracks]
+        starts = np.stack([predicted(t, c.velocity) for t in self.tracks])
+        result = self.refiner.refine(frame.rgb, frame.K, models, starts, frame.depth, iterations=c.iterations)
+        out = []
+        for j, track in enumerate(self.tracks):
+            certainty = float(result.certainty[j])
+            if certainty >= c.lost_certainty:
+                track.previous, track.pose, track.lost = track.pose, result.poses[j], 0
+                out.append(TrackedPose(track.obj_id, track.pose, certainty, False))
+                continue
+            found = self._recover(frame, track, detections)
+            if found is not None:
+                track.previous, track.pose, track.lost = None, found.pose, 0
+                out.append(TrackedPose(track.obj_id, found.pose, found.score, False, recovered=True))
+            else:
+                track.previous, track.lost = None, track.lost + 1
+                out.append(TrackedPose(track.obj_id, track.pose, certainty, True))
+        return out
+
+    def _recover(self, frame: Frame, track: Track, detections: list[Detection] | None):
+        """The estimate pipeline's pose (a DetectionPose) from the frame's best detection of the object."""
+        mine = [d for d in detections or [] if d.obj_id == track.obj_id]
+        if self.estimator is None or not mine:
+            return None
+        best = max(mine, key=lambda d: d.score)
+        found = self.estimator.estimate(frame.rgb, frame.K, [best], self.meshes, frame.depth)
+        return found[0] if found else None
+
+
+def first_frame_poses(init: Path, rows, im_id: int) -> list[tuple[int, np.ndarray]]:
+    """The initial poses: the rows of the first frame's im_id, or all rows where they name one
+    image only (a CSV made for that frame under another id)."""
+    mine = [r for r in rows if r.im_id == im_id]
+    if not mine and len({(r.scene_id, r.im_id) for r in rows}) == 1:
+        mine = rows
+    if not mine:
+        raise InputError(init, f"no pose for the first frame (im_id {im_id}); its rows are for im_id "
+                               f"{', '.join(str(i) for i in sorted({r.im_id for r in rows})[:5])}")
+    return [(r.obj_id, r.pose) for r in mine]
+
+
+class Overlays:
+    """Pictures of the tracked poses: a PNG per frame in a folder and/or one video, each object's
+    contour in its own colour (lost ones in grey)."""
+
+    def __init__(self, folder: Path | None, video: Path | None, fps: float = 10.0):
+        self.folder, self.video_path, self.fps, self.writer = folder, video, fps, None
+
+    def add(self, frame: Frame, models, tracked: list[TrackedPose]) -> None:
+        if self.folder is None and self.video_path is None:
+            return
+        from .render import get_renderer
+        from .viz import colour_for, draw_contours
+
+        h, w = frame.rgb.shape[:2]
+        scene = get_renderer().render_scene(models, np.stack([t.pose for t in tracked]), frame.K, w, h)
+        picture = frame.rgb
+        for j, t in enumerate(tracked):
+            picture = draw_contours(picture, [scene.instance == j], colour=(128, 128, 128) if t.lost else colour_for(j))
+        bgr = cv2.cvtColor(picture, cv2.COLOR_RGB2BGR)
+        if self.folder is not None:
+            cv2.imwrite(str(self.folder / f"{Path(frame.name).stem}.png"), bgr)
+        if self.video_path is not None:
+            if self.writer is None:
+                self.writer = cv2.VideoWriter(str(self.video_path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
+            self.writer.write(bgr)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.release()

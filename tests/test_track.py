@@ -1,0 +1,154 @@
+"""`genflow track` and `genflow synth --sequence`: the prediction, the lost/recovered bookkeeping, a
+short synthetic sequence tracked end to end through the CLI."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+from typer.testing import CliRunner
+
+from genflow_cli.cli import app
+from genflow_cli.errors import InputError
+from genflow_cli.eval import evaluate
+from genflow_cli.geometry.se3 import rotation_error_deg
+from genflow_cli.io.bop import BopDataset
+from genflow_cli.io.results import PoseEstimate, read_results, write_results
+from genflow_cli.track import Frame, Track, Tracker, TrackConfig, predicted
+
+
+def pose(rotvec, t) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    out[:3, 3] = t
+    return out
+
+
+def test_constant_velocity_prediction_continues_the_motion():
+    motion = pose([0.02, -0.01, 0.03], [5.0, -2.0, 10.0])
+    p0 = pose([0.3, 0.2, 0.1], [20.0, 10.0, 600.0])
+    p1, p2 = motion @ p0, motion @ motion @ p0
+    assert np.allclose(predicted(Track(1, p1, previous=p0), velocity=True), p2)
+    assert np.allclose(predicted(Track(1, p1, previous=p0), velocity=False), p1)
+    assert np.allclose(predicted(Track(1, p1, previous=p0, lost=2), velocity=True), p1)  # lost: no velocity
+    assert np.allclose(predicted(Track(1, p1), velocity=True), p1)  # new: no velocity
+
+
+@dataclass
+class _Result:
+    poses: np.ndarray
+    certainty: np.ndarray
+
+
+class _ScriptedRefiner:
+    """Moves every pose 1 mm along x and reports the certainties it is given, frame by frame (the
+    tracker's bookkeeping under test, not a refiner's accuracy)."""
+
+    def __init__(self, certainties):
+        self.certainties = iter(certainties)
+
+    def refine(self, image, K, models, poses, depth=None, iterations=None):
+        moved = np.array(poses, copy=True)
+        moved[:, 0, 3] += 1.0
+        return _Result(moved, np.asarray(next(self.certainties), float))
+
+
+class _Meshes:
+    def get(self, obj_id):
+        return obj_id
+
+
+@dataclass
+class _Found:
+    pose: np.ndarray
+    score: float
+
+
+class _Estimator:
+    def __init__(self):
+        self.calls = []
+
+    def estimate(self, image, K, detections, meshes, depth=None):
+        self.calls.append([d.obj_id for d in detections])
+        return [_Found(pose([0, 0, 0], [0, 0, 999.0]), 0.7)]
+
+
+@dataclass
+class _Det:
+    obj_id: int
+    score: float = 1.0
+
+
+def _frame(i):
+    return Frame(i, i, f"{i:06d}.png", np.zeros((4, 4, 3), np.uint8), np.eye(3))
+
+
+def test_lost_objects_are_held_then_found_again_from_a_detection():
+    refiner = _ScriptedRefiner([[0.9, 0.9], [0.9, 0.1], [0.9, 0.2], [0.9, 0.1]])
+    estimator = _Estimator()
+    tracker = Tracker(refiner, _Meshes(), TrackConfig(velocity=False, lost_certainty=0.35), estimator)
+    tracker.start([(1, pose([0, 0, 0], [0, 0, 500.0])), (2, pose([0, 0, 0], [100, 0, 500.0]))])
+    first = tracker.step(_frame(0))
+    assert [t.lost for t in first] == [False, False] and first[1].pose[0, 3] == 101.0
+    second = tracker.step(_frame(1))
+    assert second[1].lost and second[1].pose[0, 3] == 101.0  # held at its last confident pose
+    assert tracker.tracks[1].lost == 1 and not second[0].lost
+    third = tracker.step(_frame(2))
+    assert third[1].lost and tracker.tracks[1].lost == 2 and estimator.calls == []  # no detection: held
+    fourth = tracker.step(_frame(3), detections=[_Det(2)])
+    assert fourth[1].recovered and not fourth[1].lost and fourth[1].pose[2, 3] == 999.0 and fourth[1].score == 0.7
+    assert estimator.calls == [[2]] and tracker.tracks[1].lost == 0 and tracker.tracks[1].previous is None
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory):
+    out = tmp_path_factory.mktemp("seq") / "seq"
+    result = CliRunner().invoke(app, ["synth", str(out), "--procedural", "3", "--scenes", "1", "--images-per-scene", "12",
+                                      "--objects-per-scene", "2", "--distractors", "1", "--width", "320", "--height", "240",
+                                      "--seed", "5", "--sequence"])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def test_sequence_frames_move_smoothly(sequence):
+    dataset = BopDataset(sequence)
+    cameras = [dataset.image_camera(0, i) for i in dataset.im_ids(0)]
+    assert all(np.allclose(c.K, cameras[0].K) for c in cameras)  # one camera
+    steps = [rotation_error_deg(a.R_w2c, b.R_w2c) for a, b in zip(cameras, cameras[1:])]
+    assert 4.0 < min(steps) and max(steps) < 15.0  # an arc of 60-140 degrees over 11 steps
+    assert max(steps) < 1.3 * min(steps)  # evenly: a path, not random views
+
+
+def test_track_cli_follows_a_sequence(sequence, tmp_path):
+    dataset = BopDataset(sequence)
+    init = tmp_path / "init.csv"
+    write_results(init, [PoseEstimate(0, 0, g.obj_id, 1.0, g.R, g.t, -1) for g in dataset.gt(0, 0)])
+    out, video = tmp_path / "tracked.csv", tmp_path / "tracked.mp4"
+    result = CliRunner().invoke(app, ["track", "--dataset", str(sequence), "--no-depth", "--init", str(init), "--out", str(out),
+                                      "--video", str(video)])
+    assert result.exit_code == 0, result.output
+    rows = read_results(out)
+    assert sorted({r.im_id for r in rows}) == list(range(12)) and len(rows) == 24
+    assert video.stat().st_size > 1000
+    report = evaluate(rows, dataset, vsd=False)
+    assert (report.ar_mssd + report.ar_mspd) / 2 > 0.6  # from the true first pose, 12 frames 4-13 degrees apart
+
+
+def test_track_refuses_an_init_for_other_frames(sequence, tmp_path):
+    init = tmp_path / "init.csv"
+    write_results(init, [PoseEstimate(0, 7, 1, 1.0, np.eye(3), np.array([0, 0, 500.0]), -1),
+                         PoseEstimate(0, 8, 1, 1.0, np.eye(3), np.array([0, 0, 500.0]), -1)])
+    result = CliRunner().invoke(app, ["track", "--dataset", str(sequence), "--init", str(init), "--out", str(tmp_path / "o.csv")])
+    assert isinstance(result.exception, InputError) and "no pose for the first frame" in str(result.exception)
+    assert not (tmp_path / "o.csv").exists()
+
+
+def test_track_output_never_overwrites_an_input(sequence, tmp_path):
+    init = tmp_path / "init.csv"
+    write_results(init, [PoseEstimate(0, 0, 1, 1.0, np.eye(3), np.array([0, 0, 500.0]), -1)])
+    before = init.read_bytes()
+    result = CliRunner().invoke(app, ["track", "--dataset", str(sequence), "--init", str(init), "--out", str(init)])
+    assert isinstance(result.exception, InputError) and init.read_bytes() == before
