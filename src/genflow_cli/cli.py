@@ -23,6 +23,7 @@ from .errors import InputError, Interrupted
 from .io.bop import BopDataset
 from .io.meshes import MeshLibrary
 from .pipeline import prepare_jobs
+from .track import ITERATIONS as TRACK_ITERATIONS, LOST_CERTAINTY
 from .viz import draw_poses
 
 EXIT_INPUT_ERROR = 2
@@ -301,8 +302,8 @@ def track(
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="A BOP dataset whose scene --scene is the sequence."),
     scene: int = typer.Option(0, "--scene", help="With --dataset: the scene to track through."),
     no_depth: bool = typer.Option(False, "--no-depth", help="With --dataset: ignore the dataset's depth."),
-    iterations: int = typer.Option(2, "--iterations", help="Outer refinement iterations per frame."),
-    lost_certainty: float = typer.Option(0.35, "--lost-certainty", help="An object whose mean certainty over its render falls below this is lost (held, then found again)."),
+    iterations: int = typer.Option(TRACK_ITERATIONS, "--iterations", help="Outer refinement iterations per frame."),
+    lost_certainty: float = typer.Option(LOST_CERTAINTY, "--lost-certainty", help="An object whose mean certainty over its render falls below this is lost (held, then found again)."),
     backend: str = BackendOpt,
     checkpoint: Optional[Path] = CheckpointOpt,
     viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for a picture of each frame's poses."),
