@@ -3,8 +3,8 @@ twenty images taken as one sequence (frames far apart: a hard case), from the fi
 
 Makes the sequence set if missing (`genflow synth OUT --procedural 6 --scenes 2 --images-per-scene 100
 --objects-per-scene 3 --distractors 2 --seed 303 --sensor-effects --sequence`), tracks each scene RGB
-and RGB-D, and prints per run: mean(AR_MSSD, AR_MSPD) over all frames, the longest run of frames any
-object was lost, and seconds per object and frame.
+and RGB-D, and prints per run: mean(AR_MSSD, AR_MSPD) over all frames, the object-frames lost, the longest
+run of frames any object was lost, and seconds per object and frame.
 
     .venv/bin/python benchmarks/track_benchmark.py [--frames 100] [--lmo]
 """
@@ -23,6 +23,7 @@ from rich.table import Table
 from genflow_cli.eval import evaluate
 from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.results import PoseEstimate, read_results, write_results
+from genflow_cli.track import LOST_CERTAINTY
 from machine import cpu_model
 from refine_benchmark import LMO_DEV, ROOT
 
@@ -33,8 +34,16 @@ def make_sequences(path: Path, frames: int) -> None:
                     "--sensor-effects", "--sequence"], check=True)
 
 
-def longest_loss(stderr: str) -> str:
-    return stderr.strip().splitlines()[-1] if stderr.strip() else ""
+def longest_loss(rows: list[PoseEstimate]) -> int:
+    """The longest run of consecutive frames in which one object was lost (its score, the certainty,
+    below the tracker's threshold)."""
+    longest = 0
+    for obj_id in {r.obj_id for r in rows}:
+        run = 0
+        for r in sorted((r for r in rows if r.obj_id == obj_id), key=lambda r: r.im_id):
+            run = run + 1 if r.score < LOST_CERTAINTY else 0
+            longest = max(longest, run)
+    return longest
 
 
 def run(dataset: Path, scene: int, depth: bool, work: Path) -> dict:
@@ -45,12 +54,13 @@ def run(dataset: Path, scene: int, depth: bool, work: Path) -> dict:
     done = subprocess.run([sys.executable, "-m", "genflow_cli", "track", "--dataset", str(dataset), "--scene", str(scene),
                            "--init", str(init), "--out", str(out), *([] if depth else ["--no-depth"])],
                           check=True, capture_output=True, text=True)
+    lost = done.stderr.strip().splitlines()[-1].split("(")[-1].split(")")[0] if done.stderr.strip() else ""
     rows = read_results(out)
     report = evaluate(rows, data, [t for t in data.targets() if t.scene_id == scene], vsd=False)
     objects = len(rows)
     seconds = sum({r.im_id: r.time for r in rows}.values()) / max(objects, 1)
     return {"ar": (report.ar_mssd + report.ar_mspd) / 2, "mssd": report.ar_mssd, "mspd": report.ar_mspd,
-            "s_per_object": seconds, "summary": longest_loss(done.stderr)}
+            "s_per_object": seconds, "lost": lost, "longest": longest_loss(rows)}
 
 
 def main() -> None:
@@ -67,12 +77,12 @@ def main() -> None:
     if args.lmo:
         runs += [(LMO_DEV, s, False) for s in BopDataset(LMO_DEV).scene_ids()]
     table = Table(title="genflow track from the first frame's ground truth (defaults: one start, 2 iterations)")
-    for column in ("sequence", "input", "mean(MSSD, MSPD)", "AR_MSSD", "AR_MSPD", "s/object/frame", "tracker's summary"):
-        table.add_column(column, justify="left" if column in ("sequence", "tracker's summary") else "right")
+    for column in ("sequence", "input", "mean(MSSD, MSPD)", "AR_MSSD", "AR_MSPD", "object-frames lost", "longest loss (frames)", "s/object/frame"):
+        table.add_column(column, justify="left" if column == "sequence" else "right")
     for dataset, scene, depth in runs:
         r = run(dataset, scene, depth, args.out / dataset.name)
         table.add_row(f"{dataset.name} scene {scene}", "RGB-D" if depth else "RGB", f"{r['ar']:.3f}", f"{r['mssd']:.3f}",
-                      f"{r['mspd']:.3f}", f"{r['s_per_object']:.3f}", r["summary"].split(": ", 1)[-1])
+                      f"{r['mspd']:.3f}", r["lost"], str(r["longest"]), f"{r['s_per_object']:.3f}")
         Console(width=200).print(table)
     Console().print(f"{cpu_model()}, {datetime.date.today()}")
 
