@@ -77,21 +77,10 @@ RefineInMaskOpt = typer.Option(True, "--refine-in-mask/--refine-whole-crop", hel
 def _pose_estimator(backend: str, iterations: int, checkpoint: Optional[Path], hypotheses: int, scorer: str = "classical",
                     coarse_checkpoint: Optional[Path] = None, refine_in_mask: bool = True, coarse_search: int = 8,
                     device: str = "auto"):
-    from .coarse.estimator import CoarseConfig, CoarseEstimator
-    from .coarse.scorer import make_scorer
-    from .coarse.search import SearchConfig
-    from .estimate import PoseEstimator
-    from .refine.refiner import make_refiner
+    from .api import build_pose_estimator
 
-    if hypotheses < 1:
-        raise InputError(None, "--hypotheses must be at least 1")
-    if coarse_search < 0:
-        raise InputError(None, "--coarse-search must be 0 or more")
-    if backend == "oracle":
-        raise InputError(None, "the oracle backend is for `genflow refine --dataset` only")
-    where = resolve_device(device)
-    coarse = CoarseEstimator(make_scorer(scorer, coarse_checkpoint, where), CoarseConfig(search=SearchConfig(rounds=coarse_search)))
-    return PoseEstimator(coarse, make_refiner(backend, iterations, checkpoint, device=where), hypotheses, refine_in_mask)
+    return build_pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask,
+                                coarse_search, device)
 
 
 @app.command()
