@@ -18,6 +18,7 @@ from rich.console import Console
 from rich.logging import RichHandler
 
 from . import __version__
+from .api import BACKEND, COARSE_SEARCH, HYPOTHESES, ITERATIONS, SCORER, STARTS, build_pose_estimator
 from .device import DEVICE_HELP, resolve_device
 from .errors import InputError, Interrupted
 from .io.bop import BopDataset
@@ -63,24 +64,15 @@ CameraOpt = typer.Option(..., "--camera", help="camera.json (one K for all image
 UnitsOpt = typer.Option("mm", "--mesh-units", help="Unit of the mesh files: mm (BOP), cm or m.")
 
 
-BackendOpt = typer.Option("genflow", "--backend", help="Flow backend: genflow (the learned network; the default, it measures better on lmo-dev); classical (weights-free); oracle (ground-truth flow; benchmarks, needs --dataset).")
+BackendOpt = typer.Option(BACKEND, "--backend", help="Flow backend: genflow (the learned network; the default, it measures better on lmo-dev); classical (weights-free); oracle (ground-truth flow; benchmarks, needs --dataset).")
 CheckpointOpt = typer.Option(None, "--checkpoint", help="GenFlow checkpoint for --backend genflow (default: the shipped one).")
-HypothesesOpt = typer.Option(10, "--hypotheses", help="Coarse hypotheses refined per detection; the best refined one is kept (1 = winner takes all).")
-IterationsOpt = typer.Option(5, "--iterations", help="Outer refinement iterations.")
-ScorerOpt = typer.Option("classical", "--scorer", help="Coarse scorer of the hypotheses (and of the refined ones): classical (mask, edges, colour; weights-free) or learned (the coarse model, at its checkpoint's crop size; one ships).")
+HypothesesOpt = typer.Option(HYPOTHESES, "--hypotheses", help="Coarse hypotheses refined per detection; the best refined one is kept (1 = winner takes all).")
+IterationsOpt = typer.Option(ITERATIONS, "--iterations", help="Outer refinement iterations.")
+ScorerOpt = typer.Option(SCORER, "--scorer", help="Coarse scorer of the hypotheses (and of the refined ones): classical (mask, edges, colour; weights-free) or learned (the coarse model, at its checkpoint's crop size; one ships).")
 CoarseCheckpointOpt = typer.Option(None, "--coarse-checkpoint", help="Coarse-model checkpoint for --scorer learned (default: the shipped one).")
-CoarseSearchOpt = typer.Option(8, "--coarse-search", help="Rounds of local search around the best distinct coarse hypotheses, 96 renders each (0: the paper's 2M = 208 only).")
+CoarseSearchOpt = typer.Option(COARSE_SEARCH, "--coarse-search", help="Rounds of local search around the best distinct coarse hypotheses, 96 renders each (0: the paper's 2M = 208 only).")
 DeviceOpt = typer.Option("auto", "--device", help=DEVICE_HELP)
 RefineInMaskOpt = typer.Option(True, "--refine-in-mask/--refine-whole-crop", help="Where a detection has a mask, the refiner sees the image blanked outside it (default) or the whole crop.")
-
-
-def _pose_estimator(backend: str, iterations: int, checkpoint: Optional[Path], hypotheses: int, scorer: str = "classical",
-                    coarse_checkpoint: Optional[Path] = None, refine_in_mask: bool = True, coarse_search: int = 8,
-                    device: str = "auto"):
-    from .api import build_pose_estimator
-
-    return build_pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask,
-                                coarse_search, device)
 
 
 @app.command()
@@ -109,7 +101,7 @@ def estimate(
     """
     from .pipeline import run_estimate
 
-    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask, coarse_search, device)
+    estimator = build_pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask, coarse_search, device)
     library = MeshLibrary(meshes, mesh_units)
     jobs = prepare_jobs(images, camera, detections, library, depth)
     written = run_estimate([j for j in jobs if j.detections], library, estimator, out, viz)
@@ -133,7 +125,7 @@ def refine(
     backend: str = BackendOpt,
     iterations: int = IterationsOpt,
     checkpoint: Optional[Path] = CheckpointOpt,
-    starts: int = typer.Option(9, "--starts", help="Refine each pose from this many starts around it (the pose, 15-degree turns about the camera axes, 40 mm shifts in depth) and keep the best fitting (1 = the pose alone; each start costs a refinement)."),
+    starts: int = typer.Option(STARTS, "--starts", help="Refine each pose from this many starts around it (the pose, 15-degree turns about the camera axes, 40 mm shifts in depth) and keep the best fitting (1 = the pose alone; each start costs a refinement)."),
     viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for per-image pictures: initial (red) and refined (green) contours."),
     mesh_units: str = UnitsOpt,
     device: str = DeviceOpt,
@@ -196,7 +188,7 @@ def bop_csv(
 
     bop = BopDataset(dataset_dir, split)
     name = results_filename(method, str(dataset_name or Path(dataset_dir).resolve().name), split)
-    estimator = _pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask, coarse_search, device)
+    estimator = build_pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask, coarse_search, device)
     library = MeshLibrary(bop.models_dir())
     jobs = prepare_bop_jobs(bop, detections, library, targets, bop24, use_depth=depth)
     out = out_dir / name
@@ -339,7 +331,7 @@ def track(
 
         for det in load_detections(detections):
             by_image.setdefault(det.im_id, []).append(det)
-    estimator = _pose_estimator(backend, 5, checkpoint, 10, device=device) if detections is not None else None
+    estimator = build_pose_estimator(backend, checkpoint=checkpoint, device=device) if detections is not None else None
     tracker = Tracker(make_refiner(backend, iterations, checkpoint, 1, where), library, TrackConfig(iterations, lost_certainty), estimator)
     overlays = Overlays(viz, video)
     rows, started, objects, lost = [], time.perf_counter(), 0, 0
