@@ -392,12 +392,12 @@ def train_refiner_command(
 
     if min(steps, batch, val_size, val_every, checkpoint_every) < 1 or workers < 0:
         raise InputError(None, "--steps, --batch, --val-size, --val-every and --checkpoint-every must be at least 1, --workers at least 0")
-    World.without(without)  # a bad name is one line before anything starts
     config = TrainConfig(steps=steps, batch=batch, lr=lr, preset=preset, objects=objects, seed=seed, without=without, workers=workers,
                          val_every=val_every, val_size=val_size, checkpoint_every=checkpoint_every, pose_start=pose_start,
                          max_minutes=max_minutes)
     if resume and start_from is not None:
         raise InputError(start_from, "--from starts a new run; --resume goes on with one: give one of them")
+    stderr.print(World.without(without).describe())
     scores = train_refiner(out, config, resume=resume, device=device, console=stderr, start_from=start_from)
     typer.echo(f"wrote {out}: " + "  ".join(f"{k} {v:.3f}" for k, v in scores.items()))
 
@@ -434,10 +434,10 @@ def train_coarse_command(
         raise InputError(None, "--steps, --batch, --val-size, --val-every and --checkpoint-every must be at least 1, --workers at least 0")
     if resume and start_from is not None:
         raise InputError(start_from, "--from starts a new run; --resume goes on with one: give one of them")
-    World.without(without)
     config = CoarseTrainConfig(steps=steps, batch=batch, hypotheses=hypotheses, lr=lr, blocks=blocks, input_size=input_size,
                                objects=objects, seed=seed, without=without, workers=workers, val_every=val_every, val_size=val_size,
                                checkpoint_every=checkpoint_every, max_minutes=max_minutes)
+    stderr.print(World.without(without).describe())
     scores = train_coarse(out, config, resume=resume, device=device, console=stderr, start_from=start_from)
     typer.echo(f"wrote {out}: " + "  ".join(f"{k} {v:.3f}" for k, v in scores.items()))
 

@@ -321,7 +321,6 @@ class Renderer:
         self.max_size = min(self.ctx.info["GL_MAX_TEXTURE_SIZE"], self.ctx.info["GL_MAX_RENDERBUFFER_SIZE"])
         self.program = self.ctx.program(vertex_shader=VERTEX_SHADER, fragment_shader=FRAGMENT_SHADER)
         self._photo: tuple[moderngl.Program, moderngl.Program, moderngl.Framebuffer] | None = None  # made on first use
-        self._shadow_bias = 0.0  # set by each shadow pass, in shadow-map depth units
         self.n_uploads = 0  # meshes uploaded so far: tests check that a model is uploaded once
         self._meshes: dict[int, _GpuMesh] = {}
         self._fbos: dict[tuple[int, int], tuple[moderngl.Framebuffer, int]] = {}
@@ -422,10 +421,11 @@ class Renderer:
             self._photo = (lit, depth, self.ctx.framebuffer(depth_attachment=shadow_map))
         return self._photo
 
-    def _shadow_pass(self, gpus, poses: np.ndarray, casters: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    def _shadow_pass(self, gpus, poses: np.ndarray, casters: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, float]:
         """Draw the casters' depth as seen along `direction` (camera frame) into the shadow map;
-        returns the (4, 4) camera-frame -> shadow clip transform. An orthographic light fitted
-        around the casters' bounding spheres: a directional light's shadows."""
+        returns the (4, 4) camera-frame -> shadow clip transform and the depth bias (a few mm, in
+        the map's units). An orthographic light fitted around the casters' bounding spheres: a
+        directional light's shadows."""
         _, depth_program, fbo = self._photo_programs()
         d = direction / np.linalg.norm(direction)
         helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
@@ -450,10 +450,10 @@ class Renderer:
         for index in np.flatnonzero(casters):
             depth_program["mvp"].write(np.ascontiguousarray((light_proj @ poses[index]).T, np.float32))
             gpus[index].vao(self.ctx, depth_program).render(moderngl.TRIANGLES)
-        self._shadow_bias = 2.0 * max(2.0, 0.004 * depth_span) / depth_span  # depth units for a few mm
-        return light_proj
+        return light_proj, 2.0 * max(2.0, 0.004 * depth_span) / depth_span
 
-    def _set_lighting(self, program: moderngl.Program, lighting: Lighting, light_proj: np.ndarray | None) -> None:
+    def _set_lighting(self, program: moderngl.Program, lighting: Lighting, light_proj: np.ndarray | None,
+                      shadow_bias: float = 0.0) -> None:
         n = min(len(lighting.directions), MAX_LIGHTS)
         if n < 1 or len(lighting.colors) < n:
             raise ValueError("Lighting needs one to three directions, each with a colour")
@@ -468,7 +468,7 @@ class Renderer:
         if light_proj is not None:
             self._photo_programs()[2].depth_attachment.use(1)
             program["shadow_map"].value = 1
-            program["shadow_bias"].value = float(self._shadow_bias)
+            program["shadow_bias"].value = float(shadow_bias)
 
     @staticmethod
     def _depth_range(gpu: _GpuMesh, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -562,11 +562,11 @@ class Renderer:
                 else:
                     program = self._photo_programs()[0]
                     casters = np.ones(len(models), bool) if casters is None else np.asarray(casters, bool)
-                    light_proj = None
+                    light_proj, bias = None, 0.0
                     if lighting.shadows and casters.any():
-                        light_proj = self._shadow_pass(gpus, poses, casters, np.asarray(lighting.directions[0], np.float64))
+                        light_proj, bias = self._shadow_pass(gpus, poses, casters, np.asarray(lighting.directions[0], np.float64))
                         fbo.use()
-                    self._set_lighting(program, lighting, light_proj)
+                    self._set_lighting(program, lighting, light_proj, bias)
                 self.ctx.viewport = viewport
                 for index in np.flatnonzero(visible):
                     if lighting is not None:

@@ -39,6 +39,15 @@ class World:
     def procedural(cls) -> "World":
         return cls(photos=False, meshes=False, lighting=False, camera=False, clutter=False, grey_cad=0.0)
 
+    def describe(self) -> str:
+        """One line for a training log: the features on, and what the asset folder holds."""
+        from .assets import asset_files, asset_folder
+
+        on = [n for n in FEATURES if getattr(self, "grey_cad" if n == "grey-cad" else n)]
+        counts = {k: len(asset_files(k)) for k in ("photos", "textures", "meshes")}
+        held = ", ".join(f"{n} {k}" for k, n in counts.items()) if any(counts.values()) else "nothing (`make assets` collects them)"
+        return f"training world: {', '.join(on) or 'procedural'}; {asset_folder()} holds {held}"
+
     @classmethod
     def without(cls, names: str) -> "World":
         """The default world less the comma-separated FEATURES in `names` ("" = all on)."""
