@@ -24,7 +24,6 @@ import numpy as np
 import pytest
 
 from cli_helpers import EXAMPLE, assert_one_line_error, damage_png_pixels, genflow_here, small_world
-from genflow_cli.errors import Interrupted
 from genflow_cli.io.results import RESULTS_HEADER, PoseEstimate, check_consistent_times, read_results
 
 FAST = ("--backend", "classical", "--hypotheses", "1", "--coarse-search", "0", "--iterations", "1")
@@ -67,7 +66,7 @@ def world(tmp_path):
 def stub(monkeypatch):
     """A Stub the CLI uses instead of the networks; `stub.faults` may be set by the test."""
     made = Stub()
-    monkeypatch.setattr("genflow_cli.cli._pose_estimator", lambda *args, **kwargs: made)
+    monkeypatch.setattr("genflow_cli.cli.build_pose_estimator", lambda *args, **kwargs: made)
     return made
 
 
@@ -151,7 +150,7 @@ def test_resume_after_a_crash_inside_an_image_redoes_that_image(world, tmp_path,
 
     again = Stub()
     with pytest.MonkeyPatch.context() as m:
-        m.setattr("genflow_cli.cli._pose_estimator", lambda *a, **k: again)
+        m.setattr("genflow_cli.cli.build_pose_estimator", lambda *a, **k: again)
         result = bop_csv(world, out, "--bop24", "--targets", world["bop"] / "test_targets_bop19.json", detections=two_each)
     assert result.returncode == 0, result.stderr
     assert again.images == 1  # image 5 alone was done again
@@ -242,7 +241,7 @@ def test_a_full_disk_keeps_the_images_done_and_a_rerun_goes_on(world, tmp_path, 
 
 
 def test_ctrl_c_in_bop_csv_keeps_the_images_done_for_a_rerun(world, tmp_path, stub):
-    stub.faults[2] = raise_(Interrupted())
+    stub.faults[2] = raise_(KeyboardInterrupt())
     out = tmp_path / "out"
     result = bop_csv(world, out)
     assert result.returncode == 130
@@ -258,7 +257,7 @@ def test_ctrl_c_in_estimate_leaves_the_previous_out_and_the_images_done_beside_i
     images, detections = two_images(world, tmp_path)
     out = tmp_path / "poses.csv"
     out.write_text("the previous run's results\n")
-    stub.faults[2] = raise_(Interrupted())
+    stub.faults[2] = raise_(KeyboardInterrupt())
     result = estimate(world, out, images, detections)
     assert result.returncode == 130
     lines = [line for line in result.stderr.splitlines() if line.strip()]
@@ -269,7 +268,7 @@ def test_ctrl_c_in_estimate_leaves_the_previous_out_and_the_images_done_beside_i
 
 
 def test_ctrl_c_before_the_first_image_leaves_nothing_behind(world, tmp_path, stub):
-    stub.faults[1] = raise_(Interrupted())
+    stub.faults[1] = raise_(KeyboardInterrupt())
     out = tmp_path / "poses.csv"
     result = estimate(world, out)
     assert result.returncode == 130 and f"{out} is left as it was" in result.stderr
@@ -281,12 +280,13 @@ def test_a_real_sigint_stops_bop_csv_with_one_line_and_a_rerun_finishes(world, t
     out = tmp_path / "out"
     argv = ["bop-csv", str(world["bop"]), "--detections", str(world["bop"] / "detections.json"), "--out-dir", str(out), *FAST]
     code = f"""
-import sys, time
+import signal, sys, time
+signal.signal(signal.SIGINT, signal.default_int_handler)  # as a terminal's process has it, even if started in the background
 sys.path.insert(0, {str(Path(__file__).parent)!r})
 import test_faults_runs as t
 import genflow_cli.cli as cli
 stub = t.Stub(_2=lambda: time.sleep(120))
-cli._pose_estimator = lambda *a, **k: stub
+cli.build_pose_estimator = lambda *a, **k: stub
 sys.argv = ["genflow", *{argv!r}]
 cli.main()
 """
@@ -303,7 +303,7 @@ cli.main()
     assert [line for line in stderr.splitlines() if line.startswith("genflow:")] == [
         f"genflow: interrupted: the 1 images done are in {out / CSV}; run the same command again to go on"]
     with pytest.MonkeyPatch.context() as m:
-        m.setattr("genflow_cli.cli._pose_estimator", lambda *a, **k: Stub())
+        m.setattr("genflow_cli.cli.build_pose_estimator", lambda *a, **k: Stub())
         assert bop_csv(world, out).returncode == 0
     assert_whole(out / CSV)
 

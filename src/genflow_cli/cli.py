@@ -8,13 +8,13 @@ the run went on past images it had to skip (each one reported).
 from __future__ import annotations
 
 import logging
-import signal
 import sys
 from pathlib import Path
 from typing import Optional
 
 import typer
 from rich.console import Console
+from typer.core import TyperGroup
 from rich.logging import RichHandler
 
 from . import __version__
@@ -30,7 +30,20 @@ from .viz import draw_poses
 EXIT_INPUT_ERROR = 2
 EXIT_INTERRUPTED = 130
 
+class _Commands(TyperGroup):
+    """The command group: a Ctrl-C that leaves a command (after the command's own handling, such as
+    the trainers' checkpoint) becomes `Interrupted`, which `main` reports in one line. Typer would
+    turn the KeyboardInterrupt into a silent exit (or "Aborted!" and exit 1, by its version)."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt as exc:
+            raise Interrupted(*exc.args) from None
+
+
 app = typer.Typer(
+    cls=_Commands,
     name="genflow",
     help="6D pose estimation of novel objects from RGB(-D) images and their CAD meshes (GenFlow, CVPR 2024).",
     no_args_is_help=True,
@@ -446,7 +459,6 @@ def main() -> None:
     """Console-script entry point: bad input (and a file the system will not read or write) becomes
     one line and exit code 2; Ctrl-C one line saying what was kept, and exit code 130 (128 + SIGINT),
     as shells report a command stopped by it."""
-    previous = signal.signal(signal.SIGINT, _interrupt)
     try:
         app()
     except InputError as exc:
@@ -459,9 +471,3 @@ def main() -> None:
     except Interrupted as exc:
         typer.echo(f"genflow: interrupted{': ' + str(exc) if str(exc) else ''}", err=True)
         sys.exit(EXIT_INTERRUPTED)
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
-def _interrupt(signum, frame) -> None:
-    raise Interrupted()

@@ -20,6 +20,6 @@ class InputError(Exception):
 
 
 class Interrupted(BaseException):
-    """Ctrl-C (SIGINT), raised by the handler that `cli.main` installs; the message says what the run
-    kept. A BaseException, so that the `except Exception` that skips one bad image does not take it for
-    one; and not a KeyboardInterrupt, which Typer turns into a silent exit."""
+    """Ctrl-C (SIGINT) once it has left a command: the CLI's command group turns the KeyboardInterrupt
+    into this, with its message (what the run kept), so that Typer, which would swallow a
+    KeyboardInterrupt, lets it through to `cli.main`."""

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError, Interrupted
+from .errors import InputError
 from .geometry.camera import box_iou, projected_box
 from .io.bop import BopDataset, CameraInfo, camera_of, read_camera_file, rotation_problem
 from .io.detections import Detection, load_detections, match_images, usable_detections
@@ -336,7 +336,7 @@ def run_jobs(jobs: list[ImageJob], meshes: MeshLibrary, label: str, work, out: s
     """Run `work(job, image, depth) -> rows` over the jobs, committing each image's rows (time = its
     wall seconds) as soon as they are made. One image that fails is reported and skipped; with
     `resume`, images that the CSV already holds are skipped. Ctrl-C stops the run with the images
-    done kept (`Interrupted` says where). Returns the number of images written."""
+    done kept (the KeyboardInterrupt says where). Returns the number of images written."""
     import time
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -373,8 +373,8 @@ def run_jobs(jobs: list[ImageJob], meshes: MeshLibrary, label: str, work, out: s
                 writer.commit([replace(row, time=seconds) for row in rows], key)
                 written += 1
                 progress.update(task, advance=1, last=f"{seconds:.2f} s/image")
-        except Interrupted:
-            raise Interrupted(writer.kept()) from None
+        except KeyboardInterrupt:
+            raise KeyboardInterrupt(writer.kept()) from None
     return written
 
 

@@ -7,6 +7,9 @@ As `inout.save_bop_results` / `load_bop_results`::
 
 R is the row-major model-to-camera rotation, t in mm, time in seconds for the whole image (the same
 on every row of one image; -1 when unknown). File name: ``METHOD_DATASET-SPLIT.csv``.
+
+Reading checks what the toolkit takes on trust (finite numbers, R a rotation); `write_results`
+writes a whole file in one piece; a run writes its CSV image by image through `streaming.py`.
 """
 
 from __future__ import annotations
