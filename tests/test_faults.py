@@ -352,6 +352,8 @@ CASES = [
     Case("objects.json to a missing file", lambda w, t: estimate(w, t, meshes=models_with(t, mapping='{"1": "nothere.ply"}')),
          ("nothere.ply", "mesh file not found")),
     Case("mesh not a mesh", lambda w, t: estimate(w, t, meshes=models_with(t, mesh=b"ply\nformat nonsense\n")), ("obj_000001.ply", "cannot load mesh")),
+    Case("dataset split missing", lambda w, t: bop_csv(w, t) + ["--split", "val"], ("val", "split folder 'val' not found")),
+    Case("dataset refine split missing", lambda w, t: refine_dataset(w, t, w["init"]) + ["--split", "val"], ("split folder 'val' not found",)),
     Case("dataset models_info a list", lambda w, t: bop_csv(w, t, bop=bop_with(w, t, models_info_list)), ("models_info.json", "keyed by obj_id")),
 ]
 
@@ -417,6 +419,7 @@ OUTPUT_CASES = [
     Case("estimate viz a file", lambda w, t: estimate(w, t, viz=a_file(t)), ("a_file", "is a file, not a folder")),
     Case("estimate viz unwritable", lambda w, t: estimate(w, t, viz=UNWRITABLE), ("genflow-faults", "cannot make this folder")),
     Case("estimate viz in a file", lambda w, t: estimate(w, t, viz=a_file(t) / "viz"), ("a part of its path is a file",)),
+    Case("estimate viz = out", lambda w, t: estimate(w, t, viz=t / "out.csv"), ("out.csv", "is also --out")),
     Case("refine out = the init", lambda w, t: refine(w, t, init=copy_of(w, t, "init"), out=t / "in" / "init.csv"),
          ("init.csv", "is an input file", "never overwrites")),
     Case("refine out = the detections", lambda w, t: refine(w, t, detections=copy_of(w, t, "detections"), out=t / "in" / "detections.json"),

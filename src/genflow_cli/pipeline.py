@@ -226,6 +226,11 @@ def _bop_detections(detections: str | Path) -> dict[tuple[int, int], list[Detect
     return found
 
 
+def _check_split(dataset: BopDataset) -> None:
+    if not dataset.split_dir.is_dir():
+        raise InputError(dataset.split_dir, f"split folder '{dataset.split_dir.name}' not found (give --split)")
+
+
 def _dataset_sources(dataset: BopDataset, scene_id: int, *files: Path | str | None) -> tuple[Path, ...]:
     """The dataset's files that a job of `scene_id` reads, and `files`."""
     scene = dataset.scene_dir(scene_id)
@@ -239,6 +244,7 @@ def prepare_refine_dataset(dataset: BopDataset, init: str | Path, meshes: MeshLi
     (when the dataset has it and `use_depth`), ground truth (for the oracle and for reports) and,
     with `detections`, the image's detections (their masks go to the refiner)."""
     init = Path(init)
+    _check_split(dataset)
     found = _bop_detections(detections) if detections is not None else {}
     jobs = []
     for (scene_id, im_id), numbered in sorted(_read_initial(init, meshes).items()):
@@ -267,6 +273,7 @@ def prepare_bop_jobs(dataset: BopDataset, detections: str | Path, meshes: MeshLi
     from .io.bop import read_targets
 
     detections_path = Path(detections)
+    _check_split(dataset)
     if targets is not None:
         targets_path = Path(targets)
         target_list = read_targets(targets)
@@ -318,6 +325,8 @@ def _check_outputs(jobs: list[ImageJob], meshes: MeshLibrary, out: Path, viz: st
     }
     check_output_file(out, inputs)
     if viz is not None:
+        if Path(viz).resolve() == out.resolve():
+            raise InputError(viz, "is also --out: give the pictures a folder of their own")
         check_output_folder(viz)
         for job in jobs:
             check_not_input(viz_path(viz, job), inputs)
