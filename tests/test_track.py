@@ -152,3 +152,20 @@ def test_track_output_never_overwrites_an_input(sequence, tmp_path):
     before = init.read_bytes()
     result = CliRunner().invoke(app, ["track", "--dataset", str(sequence), "--init", str(init), "--out", str(init)])
     assert isinstance(result.exception, InputError) and init.read_bytes() == before
+
+
+def test_track_starts_from_detections_without_init(sequence, tmp_path):
+    """No --init: the first frame's detections go through the estimate pipeline."""
+    from genflow_cli.io.detections import Detection, write_detections
+
+    dataset = BopDataset(sequence)
+    infos = dataset.scene_gt_info(0)[0]
+    detections = tmp_path / "dets.json"
+    write_detections(detections, [Detection(0, 0, g.obj_id, tuple(float(v) for v in info.bbox_visib))
+                                  for g, info in zip(dataset.gt(0, 0), infos)])
+    out = tmp_path / "tracked.csv"
+    result = CliRunner().invoke(app, ["track", "--dataset", str(sequence), "--no-depth", "--detections", str(detections),
+                                      "--out", str(out), "--hypotheses", "1", "--coarse-search", "0"])
+    assert result.exit_code == 0, result.output
+    rows = read_results(out)
+    assert len(rows) == 24 and {r.obj_id for r in rows} == {g.obj_id for g in dataset.gt(0, 0)}

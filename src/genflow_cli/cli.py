@@ -300,12 +300,16 @@ def track(
     lost_certainty: float = typer.Option(LOST_CERTAINTY, "--lost-certainty", help="An object whose mean certainty over its render falls below this is lost (held, then found again)."),
     backend: str = BackendOpt,
     checkpoint: Optional[Path] = CheckpointOpt,
+    hypotheses: int = HypothesesOpt,
+    coarse_search: int = CoarseSearchOpt,
     viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for a picture of each frame's poses."),
     video: Optional[Path] = typer.Option(None, "--video", help="An .mp4 of the frames with their poses."),
     mesh_units: str = UnitsOpt,
     device: str = DeviceOpt,
 ) -> None:
     """Follow objects through a video or an image sequence: each frame refines the last poses (constant-velocity prediction, one start, few iterations).
+
+    With --detections, --hypotheses and --coarse-search set the estimate pipeline that starts the tracks and finds lost objects.
 
     Example: genflow track frames/ --meshes models/ --camera camera.json --init first.csv --out tracked.csv --video tracked.mp4
     """
@@ -344,7 +348,8 @@ def track(
 
         for det in load_detections(detections):
             by_image.setdefault(det.im_id, []).append(det)
-    estimator = build_pose_estimator(backend, checkpoint=checkpoint, device=device) if detections is not None else None
+    estimator = (build_pose_estimator(backend, checkpoint=checkpoint, hypotheses=hypotheses, coarse_search=coarse_search, device=device)
+                 if detections is not None else None)
     tracker = Tracker(make_refiner(backend, iterations, checkpoint, 1, where), library, TrackConfig(iterations, lost_certainty), estimator)
     overlays = Overlays(viz, video)
     rows, started, objects, lost = [], time.perf_counter(), 0, 0
