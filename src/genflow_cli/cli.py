@@ -415,7 +415,7 @@ def train_refiner_command(
                          max_minutes=max_minutes)
     if resume and start_from is not None:
         raise InputError(start_from, "--from starts a new run; --resume goes on with one: give one of them")
-    stderr.print(World.without(without).describe())
+    World.without(without)  # a bad feature name: one line before anything starts
     scores = train_refiner(out, config, resume=resume, device=device, console=stderr, start_from=start_from)
     typer.echo(f"wrote {out}: " + "  ".join(f"{k} {v:.3f}" for k, v in scores.items()))
 
@@ -455,7 +455,7 @@ def train_coarse_command(
     config = CoarseTrainConfig(steps=steps, batch=batch, hypotheses=hypotheses, lr=lr, blocks=blocks, input_size=input_size,
                                objects=objects, seed=seed, without=without, workers=workers, val_every=val_every, val_size=val_size,
                                checkpoint_every=checkpoint_every, max_minutes=max_minutes)
-    stderr.print(World.without(without).describe())
+    World.without(without)  # a bad feature name: one line before anything starts
     scores = train_coarse(out, config, resume=resume, device=device, console=stderr, start_from=start_from)
     typer.echo(f"wrote {out}: " + "  ".join(f"{k} {v:.3f}" for k, v in scores.items()))
 

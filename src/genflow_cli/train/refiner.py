@@ -70,6 +70,8 @@ class _Run(TrainingRun):
                  start_from: Path | None = None):
         super().__init__(out, config, place, console)
         self.start(GenFlowNet, read_checkpoint, PRESETS[config.preset], resume, start_from)
+        if place.main:  # what the samples hold, once the run is known to start
+            console.print(World.without(config.without).describe())
         self.validation = ValidationSet.make(config.val_size, self.net.config.crop_size, config.seed) if place.main else None
 
     def batches(self):
