@@ -66,9 +66,9 @@ class _CoarseRun(TrainingRun):
                  start_from: Path | None = None):
         super().__init__(out, config, place, console)
         self.start(CoarseNet, read_checkpoint, CoarseNetConfig(blocks=config.blocks, input_size=config.input_size or CoarseNetConfig.input_size),
+                   resume, start_from)
         if place.main:  # what the samples hold, once the run is known to start
             console.print(World.without(config.without).describe())
-                   resume, start_from)
         if start_from is not None and not resume and config.input_size:
             # the network pools its features: a checkpoint fine-tunes at another crop size as it is
             self.net.config = replace(self.net.config, input_size=config.input_size)
