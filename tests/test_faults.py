@@ -289,8 +289,9 @@ CASES = [
          ("'category_id' must be an integer",)),
     Case("detections an object", lambda w, t: estimate(w, t, detections=text_file(t, "d.json", '{"scene_id": 2}')), ("expected a JSON list",)),
     Case("detections empty", lambda w, t: estimate(w, t, detections=text_file(t, "d.json", "[]")), ("holds no detections",)),
-    Case("detections of another image", lambda w, t: estimate(w, t, detections=detections(t, set_det(image_id=99))),
-         ("no detection matches", "image_ids 99", "numbers 3")),
+    Case("detections of other images", lambda w, t: estimate(w, t, detections=text_file(t, "d.json", json.dumps(
+        [{**e, "image_id": 98 + k} for k, e in enumerate(json.loads((EXAMPLE / "detections.json").read_text())[:2])]))),
+         ("no detection matches", "image_ids 98, 99", "numbers 3", "the one whose name's number is its image_id")),
     Case("box csv header wrong", lambda w, t: estimate(w, t, detections=text_file(t, "d.csv", "img,obj,x,y,w,h\n000003.png,1,1,1,5,5\n")),
          ("d.csv", "line 1", "header")),
     Case("box csv other image", lambda w, t: estimate(w, t, detections=text_file(t, "d.csv", "image,obj_id,x,y,w,h\nfoo.png,1,1,1,5,5\n")),

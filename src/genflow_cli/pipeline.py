@@ -9,6 +9,7 @@ image alone: it is reported and skipped, and the run exits 1 at the end.
 
 from __future__ import annotations
 
+import json
 import logging
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -21,7 +22,7 @@ from .io.bop import BopDataset, CameraInfo, camera_of, read_camera_file, rotatio
 from .io.detections import Detection, load_detections, match_images, usable_detections
 from .io.images import check_depth, check_image, list_images, read_depth, read_rgb
 from .io.meshes import MeshLibrary
-from .io.outputs import check_not_input, check_output_file, check_output_folder
+from .io.outputs import check_not_input, check_output_file, check_output_folder, write_atomic
 from .io.results import PoseEstimate, read_result_rows
 from .io.streaming import ResultsWriter, ResumableWriter
 
@@ -50,6 +51,16 @@ class ImageJob:
 
 def _im_id(path: Path) -> int | None:
     return int(path.stem) if path.stem.isdigit() else None
+
+
+def image_names_path(out: Path) -> Path:
+    """Beside OUT.csv, OUT.images.json: which file each im_id of the CSV is, written where some
+    image's name has no number (its im_id is then its place in the folder)."""
+    return out.with_name(out.stem + ".images.json")
+
+
+def _unnumbered(jobs: list[ImageJob]) -> bool:
+    return any(_im_id(j.path) is None for j in jobs)
 
 
 def check_image_size(image: Path, size: tuple[int, int], camera: CameraInfo, camera_path: Path) -> None:
@@ -124,13 +135,21 @@ def prepare_jobs(
     cameras = read_camera_file(camera_path)
     all_detections = load_detections(detections_path)
     matched, unmatched = match_images(all_detections, image_paths)
+    if (not matched and len(image_paths) == 1 and len({d.image_key for d in all_detections}) == 1
+            and all_detections[0].image is None):
+        # a detector run on one user image (CNOS writes image_id 0): detections that name no file
+        # and are all for one image can only be for it
+        log.warning("%s: no detection matches %s by its number, but all are for one image (image_id %d): "
+                    "taken for it", detections_path, image_paths[0].name, all_detections[0].im_id)
+        matched, unmatched = {image_paths[0]: list(all_detections)}, []
     if not matched:
         named = sorted({d.image for d in all_detections if d.image is not None})
         wanted = f"images {', '.join(named[:4])}" if named else f"image_ids {_ids(d.im_id for d in all_detections)}"
         numbers = [i for i in map(_im_id, image_paths) if i is not None]
         given = f"numbers {_ids(numbers)}" if len(numbers) == len(image_paths) else ", ".join(p.name for p in image_paths[:4])
         raise InputError(detections_path, f"no detection matches any of the {len(image_paths)} input images: the detections "
-                                          f"are for {wanted}, the images are {given}")
+                                          f"are for {wanted}, the images are {given} (a detection matches the image whose "
+                                          "file name it gives, else the one whose name's number is its image_id)")
     if unmatched:
         log.info("%d detections are for other images and are left out", len(unmatched))
     used = [d for dets in matched.values() for d in dets]
@@ -324,6 +343,8 @@ def _check_outputs(jobs: list[ImageJob], meshes: MeshLibrary, out: Path, viz: st
         "an input file": {p for j in jobs for p in j.sources} | set(mesh_files),
     }
     check_output_file(out, inputs)
+    if _unnumbered(jobs):
+        check_output_file(image_names_path(out), inputs)
     if viz is not None:
         if Path(viz).resolve() == out.resolve():
             raise InputError(viz, "is also --out: give the pictures a folder of their own")
@@ -352,6 +373,9 @@ def run_jobs(jobs: list[ImageJob], meshes: MeshLibrary, label: str, work, out: s
 
     out = Path(out)
     _check_outputs(jobs, meshes, out, viz)
+    if _unnumbered(jobs):
+        names = [{"scene_id": j.scene_id, "im_id": j.im_id, "file_name": j.path.name} for j in jobs]
+        write_atomic(image_names_path(out), json.dumps(names, indent=1) + "\n")
     written = 0
     with ResumableWriter(out) if resume else ResultsWriter(out) as writer, Progress(
         TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),

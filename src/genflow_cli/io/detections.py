@@ -176,8 +176,8 @@ def _rle_bbox(rle: Mapping) -> tuple[float, float, float, float]:
 class Detection:
     """One detected object instance. bbox = (x, y, w, h) in pixels, time in seconds (-1 unknown).
 
-    BOP detections carry scene_id/im_id (image None); box-CSV ones carry the image name as written
-    (scene_id/im_id None). `rle` holds the undecoded mask, if any; `source` says where the entry came
+    BOP detections carry scene_id/im_id, and the image's name where the entry has a `file_name` (or
+    `image`) field; box-CSV ones carry the image name as written (scene_id/im_id None). `rle` holds the undecoded mask, if any; `source` says where the entry came
     from (file and entry/line) for error messages.
     """
 
@@ -305,7 +305,10 @@ def _parse_bop_entry(path: Path, i: int, e: Any) -> Detection:
     ):
         raise InputError(path, f"{where}: 'bbox' must be [x, y, w, h], got {bbox!r}")
     bbox = _check_box(path, bbox, where)
-    return Detection(scene_id, im_id, obj_id, bbox, score, time, None, rle, (path, where))
+    image = e.get("file_name", e.get("image"))  # a detector run on a user's images may name them
+    if image is not None and not (isinstance(image, str) and image.strip()):
+        raise InputError(path, f"{where}: 'file_name' must be the image's file name, got {image!r}")
+    return Detection(scene_id, im_id, obj_id, bbox, score, time, None if image is None else Path(image).name, rle, (path, where))
 
 
 def read_bop_detections(path: str | Path, text: str | None = None) -> list[Detection]:
@@ -426,8 +429,9 @@ def filter_detections(
 def match_images(
     detections: Iterable[Detection], image_paths: Iterable[str | Path]
 ) -> tuple[dict[Path, list[Detection]], list[Detection]]:
-    """Assign detections to image files: box-CSV ones by file name, else by stem; BOP ones by
-    image_id = the number of the file's stem (``000003.png`` is image 3). Returns the matched
+    """Assign detections to image files: those that name their image (a box CSV, a BOP entry's
+    `file_name`) by file name, else by stem; the others by image_id = the number of the file's stem
+    (``000003.png`` is image 3). Returns the matched
     detections per image and those that match no image (detections of other images are normal when
     a run covers part of a dataset). InputError (naming the CSV line) for an ambiguous stem."""
     paths = [Path(p) for p in image_paths]
@@ -487,7 +491,7 @@ def detection_to_json(d: Detection) -> dict:
     """The BOP'22 JSON entry of a detection (scene_id/im_id required)."""
     if d.scene_id is None or d.im_id is None:
         raise ValueError("BOP detection files need scene_id and im_id")
-    return {
+    entry = {
         "bbox": [float(v) for v in d.bbox],
         "category_id": int(d.obj_id),
         "image_id": int(d.im_id),
@@ -496,6 +500,9 @@ def detection_to_json(d: Detection) -> dict:
         "segmentation": d.rle if d.rle is not None else {},
         "time": float(d.time),
     }
+    if d.image is not None:
+        entry["file_name"] = d.image
+    return entry
 
 
 def write_detections(path: str | Path, detections: Iterable[Detection]) -> None:
