@@ -315,6 +315,7 @@ def track(
     """
     import time
 
+    from .io.detections import load_detections, usable_detections
     from .io.outputs import check_output_file, check_output_folder
     from .io.results import PoseEstimate, read_results, write_results
     from .refine.refiner import make_refiner
@@ -344,8 +345,6 @@ def track(
     rows_in = read_results(init) if init is not None else None
     by_image = {}
     if detections is not None:
-        from .io.detections import load_detections
-
         for det in load_detections(detections):
             by_image.setdefault(det.im_id, []).append(det)
     estimator = (build_pose_estimator(backend, checkpoint=checkpoint, hypotheses=hypotheses, coarse_search=coarse_search, device=device)
@@ -356,13 +355,14 @@ def track(
     try:
         for frame in sequence:
             tick = time.perf_counter()
+            frame_detections = usable_detections(by_image.get(frame.im_id, []), frame.rgb.shape[1], frame.rgb.shape[0])
             if frame.index == 0:
                 if rows_in is not None:
                     tracker.start(first_frame_poses(init, rows_in, frame.im_id))
                 else:
-                    found = estimator.estimate(frame.rgb, frame.K, by_image.get(frame.im_id, []), library, frame.depth)
+                    found = estimator.estimate(frame.rgb, frame.K, frame_detections, library, frame.depth)
                     tracker.start([(p.detection.obj_id, p.pose) for p in found])
-            tracked = tracker.step(frame, by_image.get(frame.im_id))
+            tracked = tracker.step(frame, frame_detections)
             seconds = time.perf_counter() - tick
             rows += [PoseEstimate(scene_id, frame.im_id, t.obj_id, t.score, t.pose[:3, :3], t.pose[:3, 3], seconds) for t in tracked]
             objects, lost = objects + len(tracked), lost + sum(t.lost for t in tracked)
