@@ -3,6 +3,7 @@ short synthetic sequence tracked end to end through the CLI."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -169,3 +170,28 @@ def test_track_starts_from_detections_without_init(sequence, tmp_path):
     assert result.exit_code == 0, result.output
     rows = read_results(out)
     assert len(rows) == 24 and {r.obj_id for r in rows} == {g.obj_id for g in dataset.gt(0, 0)}
+
+
+def test_track_reads_a_video_and_keeps_the_frame_names(sequence, tmp_path):
+    """Frames from an .mp4 (OpenCV decodes it); their im_ids are their indices, and OUT.images.json
+    says which frame each is."""
+    import cv2
+
+    dataset = BopDataset(sequence)
+    video = tmp_path / "clip.mp4"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (320, 240))
+    for im_id in dataset.im_ids(0)[:5]:
+        writer.write(cv2.imread(str(dataset.image_path(0, im_id))))
+    writer.release()
+    camera = tmp_path / "camera.json"
+    K = dataset.image_camera(0, 0).K
+    camera.write_text(json.dumps({"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "width": 320, "height": 240}))
+    init = tmp_path / "init.csv"
+    write_results(init, [PoseEstimate(0, 0, g.obj_id, 1.0, g.R, g.t, -1) for g in dataset.gt(0, 0)])
+    out = tmp_path / "tracked.csv"
+    result = CliRunner().invoke(app, ["track", str(video), "--meshes", str(sequence / "models"), "--camera", str(camera),
+                                      "--init", str(init), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert sorted({r.im_id for r in read_results(out)}) == [0, 1, 2, 3, 4]
+    names = json.loads((tmp_path / "tracked.images.json").read_text())
+    assert [n["file_name"] for n in names] == [f"clip.mp4#{k}" for k in range(5)]

@@ -28,6 +28,7 @@ from .track import ITERATIONS as TRACK_ITERATIONS, LOST_CERTAINTY
 from .viz import draw_poses
 
 EXIT_INPUT_ERROR = 2
+log = logging.getLogger("genflow")
 EXIT_INTERRUPTED = 130
 
 class _Commands(TyperGroup):
@@ -316,10 +317,14 @@ def track(
     import time
 
     from .io.detections import load_detections, usable_detections
-    from .io.outputs import check_output_file, check_output_folder
+    import json
+
+    from .io.outputs import check_output_file, check_output_folder, write_atomic
     from .io.results import PoseEstimate, read_results, write_results
+    from .pipeline import image_names_path
     from .refine.refiner import make_refiner
     from .track import Overlays, Tracker, TrackConfig, dataset_frames, first_frame_poses, folder_frames
+    from .track import number_in as _frame_number
 
     if (frames is None) == (dataset is None):
         raise InputError(None, "give either FRAMES (with --meshes and --camera) or --dataset")
@@ -338,6 +343,7 @@ def track(
         library = MeshLibrary(meshes, mesh_units)
         sequence, scene_id, inputs = folder_frames(frames, camera, depth), 0, [frames, camera, depth]
     check_output_file(out, {"an input": [*inputs, init, detections, meshes]}, (".csv",))
+    check_output_file(image_names_path(out), {"an input": [*inputs, init, detections, meshes]})
     if viz is not None:
         check_output_folder(viz)
     if video is not None:
@@ -351,7 +357,7 @@ def track(
                  if detections is not None else None)
     tracker = Tracker(make_refiner(backend, iterations, checkpoint, 1, where), library, TrackConfig(iterations, lost_certainty), estimator)
     overlays = Overlays(viz, video)
-    rows, started, objects, lost = [], time.perf_counter(), 0, 0
+    rows, names, started, objects, lost = [], [], time.perf_counter(), 0, 0
     try:
         for frame in sequence:
             tick = time.perf_counter()
@@ -363,6 +369,12 @@ def track(
                     found = estimator.estimate(frame.rgb, frame.K, frame_detections, library, frame.depth)
                     tracker.start([(p.detection.obj_id, p.pose) for p in found])
             tracked = tracker.step(frame, frame_detections)
+            for track_state, t in zip(tracker.tracks, tracked):
+                if t.lost and track_state.lost == 1:
+                    log.warning("frame %s: obj_id %d lost (certainty %.2f); held at its last pose", frame.name, t.obj_id, t.score)
+                elif t.recovered:
+                    log.info("frame %s: obj_id %d found again from its detection", frame.name, t.obj_id)
+            names.append({"scene_id": scene_id, "im_id": frame.im_id, "file_name": frame.name})
             seconds = time.perf_counter() - tick
             rows += [PoseEstimate(scene_id, frame.im_id, t.obj_id, t.score, t.pose[:3, :3], t.pose[:3, 3], seconds) for t in tracked]
             objects, lost = objects + len(tracked), lost + sum(t.lost for t in tracked)
@@ -371,6 +383,8 @@ def track(
         overlays.close()
         if rows:
             write_results(out, rows)
+        if any(_frame_number(n["file_name"]) is None for n in names):  # which frame each im_id is
+            write_atomic(image_names_path(out), json.dumps(names, indent=1) + "\n")
     elapsed = time.perf_counter() - started
     n = len({r.im_id for r in rows})
     typer.echo(f"wrote {out}: {n} frames, {objects} object-frames ({lost} lost), {n / max(elapsed, 1e-9):.2f} frames/s, "

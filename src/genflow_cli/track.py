@@ -69,7 +69,9 @@ class TrackedPose:
     recovered: bool = False  # found again from a detection this frame
 
 
-def _number(name: str) -> int | None:
+def number_in(name: str) -> int | None:
+    """The frame number a file name gives (the last run of digits in its stem: frame_0012.png is
+    12), if any."""
     digits = re.findall(r"\d+", Path(name).stem)
     return int(digits[-1]) if digits else None
 
@@ -82,7 +84,7 @@ def folder_frames(images: Path, camera: Path, depth: Path | None = None) -> Iter
         yield from _video_frames(Path(images), cameras, camera)
         return
     for index, path in enumerate(list_images(images)):
-        number = _number(path.name)
+        number = number_in(path.name)
         info = camera_of(cameras, number, camera)
         d = None
         if depth is not None:
