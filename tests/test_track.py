@@ -195,3 +195,23 @@ def test_track_reads_a_video_and_keeps_the_frame_names(sequence, tmp_path):
     assert sorted({r.im_id for r in read_results(out)}) == [0, 1, 2, 3, 4]
     names = json.loads((tmp_path / "tracked.images.json").read_text())
     assert [n["file_name"] for n in names] == [f"clip.mp4#{k}" for k in range(5)]
+
+
+def test_track_refuses_pictures_into_its_frames_and_an_empty_start(sequence, tmp_path):
+    frames = sequence / "test" / "000000" / "rgb"
+    camera = tmp_path / "camera.json"
+    K = BopDataset(sequence).image_camera(0, 0).K
+    camera.write_text(json.dumps({"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "width": 320, "height": 240}))
+    init = tmp_path / "init.csv"
+    write_results(init, [PoseEstimate(0, 0, 1, 1.0, np.eye(3), np.array([0, 0, 500.0]), -1)])
+    before = sorted(p.stat().st_mtime_ns for p in frames.iterdir())
+    result = CliRunner().invoke(app, ["track", str(frames), "--meshes", str(sequence / "models"), "--camera", str(camera),
+                                      "--init", str(init), "--out", str(tmp_path / "o.csv"), "--viz", str(frames)])
+    assert isinstance(result.exception, InputError) and "is an input folder" in str(result.exception)
+    assert sorted(p.stat().st_mtime_ns for p in frames.iterdir()) == before
+    empty = tmp_path / "empty.json"
+    empty.write_text(json.dumps([{"scene_id": 0, "image_id": 5, "category_id": 1, "score": 1.0, "bbox": [1, 1, 9, 9]}]))
+    result = CliRunner().invoke(app, ["track", str(frames), "--meshes", str(sequence / "models"), "--camera", str(camera),
+                                      "--detections", str(empty), "--out", str(tmp_path / "o.csv")])
+    assert isinstance(result.exception, InputError) and "no object to track in the first frame" in str(result.exception)
+    assert not (tmp_path / "o.csv").exists()

@@ -332,6 +332,8 @@ def track(
         raise InputError(None, "give --init (the first frame's poses) or --detections (to estimate them)")
     if iterations < 1 or not 0 <= lost_certainty <= 1:
         raise InputError(None, "--iterations must be at least 1 and --lost-certainty within 0..1")
+    if backend == "oracle":
+        raise InputError(None, "the oracle backend needs ground truth: it is for `genflow refine --dataset` only")
     where = resolve_device(device)
     if dataset is not None:
         bop = BopDataset(dataset)
@@ -345,29 +347,34 @@ def track(
     check_output_file(out, {"an input": [*inputs, init, detections, meshes]}, (".csv",))
     check_output_file(image_names_path(out), {"an input": [*inputs, init, detections, meshes]})
     if viz is not None:
+        if any(p is not None and Path(p).is_dir() and Path(p).resolve() == Path(viz).resolve() for p in inputs):
+            raise InputError(viz, "is an input folder: the pictures would overwrite it; give --viz a folder of its own")
         check_output_folder(viz)
     if video is not None:
         check_output_file(video, {"an input": inputs}, (".mp4",))
     rows_in = read_results(init) if init is not None else None
     by_image = {}
     if detections is not None:
-        for det in load_detections(detections):
-            by_image.setdefault(det.im_id, []).append(det)
+        for det in load_detections(detections):  # a frame's: those naming its file, else its number
+            by_image.setdefault(det.image if det.image is not None else det.im_id, []).append(det)
     estimator = (build_pose_estimator(backend, checkpoint=checkpoint, hypotheses=hypotheses, coarse_search=coarse_search, device=device)
                  if detections is not None else None)
     tracker = Tracker(make_refiner(backend, iterations, checkpoint, 1, where), library, TrackConfig(iterations, lost_certainty), estimator)
-    overlays = Overlays(viz, video)
+    overlays = Overlays(viz, video, {"an input": [*inputs, init, detections]})
     rows, names, started, objects, lost = [], [], time.perf_counter(), 0, 0
     try:
         for frame in sequence:
             tick = time.perf_counter()
-            frame_detections = usable_detections(by_image.get(frame.im_id, []), frame.rgb.shape[1], frame.rgb.shape[0])
+            mine = by_image.get(frame.name, []) + by_image.get(frame.im_id, [])
+            frame_detections = usable_detections(mine, frame.rgb.shape[1], frame.rgb.shape[0])
             if frame.index == 0:
                 if rows_in is not None:
                     tracker.start(first_frame_poses(init, rows_in, frame.im_id))
                 else:
                     found = estimator.estimate(frame.rgb, frame.K, frame_detections, library, frame.depth)
                     tracker.start([(p.detection.obj_id, p.pose) for p in found])
+                if not tracker.tracks:
+                    raise InputError(init or detections, f"no object to track in the first frame ({frame.name})")
             tracked = tracker.step(frame, frame_detections)
             for track_state, t in zip(tracker.tracks, tracked):
                 if t.lost and track_state.lost == 1:

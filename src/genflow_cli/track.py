@@ -5,8 +5,8 @@ two outer iterations, not a coarse search. Each frame, every tracked object's po
 from its last two (constant velocity, in the camera frame: the motion between them applied once
 more), and the objects are refined together in one batch from the predictions, one start each.
 
-An object whose refined render the backend matches poorly (mean certainty below `lost_certainty`)
-is lost: its last confident pose is held, without velocity, and refined again from there next
+An object whose render the backend matches poorly (its mean certainty in the frame's last
+iteration, at the pose that iteration started from, below `lost_certainty`) is lost: its last confident pose is held, without velocity, and refined again from there next
 frame; where a detection of it is given for the frame, the estimate pipeline (coarse hypotheses and
 refinement) finds it again from that detection.
 """
@@ -26,6 +26,7 @@ from .io.bop import BopDataset, camera_of, read_camera_file
 from .io.detections import Detection
 from .io.images import list_images, read_depth, read_rgb
 from .io.meshes import MeshLibrary
+from .io.outputs import check_not_input, write_atomic
 
 ITERATIONS = 2  # outer iterations per frame
 LOST_CERTAINTY = 0.35  # mean certainty over the render below which an object is lost
@@ -83,7 +84,12 @@ def folder_frames(images: Path, camera: Path, depth: Path | None = None) -> Iter
     if Path(images).suffix.lower() in VIDEO_SUFFIXES:
         yield from _video_frames(Path(images), cameras, camera)
         return
-    for index, path in enumerate(list_images(images)):
+    paths = list_images(images)
+    ids = [number_in(p.name) if number_in(p.name) is not None else k for k, p in enumerate(paths)]
+    if len(set(ids)) < len(ids):
+        twice = next(p for p, i in zip(paths, ids) if ids.count(i) > 1)
+        raise InputError(twice, f"another frame has its number {number_in(twice.name)}: name the frames uniquely")
+    for index, path in enumerate(paths):
         number = number_in(path.name)
         info = camera_of(cameras, number, camera)
         d = None
@@ -153,7 +159,8 @@ class Tracker:
         for j, track in enumerate(self.tracks):
             certainty = float(result.certainty[j])
             if certainty >= c.lost_certainty:
-                track.previous, track.pose, track.lost = track.pose, result.poses[j], 0
+                # after a loss the held pose is frames old: no velocity from it
+                track.previous, track.pose, track.lost = (track.pose if track.lost == 0 else None), result.poses[j], 0
                 out.append(TrackedPose(track.obj_id, track.pose, certainty, False))
                 continue
             found = self._recover(frame, track, detections)
@@ -191,11 +198,11 @@ class Overlays:
     """Pictures of the tracked poses: a PNG per frame in a folder and/or one video, each object's
     contour in its own colour (lost ones in grey)."""
 
-    def __init__(self, folder: Path | None, video: Path | None, fps: float = 10.0):
-        self.folder, self.video_path, self.fps, self.writer = folder, video, fps, None
+    def __init__(self, folder: Path | None, video: Path | None, inputs, fps: float = 10.0):
+        self.folder, self.video_path, self.inputs, self.fps, self.writer = folder, video, inputs, fps, None
 
     def add(self, frame: Frame, models, tracked: list[TrackedPose]) -> None:
-        if self.folder is None and self.video_path is None:
+        if (self.folder is None and self.video_path is None) or not tracked:
             return
         from .render import get_renderer
         from .viz import colour_for, draw_contours
@@ -207,7 +214,10 @@ class Overlays:
             picture = draw_contours(picture, [scene.instance == j], colour=(128, 128, 128) if t.lost else colour_for(j))
         bgr = cv2.cvtColor(picture, cv2.COLOR_RGB2BGR)
         if self.folder is not None:
-            cv2.imwrite(str(self.folder / f"{Path(frame.name).stem}.png"), bgr)
+            path = self.folder / f"{Path(frame.name).stem}.png"
+            check_not_input(path, self.inputs)
+            _, encoded = cv2.imencode(".png", bgr)
+            write_atomic(path, encoded.tobytes())
         if self.video_path is not None:
             if self.writer is None:
                 self.writer = cv2.VideoWriter(str(self.video_path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))

@@ -21,6 +21,7 @@ import numpy as np
 from ..io.meshes import ObjectModel
 
 MAX_FBO_PIXELS = 1 << 23  # a batch is drawn into tiles of one framebuffer of at most this many pixels
+MAX_FBO_SIZES = 8  # framebuffers kept, one per image size, the least recently used released first
 NEAR_FRACTION = 1e-3  # near plane no closer than this fraction of the far plane (depth buffer precision)
 SPHERE_MARGIN = 1.01  # bounding sphere grown by 1% so that rounding never clips the object
 
@@ -291,6 +292,12 @@ def prefer_egl_device(index: int) -> None:
     _egl_device = index
 
 
+def _release_fbo(fbo: moderngl.Framebuffer) -> None:
+    for attachment in (*fbo.color_attachments, fbo.depth_attachment):
+        attachment.release()
+    fbo.release()
+
+
 def _create_context() -> moderngl.Context:
     """A headless OpenGL 3.3+ context through EGL; Mesa may need the surfaceless platform."""
     options = {} if _egl_device is None or "GLCONTEXT_DEVICE_INDEX" in os.environ else {"device_index": _egl_device}
@@ -364,21 +371,22 @@ class Renderer:
         """A framebuffer of at least `tiles` images of width x height stacked vertically, reused per size.
 
         Attachments: RGBA8 colour, RG32F (z in mm, 1-based instance id), and a depth buffer for the
-        depth test only. It grows by doubling, up to `_tiles_per_fbo`.
+        depth test only. It grows by doubling, up to `_tiles_per_fbo`. The MAX_FBO_SIZES sizes used
+        last are kept: training samples render windows of ever other sizes.
         """
-        fbo, capacity = self._fbos.get((width, height), (None, 0))
+        fbo, capacity = self._fbos.pop((width, height), (None, 0))
         if capacity < tiles:
             if fbo is not None:
-                for attachment in (*fbo.color_attachments, fbo.depth_attachment):
-                    attachment.release()
-                fbo.release()
+                _release_fbo(fbo)
             capacity = min(max(tiles, 2 * capacity), self._tiles_per_fbo(width, height))
             size = (width, height * capacity)
             fbo = self.ctx.framebuffer(
                 [self.ctx.renderbuffer(size, 4), self.ctx.renderbuffer(size, 2, dtype="f4")],
                 self.ctx.depth_renderbuffer(size),
             )
-            self._fbos[(width, height)] = (fbo, capacity)
+        self._fbos[(width, height)] = (fbo, capacity)  # last used: at the end (dicts keep their order)
+        while len(self._fbos) > MAX_FBO_SIZES:
+            _release_fbo(self._fbos.pop(next(iter(self._fbos)))[0])
         return fbo
 
     def _tiles_per_fbo(self, width: int, height: int) -> int:
