@@ -55,7 +55,7 @@ def install(packages) -> None:
 
 def package_files(package: str) -> list[str]:
     out = subprocess.run(["dpkg", "-L", package], capture_output=True, text=True)
-    return out.stdout.split() if out.returncode == 0 else []
+    return out.stdout.splitlines() if out.returncode == 0 else []
 
 
 def licences(package: str) -> list[tuple[list[str], str]]:
@@ -219,6 +219,8 @@ LITE = {"photos": (40, 640), "textures": (300, 256), "meshes": (60, None)}  # ki
 
 def lite(source: Path, out: Path) -> None:
     """A share of a collected asset folder, photos and textures made smaller (about 20 MB)."""
+    if out.resolve() == source.resolve():
+        sys.exit(f"collect_assets: --lite {out} is the collection itself; give another folder")
     manifest = json.loads((source / MANIFEST).read_text())
     rng = np.random.default_rng(0)
     shutil.rmtree(out, ignore_errors=True)

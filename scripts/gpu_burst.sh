@@ -33,16 +33,18 @@ prepare() {
 }
 
 run() {
+    began=$SECONDS
+    dest=${OUT:-out/gpu_burst}  # global: the EXIT trap reads it after run() has returned
+    mkdir -p "$dest"
+    # whatever ends the run (its own stop, an error, the tool's kill at its limit), the files come back
+    trap 'cp "$RUN_DIR"/genflow.pt "$RUN_DIR"/genflow.train.pt "$RUN_DIR"/genflow.log.jsonl "$dest"/ 2> /dev/null || true' EXIT
     gpu_setup
     [ -d .assets-lite ] && export GENFLOW_ASSETS=$PWD/.assets-lite
     resume=(--resume)
     [ -f "$RUN_DIR/genflow.train.pt" ] || resume=(--from src/genflow_cli/refine/weights/genflow.pt)
     $PY -m genflow_cli train refiner --out "$RUN_DIR/genflow.pt" "${resume[@]}" --device "$DEVICE" \
         --steps 20000 --lr 2e-4 --pose-start 0 --batch "$BATCH" --workers "$WORKERS" --val-every 250 \
-        --checkpoint-every 25 --max-minutes "$MINUTES"
-    dest=${OUT:-out/gpu_burst}
-    mkdir -p "$dest"
-    cp "$RUN_DIR"/genflow.pt "$RUN_DIR"/genflow.train.pt "$RUN_DIR"/genflow.log.jsonl "$dest"/
+        --checkpoint-every 25 --max-minutes "$(awk -v m="$MINUTES" -v s=$((SECONDS - began)) 'BEGIN { print m - s / 60 }')"
     tail -n 3 "$RUN_DIR"/genflow.log.jsonl
 }
 

@@ -26,7 +26,7 @@ from .device import resolve_device
 from .errors import InputError
 from .estimate import PoseEstimator
 from .io.bop import read_camera
-from .io.detections import Detection, load_detections
+from .io.detections import Detection, load_detections, usable_detections
 from .io.images import read_rgb as read_image
 from .io.meshes import MeshLibrary
 from .refine.refiner import ITERATIONS, make_refiner
@@ -104,7 +104,8 @@ class Estimator:
     def estimate(self, rgb: np.ndarray, K: np.ndarray, detections: list[Detection], depth: np.ndarray | None = None) -> list[Pose]:
         """A pose per detection (coarse hypotheses, refinement, the best kept); depth in mm, 0 = none."""
         rgb, K = _check_image(rgb, K, depth)
-        found = self.pipeline.estimate(rgb, K, list(detections), self.meshes, depth)
+        usable = usable_detections(detections, rgb.shape[1], rgb.shape[0])  # clipped; unfit ones reported, skipped
+        found = self.pipeline.estimate(rgb, K, usable, self.meshes, depth)
         return [Pose.from_matrix(p.detection.obj_id, p.pose, p.score) for p in found]
 
     def refine(self, rgb: np.ndarray, K: np.ndarray, poses: list[Pose], depth: np.ndarray | None = None,

@@ -39,6 +39,9 @@ def image_size(path: str | Path) -> tuple[int, int]:
         raise InputError(path, f"cannot read image: {exc}") from None
 
 
+JPEG_TAIL_BYTES = 1 << 16  # where a JPEG's end marker is looked for, from the end of the file
+
+
 def check_image(path: str | Path) -> tuple[int, int]:
     """(width, height) of an image whose file is whole, checked without decoding its pixels: a PNG's
     chunks and their checksums up to its end chunk, a JPEG's end marker. A cut-off file is then found
@@ -50,9 +53,9 @@ def check_image(path: str | Path) -> tuple[int, int]:
             if im.format == "PNG":
                 im.verify()
             elif im.format == "JPEG":
-                with open(path, "rb") as f:
-                    f.seek(-2, 2)
-                    if f.read(2) != b"\xff\xd9":
+                with open(path, "rb") as f:  # phones append data after the end marker (motion photos)
+                    f.seek(max(0, path.stat().st_size - JPEG_TAIL_BYTES))
+                    if b"\xff\xd9" not in f.read():
                         raise OSError("the file ends before the image does")
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
         raise InputError(path, f"image file is damaged or cut short: {exc}") from None
