@@ -78,7 +78,8 @@ CameraOpt = typer.Option(..., "--camera", help="camera.json (one K for all image
 UnitsOpt = typer.Option("mm", "--mesh-units", help="Unit of the mesh files: mm (BOP), cm or m.")
 
 
-BackendOpt = typer.Option(BACKEND, "--backend", help="Flow backend: genflow (the learned network; the default, it measures better on lmo-dev); classical (weights-free); oracle (ground-truth flow; benchmarks, needs --dataset).")
+BackendOpt = typer.Option(BACKEND, "--backend", help="Flow backend: genflow (the learned network; the default, it measures better on lmo-dev) or classical (weights-free).")
+RefineBackendOpt = typer.Option(BACKEND, "--backend", help="Flow backend: genflow (the learned network; the default, it measures better on lmo-dev); classical (weights-free); oracle (ground-truth flow; benchmarks, needs --dataset).")
 CheckpointOpt = typer.Option(None, "--checkpoint", help="GenFlow checkpoint for --backend genflow (default: the shipped one).")
 HypothesesOpt = typer.Option(HYPOTHESES, "--hypotheses", help="Coarse hypotheses refined per detection; the best refined one is kept (1 = winner takes all).")
 IterationsOpt = typer.Option(ITERATIONS, "--iterations", help="Outer refinement iterations.")
@@ -136,7 +137,7 @@ def refine(
     depth: Optional[Path] = typer.Option(None, "--depth", help="Folder of depth PNGs, same names as the images (RGB-D)."),
     no_depth: bool = typer.Option(False, "--no-depth", help="With --dataset: ignore the dataset's depth."),
     detections: Optional[Path] = typer.Option(None, "--detections", help="Detections with masks (BOP/CNOS JSON): each pose is refined within the mask of the detection of its object that its box overlaps most."),
-    backend: str = BackendOpt,
+    backend: str = RefineBackendOpt,
     iterations: int = IterationsOpt,
     checkpoint: Optional[Path] = CheckpointOpt,
     starts: int = typer.Option(STARTS, "--starts", help="Refine each pose from this many starts around it (the pose, 15-degree turns about the camera axes, 40 mm shifts in depth) and keep the best fitting (1 = the pose alone; each start costs a refinement)."),
@@ -180,7 +181,7 @@ def bop_csv(
     split: str = typer.Option("test", "--split", help="Dataset split folder."),
     targets: Optional[Path] = typer.Option(None, "--targets", help="Targets file (default test_targets_bop19.json, or bop24 with --bop24)."),
     method: str = typer.Option("genflow", "--method", help="Method name in the file name (no underscores)."),
-    dataset_name: Optional[str] = typer.Option(None, "--dataset-name", help="DATASET in the file name [default: the folder's name]."),
+    dataset_name: Optional[str] = typer.Option(None, "--dataset-name", help="DATASET in the file name (default: the folder's name)."),
     bop24: bool = typer.Option(False, "--bop24", help="BOP'24 mode: keep every detection's estimate."),
     depth: bool = typer.Option(True, "--depth/--no-depth", help="Use the dataset's depth where it has it."),
     hypotheses: int = HypothesesOpt,
@@ -254,7 +255,7 @@ def eval_results(
 def synth(
     out_dir: Path = typer.Argument(..., help="Folder for the dataset (absent or empty)."),
     meshes: Optional[Path] = typer.Option(None, "--meshes", help="Mesh folder whose objects to use (BOP names or objects.json)."),
-    procedural: Optional[int] = typer.Option(None, "--procedural", help="Procedural objects to make [default: 10 without --meshes, else 0]."),
+    procedural: Optional[int] = typer.Option(None, "--procedural", help="Procedural objects to make (default: 10 without --meshes, else 0)."),
     scenes: int = typer.Option(5, "--scenes", help="Scenes (object arrangements)."),
     images_per_scene: int = typer.Option(10, "--images-per-scene", help="Views of each scene."),
     objects_per_scene: int = typer.Option(6, "--objects-per-scene", help="Annotated objects per scene (one instance each)."),
