@@ -28,6 +28,7 @@ FOOTPRINT_GAP_MM = 5.0
 CLUTTER_PACKING = 0.7  # tabletop clutter: objects nearly touching
 CLUTTER_GAP_MM = 0.5
 METAL_PROB = 0.15
+FLOOR_MATERIAL = Material(roughness=0.8)  # a matte support plane, where no material is drawn
 PLACEMENT_TRIES = 60
 ELEVATION_DEG = (20.0, 80.0)
 ROLL_DEG = 20.0
@@ -130,7 +131,7 @@ class Scene:
     floor: ObjectModel
     center: np.ndarray  # (3,) world, mm: the middle of the annotated objects
     radius: float  # mm, the disk around `center` that holds every footprint
-    floor_material: Material = Material(roughness=0.8)
+    floor_material: Material = FLOOR_MATERIAL
 
 
 def floor_model(rng: np.random.Generator, photos: bool = False) -> ObjectModel:
@@ -201,7 +202,7 @@ def make_scene(rng: np.random.Generator, objects: list[ObjectModel], distractors
     annotated_xy = np.array([p.pose[:2, 3] for p in placements if p.annotated] or [[0.0, 0.0]])
     center = np.array([*annotated_xy.mean(0), 0.0])
     extent = max(float(np.linalg.norm(xy - center[:2])) + r for xy, r in placed) if placed else 100.0
-    floor_material = Material(roughness=float(rng.uniform(0.35, 1.0))) if materials else Material(roughness=0.8)
+    floor_material = Material(roughness=float(rng.uniform(0.35, 1.0))) if materials else FLOOR_MATERIAL
     return Scene(placements, floor if floor is not None else floor_model(rng), center, extent, floor_material)
 
 
@@ -255,10 +256,16 @@ def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarra
     return T
 
 
+def _travel(azimuth: float, elevation_deg: float) -> np.ndarray:
+    """World direction of light coming from `azimuth` at `elevation_deg` above the plane."""
+    elevation = np.radians(elevation_deg)
+    return -np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+
+
 def random_light(rng: np.random.Generator, world_to_camera: np.ndarray) -> Light:
     """A directional light from above (30 to 90 degrees up), tinted, with random ambient level."""
-    azimuth, elevation = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(30.0, 90.0))
-    travel = -np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+    azimuth, elevation_deg = rng.uniform(0, 2 * np.pi), rng.uniform(30.0, 90.0)
+    travel = _travel(azimuth, elevation_deg)
     color = 1.0 - rng.uniform(0.0, 0.25, 3)
     return Light(
         direction=tuple(float(v) for v in world_to_camera[:3, :3] @ travel),
@@ -266,12 +273,6 @@ def random_light(rng: np.random.Generator, world_to_camera: np.ndarray) -> Light
         diffuse=float(rng.uniform(0.4, 0.9)),
         color=tuple(float(c) for c in color / color.max()),
     )
-
-
-def _travel(azimuth: float, elevation_deg: float) -> np.ndarray:
-    """World direction of light coming from `azimuth` at `elevation_deg` above the plane."""
-    elevation = np.radians(elevation_deg)
-    return -np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
 
 
 def _tint(rng: np.random.Generator, spread: float) -> np.ndarray:
