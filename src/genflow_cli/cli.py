@@ -54,6 +54,11 @@ app = typer.Typer(
 stderr = Console(stderr=True)
 
 
+def flag(default: bool, *names: str, **options):
+    """A boolean option, shown in --help as the flag it is (no `<bool>` value hint)."""
+    return typer.Option(default, *names, metavar=" ", **options)
+
+
 def _version(value: bool) -> None:
     if value:
         typer.echo(f"genflow {__version__}")
@@ -62,14 +67,15 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _main(
-    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
-    verbose: bool = typer.Option(False, "--verbose", "-v", help="Log debug messages."),
+    version: bool = flag(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
+    verbose: bool = flag(False, "--verbose", "-v", help="Log debug messages."),
 ) -> None:
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO,
         format="%(message)s",
         handlers=[RichHandler(console=stderr, show_time=False, show_path=False, markup=False)],
     )
+    logging.getLogger("PIL").setLevel(logging.INFO)  # its chunk-by-chunk debug lines are not ours
 
 
 ImagesArg = typer.Argument(..., help="An image file, or a folder of images (png, jpg, tif).")
@@ -87,7 +93,7 @@ ScorerOpt = typer.Option(SCORER, "--scorer", help="Coarse scorer of the hypothes
 CoarseCheckpointOpt = typer.Option(None, "--coarse-checkpoint", help="Coarse-model checkpoint for --scorer learned (default: the shipped one).")
 CoarseSearchOpt = typer.Option(COARSE_SEARCH, "--coarse-search", help="Rounds of local search around the best distinct coarse hypotheses, 96 renders each (0: the paper's 2M = 208 only).")
 DeviceOpt = typer.Option("auto", "--device", help=DEVICE_HELP)
-RefineInMaskOpt = typer.Option(True, "--refine-in-mask/--refine-whole-crop", help="Where a detection has a mask, the refiner sees the image blanked outside it (default) or the whole crop.")
+RefineInMaskOpt = flag(True, "--refine-in-mask/--refine-whole-crop", help="Where a detection has a mask, the refiner sees the image blanked outside it (default) or the whole crop.")
 
 
 @app.command()
@@ -135,7 +141,7 @@ def refine(
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="A BOP dataset folder instead of IMAGES."),
     split: str = typer.Option("test", "--split", help="Dataset split folder (with --dataset)."),
     depth: Optional[Path] = typer.Option(None, "--depth", help="Folder of depth PNGs, same names as the images (RGB-D)."),
-    no_depth: bool = typer.Option(False, "--no-depth", help="With --dataset: ignore the dataset's depth."),
+    no_depth: bool = flag(False, "--no-depth", help="With --dataset: ignore the dataset's depth."),
     detections: Optional[Path] = typer.Option(None, "--detections", help="Detections with masks (BOP/CNOS JSON): each pose is refined within the mask of the detection of its object that its box overlaps most."),
     backend: str = RefineBackendOpt,
     iterations: int = IterationsOpt,
@@ -182,8 +188,8 @@ def bop_csv(
     targets: Optional[Path] = typer.Option(None, "--targets", help="Targets file (default test_targets_bop19.json, or bop24 with --bop24)."),
     method: str = typer.Option("genflow", "--method", help="Method name in the file name (no underscores)."),
     dataset_name: Optional[str] = typer.Option(None, "--dataset-name", help="DATASET in the file name (default: the folder's name)."),
-    bop24: bool = typer.Option(False, "--bop24", help="BOP'24 mode: keep every detection's estimate."),
-    depth: bool = typer.Option(True, "--depth/--no-depth", help="Use the dataset's depth where it has it."),
+    bop24: bool = flag(False, "--bop24", help="BOP'24 mode: keep every detection's estimate."),
+    depth: bool = flag(True, "--depth/--no-depth", help="Use the dataset's depth where it has it."),
     hypotheses: int = HypothesesOpt,
     iterations: int = IterationsOpt,
     backend: str = BackendOpt,
@@ -240,7 +246,7 @@ def eval_results(
     split: str = typer.Option("test", "--split", help="Dataset split folder."),
     targets: Optional[Path] = typer.Option(None, "--targets", help="Targets file (default: the dataset's test_targets_bop19.json)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the scores to this JSON file."),
-    no_vsd: bool = typer.Option(False, "--no-vsd", help="Skip VSD (it renders twice per estimate); AR is then labelled mean(MSSD, MSPD)."),
+    no_vsd: bool = flag(False, "--no-vsd", help="Skip VSD (it renders twice per estimate); AR is then labelled mean(MSSD, MSPD)."),
 ) -> None:
     """Score poses as the BOP toolkit does: VSD, MSSD, MSPD and AR (BOP'19), and BOP'24 mAP.
 
@@ -264,8 +270,8 @@ def synth(
     width: int = typer.Option(640, "--width"),
     height: int = typer.Option(480, "--height"),
     split: str = typer.Option("test", "--split", help="Split folder name (test, train_pbr, ...)."),
-    sensor_effects: bool = typer.Option(False, "--sensor-effects/--clean", help="Blur, noise, colour jitter, depth noise and holes."),
-    sequence: bool = typer.Option(False, "--sequence", help="Each scene's images are the frames, in order, of a camera moving smoothly around it (for `genflow track`)."),
+    sensor_effects: bool = flag(False, "--sensor-effects/--clean", help="Blur, noise, colour jitter, depth noise and holes."),
+    sequence: bool = flag(False, "--sequence", help="Each scene's images are the frames, in order, of a camera moving smoothly around it (for `genflow track`)."),
     mesh_units: str = UnitsOpt,
 ) -> None:
     """Make a synthetic BOP dataset: RGB-D images of objects on a plane with exact ground truth.
@@ -297,7 +303,7 @@ def track(
     depth: Optional[Path] = typer.Option(None, "--depth", help="Folder of depth PNGs named as the frames (RGB-D)."),
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="A BOP dataset whose scene --scene is the sequence."),
     scene: int = typer.Option(0, "--scene", help="With --dataset: the scene to track through."),
-    no_depth: bool = typer.Option(False, "--no-depth", help="With --dataset: ignore the dataset's depth."),
+    no_depth: bool = flag(False, "--no-depth", help="With --dataset: ignore the dataset's depth."),
     iterations: int = typer.Option(TRACK_ITERATIONS, "--iterations", help="Outer refinement iterations per frame."),
     lost_certainty: float = typer.Option(LOST_CERTAINTY, "--lost-certainty", help="An object whose mean certainty over its render falls below this is lost (held, then found again)."),
     backend: str = BackendOpt,
@@ -410,7 +416,7 @@ def train_refiner_command(
     batch: int = typer.Option(8, "--batch", help="Samples per step and process."),
     lr: float = typer.Option(4e-4, "--lr", help="Peak learning rate (AdamW)."),
     preset: str = typer.Option("small", "--preset", help="Network size: small (128 px crops, for CPUs) or default (256 px)."),
-    resume: bool = typer.Option(False, "--resume", help="Go on from NAME.train.pt."),
+    resume: bool = flag(False, "--resume", help="Go on from NAME.train.pt."),
     start_from: Optional[Path] = typer.Option(None, "--from", help="Start from this network checkpoint (e.g. the shipped one) instead of ImageNet."),
     device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
     workers: int = typer.Option(1, "--workers", help="Processes making samples."),
@@ -451,7 +457,7 @@ def train_coarse_command(
     lr: float = typer.Option(3e-4, "--lr", help="Peak learning rate (AdamW)."),
     blocks: int = typer.Option(16, "--blocks", help="EfficientNet-Lite0 blocks kept (16: all, the paper-size model; fewer: faster on CPUs)."),
     input_size: Optional[int] = typer.Option(None, "--input-size", help="Crop and render side in pixels (default 224, the paper's; with --from, the checkpoint's)."),
-    resume: bool = typer.Option(False, "--resume", help="Go on from NAME.train.pt."),
+    resume: bool = flag(False, "--resume", help="Go on from NAME.train.pt."),
     start_from: Optional[Path] = typer.Option(None, "--from", help="Start from this coarse checkpoint instead of ImageNet."),
     device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
     workers: int = typer.Option(1, "--workers", help="Processes making samples."),
@@ -482,12 +488,22 @@ def train_coarse_command(
     typer.echo(f"wrote {out}: " + "  ".join(f"{k} {v:.3f}" for k, v in scores.items()))
 
 
+VERBOSE_FLAGS = ("-v", "--verbose")
+
+
+def verbose_first(args: list[str]) -> list[str]:
+    """`-v` where a user puts it: the flag belongs to the command group, so one given after the
+    subcommand (`genflow render ... -v`) is moved in front of it."""
+    later = [a for a in args[1:] if a in VERBOSE_FLAGS]
+    return later[:1] + [a for k, a in enumerate(args) if k == 0 or a not in VERBOSE_FLAGS] if later else args
+
+
 def main() -> None:
     """Console-script entry point: bad input (and a file the system will not read or write) becomes
     one line and exit code 2; Ctrl-C one line saying what was kept, and exit code 130 (128 + SIGINT),
     as shells report a command stopped by it."""
     try:
-        app()
+        app(args=verbose_first(sys.argv[1:]))
     except InputError as exc:
         typer.echo(f"genflow: error: {exc}", err=True)
         sys.exit(EXIT_INPUT_ERROR)
