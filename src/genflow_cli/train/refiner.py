@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
 from rich.console import Console
 
 from ..errors import InputError
@@ -83,6 +84,12 @@ class _Run(TrainingRun):
         c, device = self.config, self.place.device
         b = {k: v.to(device) for k, v in batch.items()}
         outputs = self.model(images_to_tensor(b["rgb"]), images_to_tensor(b["render_rgb"]), b["render_depth"], b["K"], b["pose_init"])
+        if not all(torch.isfinite(u.certainty).all() and torch.isfinite(u.flow).all() for u in outputs.updates):
+            # a sample the network cannot take (it crashed a run at step 890): a zero step, every rank
+            # still joining the all-reduce, and the log shows NaN for it
+            self.optimize(torch.tensor(float("nan"), device=device))
+            nan = float("nan")
+            return {"loss": nan, "flow": nan, "certainty": nan, "pose": nan, "lr": learning_rate(c, self.step)}
         loss = refiner_loss(outputs, b["pose_gt"], b["render_depth"], b["depth"], b["K"], b["points"],
                             beta=pose_weight(c, self.step), pose_scale=1.0 / b["diameter"])
         self.optimize(loss.total)
