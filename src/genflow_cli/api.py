@@ -29,7 +29,7 @@ from .io.bop import read_camera
 from .io.detections import Detection, load_detections, usable_detections
 from .io.images import read_rgb as read_image
 from .io.meshes import MeshLibrary
-from .refine.refiner import ITERATIONS, make_refiner
+from .refine.refiner import ITERATIONS, make_refiner, with_starts
 from .refine.starts import STARTS
 
 __all__ = ["Estimator", "Pose", "build_pose_estimator", "load_detections", "read_camera", "read_image"]
@@ -99,7 +99,7 @@ class Estimator:
         self.meshes = meshes if isinstance(meshes, MeshLibrary) else MeshLibrary(meshes, mesh_units)
         self.pipeline = build_pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint,
                                              refine_in_mask, coarse_search, device)
-        self.refiner = make_refiner(backend, iterations, checkpoint, starts, resolve_device(device))
+        self.refiner = with_starts(self.pipeline.refiner, starts)  # the pipeline's network, not a second copy
 
     def estimate(self, rgb: np.ndarray, K: np.ndarray, detections: list[Detection], depth: np.ndarray | None = None) -> list[Pose]:
         """A pose per detection (coarse hypotheses, refinement, the best kept); depth in mm, 0 = none."""

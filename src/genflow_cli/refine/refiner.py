@@ -247,17 +247,23 @@ def make_refiner(backend: str, iterations: int = ITERATIONS, checkpoint=None, st
     from .depth import DepthRefiner
     from .genflow_backend import GenFlowBackend
     from .oracle import OracleBackend
-    from .starts import MultiStartRefiner
 
     backends = {"classical": ClassicalBackend, "oracle": OracleBackend, "genflow": GenFlowBackend}
     if backend not in backends:
         raise InputError(None, f"unknown backend {backend!r}: use one of {', '.join(backends)}")
     if iterations < 1:
         raise InputError(None, "--iterations must be at least 1")
-    if starts < 1:
-        raise InputError(None, "--starts must be at least 1")
     if checkpoint is not None and backend != "genflow":
         raise InputError(checkpoint, "--checkpoint is for --backend genflow")
     flow = GenFlowBackend(checkpoint, device) if backend == "genflow" else backends[backend]()
-    refiner = Refiner(flow, iterations, getattr(flow, "crop_size", CROP_SIZE), depth_refiner=DepthRefiner())
+    return with_starts(Refiner(flow, iterations, getattr(flow, "crop_size", CROP_SIZE), depth_refiner=DepthRefiner()), starts)
+
+
+def with_starts(refiner: Refiner, starts: int):
+    """`refiner`, refining each pose from `starts` starts around it when more than one (`starts.py`)."""
+    from ..errors import InputError
+    from .starts import MultiStartRefiner
+
+    if starts < 1:
+        raise InputError(None, "--starts must be at least 1")
     return refiner if starts == 1 else MultiStartRefiner(refiner, starts)
