@@ -361,14 +361,44 @@ def _pose_problem(row: PoseEstimate) -> str | None:
     return problem
 
 
-def run_jobs(jobs: list[ImageJob], meshes: MeshLibrary, label: str, work, out: str | Path, resume: bool = False,
-             viz: str | Path | None = None) -> int:
-    """Run `work(job, image, depth) -> rows` over the jobs, committing each image's rows (time = its
-    wall seconds) as soon as they are made. One image that fails is reported and skipped; with
-    `resume`, images that the CSV already holds are skipped. Ctrl-C stops the run with the images
-    done kept (the KeyboardInterrupt says where). Returns the number of images written."""
+def process_job(job: ImageJob, work) -> list[PoseEstimate]:
+    """One image's rows as a run writes them: its image and depth read, `work(job, image, depth)`
+    run, every pose checked, and time set to the image's wall seconds. Raises if any of it fails."""
     import time
 
+    start = time.perf_counter()
+    image = read_rgb(job.path)
+    depth = None if job.depth_path is None else read_depth(job.depth_path, job.camera.depth_scale)
+    rows = work(job, image, depth)
+    for row in rows:
+        problem = _pose_problem(row)
+        if problem is not None:
+            raise ValueError(f"the pose of obj_id {row.obj_id} came out wrong ({problem})")
+    seconds = time.perf_counter() - start
+    return [replace(row, time=seconds) for row in rows]
+
+
+def in_process(work):
+    """The results of jobs computed here, one after the other: for `run_jobs`."""
+
+    def results(jobs: list[ImageJob]):
+        for job in jobs:
+            try:
+                yield job, process_job(job, work)
+            except Exception as exc:  # one bad image must not end a long run
+                yield job, exc
+
+    return results
+
+
+def run_jobs(jobs: list[ImageJob], meshes: MeshLibrary, label: str, results, out: str | Path, resume: bool = False,
+             viz: str | Path | None = None) -> int:
+    """Write the rows that `results(jobs) -> iterator of (job, rows or the exception it raised)`
+    makes for the jobs (`in_process(work)` here, `cluster.on_ray(...)` on a Ray cluster, in any
+    order), committing each image's rows as soon as they come. One image that failed is reported and
+    skipped; with `resume`, images that the CSV already holds are not asked for. Ctrl-C stops the
+    run with the images done kept (the KeyboardInterrupt says where). Returns the number of images
+    written."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     out = Path(out)
@@ -376,36 +406,23 @@ def run_jobs(jobs: list[ImageJob], meshes: MeshLibrary, label: str, work, out: s
     if _unnumbered(jobs):
         names = [{"scene_id": j.scene_id, "im_id": j.im_id, "file_name": j.path.name} for j in jobs]
         write_atomic(image_names_path(out), json.dumps(names, indent=1) + "\n")
-    written = 0
     with ResumableWriter(out) if resume else ResultsWriter(out) as writer, Progress(
         TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
         TextColumn("{task.fields[last]}"), transient=False,
     ) as progress:
-        task = progress.add_task(label, total=len(jobs), last="")
+        todo = [job for job in jobs if (job.scene_id, job.im_id) not in writer.done]
+        written = len(jobs) - len(todo)
+        task = progress.add_task(label, total=len(jobs), completed=written, last="")
         try:
-            for job in jobs:
-                key = (job.scene_id, job.im_id)
-                if key in writer.done:
-                    progress.advance(task)
-                    written += 1
+            for job, rows in results(todo):
+                progress.advance(task)
+                if isinstance(rows, Exception):
+                    log.error("scene %d image %d (%s) skipped: %s", job.scene_id, job.im_id, job.path.name, rows)
                     continue
-                start = time.perf_counter()
-                try:
-                    image = read_rgb(job.path)
-                    depth = None if job.depth_path is None else read_depth(job.depth_path, job.camera.depth_scale)
-                    rows = work(job, image, depth)
-                    for row in rows:
-                        problem = _pose_problem(row)
-                        if problem is not None:
-                            raise ValueError(f"the pose of obj_id {row.obj_id} came out wrong ({problem})")
-                except Exception as exc:  # one bad image must not end a long run
-                    log.error("scene %d image %d (%s) skipped: %s", job.scene_id, job.im_id, job.path.name, exc)
-                    progress.advance(task)
-                    continue
-                seconds = time.perf_counter() - start
-                writer.commit([replace(row, time=seconds) for row in rows], key)
+                writer.commit(rows, (job.scene_id, job.im_id))
                 written += 1
-                progress.update(task, advance=1, last=f"{seconds:.2f} s/image")
+                if rows:
+                    progress.update(task, last=f"{rows[0].time:.2f} s/image")
         except KeyboardInterrupt:
             raise KeyboardInterrupt(writer.kept()) from None
     return written
@@ -445,7 +462,7 @@ def run_refine(jobs: list[ImageJob], meshes: MeshLibrary, refiner, out: str | Pa
         return [PoseEstimate(e.scene_id, e.im_id, e.obj_id, float(np.clip(score, 0, 1)), pose[:3, :3], pose[:3, 3])
                 for e, pose, score in zip(job.initial, result.poses, result.scores)]
 
-    return run_jobs(jobs, meshes, "refine", work, out, viz=viz)
+    return run_jobs(jobs, meshes, "refine", in_process(work), out, viz=viz)
 
 
 def keep_top_instances(rows: list[PoseEstimate], inst_counts: dict[int, int]) -> list[PoseEstimate]:
@@ -457,9 +474,9 @@ def keep_top_instances(rows: list[PoseEstimate], inst_counts: dict[int, int]) ->
     return kept
 
 
-def run_estimate(jobs: list[ImageJob], meshes: MeshLibrary, estimator, out: str | Path, viz: str | Path | None = None,
-                 resume: bool = False) -> int:
-    """Estimate a pose per detection of every job; jobs with `inst_counts` keep only that many per object."""
+def estimate_work(estimator, meshes: MeshLibrary, viz: str | Path | None = None):
+    """`work` for `run_jobs`: a pose per detection of a job; jobs with `inst_counts` keep only that
+    many per object."""
     from .viz import draw_estimates
 
     def work(job: ImageJob, image: np.ndarray, depth: np.ndarray | None) -> list[PoseEstimate]:
@@ -471,4 +488,10 @@ def run_estimate(jobs: list[ImageJob], meshes: MeshLibrary, estimator, out: str 
             draw_estimates(image, job.K, [meshes.get(r.obj_id) for r in rows], [r.pose for r in rows], viz_path(viz, job))
         return rows
 
-    return run_jobs(jobs, meshes, "estimate", work, out, resume, viz)
+    return work
+
+
+def run_estimate(jobs: list[ImageJob], meshes: MeshLibrary, estimator, out: str | Path, viz: str | Path | None = None,
+                 resume: bool = False) -> int:
+    """Estimate the poses of every job here, one image after the other."""
+    return run_jobs(jobs, meshes, "estimate", in_process(estimate_work(estimator, meshes, viz)), out, resume, viz)

@@ -183,8 +183,12 @@ def _same(a: np.ndarray, b: np.ndarray, diameter: float) -> bool:
 
 
 class DepthRefiner:
+    """The depth step of each refinement iteration. Each call draws its random samples from a
+    generator seeded afresh, so that an image's poses never depend on the images refined before it
+    in the same process: a resumed or distributed run gives the poses an uninterrupted serial one gives."""
+
     def __init__(self, seed: int = 0):
-        self.rng = np.random.default_rng(seed)
+        self.seed = seed
         self._surfaces: dict[int, tuple] = {}
         self._searched: set[bytes] = set()  # the poses the last call's full searches returned
 
@@ -235,16 +239,17 @@ class DepthRefiner:
         self, batch: CropBatch, estimate: FlowEstimate, candidates: np.ndarray, models: list[ObjectModel]
     ) -> tuple[np.ndarray, np.ndarray]:
         """Per item the pose to take, and whether the depth chose it (else it is the flow's PnP pose)."""
+        rng = np.random.default_rng(self.seed)
         out = candidates.copy()
         from_depth = np.zeros(len(models), bool)
         for b, model in enumerate(models):
             starts = [candidates[b]]
             src, dst = flow_pairs(batch, estimate, b)
             if len(src) > KABSCH_MAX_PAIRS:
-                pick = self.rng.choice(len(src), KABSCH_MAX_PAIRS, replace=False)
+                pick = rng.choice(len(src), KABSCH_MAX_PAIRS, replace=False)
                 src, dst = src[pick], dst[pick]
             if len(src) >= 3:
-                pose, _ = ransac_kabsch(src, dst, RANSAC_THRESHOLD * model.diameter, RANSAC_ITERATIONS, self.rng)
+                pose, _ = ransac_kabsch(src, dst, RANSAC_THRESHOLD * model.diameter, RANSAC_ITERATIONS, rng)
                 if pose is not None:
                     starts.append(pose)
             pose = self.align(batch, b, model, np.stack(starts))
