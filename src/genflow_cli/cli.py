@@ -199,21 +199,32 @@ def bop_csv(
     coarse_search: int = CoarseSearchOpt,
     refine_in_mask: bool = RefineInMaskOpt,
     device: str = DeviceOpt,
+    ray: bool = flag(False, "--ray", help="Process the images on a Ray cluster: RAY_ADDRESS's, else a local one for the run (pip install 'genflow-cli[ray]')."),
+    ray_workers: Optional[int] = typer.Option(None, "--ray-workers", help="With --ray: workers (default: as many as the cluster's CPUs, or GPUs, hold)."),
+    ray_cpus: float = typer.Option(1.0, "--ray-cpus", help="With --ray: CPUs (torch threads) per worker."),
+    ray_gpus: Optional[float] = typer.Option(None, "--ray-gpus", help="With --ray: GPUs per worker, a fraction shares one (default: 1 if the cluster has GPUs)."),
 ) -> None:
     """Run over every target image of a BOP dataset and write a challenge submission CSV (resumable).
 
     Example: genflow bop-csv ../lmo --detections cnos_lmo.json --out-dir submissions/
     """
     from .io.results import results_filename
-    from .pipeline import prepare_bop_jobs, run_estimate
+    from .pipeline import estimate_work, in_process, prepare_bop_jobs, run_jobs
 
-    bop = BopDataset(dataset_dir, split)
+    bop = BopDataset(dataset_dir.resolve() if ray else dataset_dir, split)  # the workers may not share our folder
     name = results_filename(method, str(dataset_name or Path(dataset_dir).resolve().name), split)
-    estimator = build_pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask, coarse_search, device)
+    options = dict(backend=backend, iterations=iterations, checkpoint=checkpoint, hypotheses=hypotheses, scorer=scorer,
+                   coarse_checkpoint=coarse_checkpoint, refine_in_mask=refine_in_mask, coarse_search=coarse_search, device=device)
     library = MeshLibrary(bop.models_dir())
+    if ray:
+        from .cluster import estimate_on_ray
+
+        results = estimate_on_ray(bop.models_dir(), "mm", options, ray_workers, ray_cpus, ray_gpus)
+    else:
+        results = in_process(estimate_work(build_pose_estimator(**options), library))
     jobs = prepare_bop_jobs(bop, detections, library, targets, bop24, use_depth=depth)
     out = out_dir / name
-    written = run_estimate(jobs, library, estimator, out, resume=True)
+    written = run_jobs(jobs, library, "estimate", results, out, resume=True)
     typer.echo(f"wrote {out}: {written} of {len(jobs)} images", err=True)
     if written < len(jobs):
         raise typer.Exit(1)

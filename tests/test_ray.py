@@ -1,0 +1,157 @@
+"""`bop-csv --ray` on a local Ray cluster of 2 CPUs: the serial run's rows and poses, a worker killed
+under an image (the image retried on another, nothing lost or written twice), a resumed `--ray` run,
+and the one-line error when Ray is not installed."""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from functools import partial
+from pathlib import Path
+
+import cv2
+import pytest
+
+from cli_helpers import assert_one_line_error, genflow, genflow_here
+from genflow_cli.io.bop import BopDataset
+from genflow_cli.io.detections import Detection, write_detections
+from genflow_cli.io.meshes import MeshLibrary
+from genflow_cli.io.results import read_results
+
+ray = pytest.importorskip("ray")
+
+FAST = ["--hypotheses", "1", "--iterations", "1", "--coarse-search", "0"]
+FAST_OPTIONS = dict(hypotheses=1, iterations=1, coarse_search=0, device="cpu")
+CSV = "genflow_synthset-test.csv"
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """Four RGB-D images of two procedural objects, with detections from their visible masks."""
+    root = tmp_path_factory.mktemp("ray") / "synthset"
+    result = genflow("synth", root, "--procedural", "2", "--scenes", "1", "--images-per-scene", "4",
+                     "--objects-per-scene", "2", "--distractors", "0", "--seed", "7")
+    assert result.returncode == 0, result.stderr
+    bop = BopDataset(root)
+    detections = []
+    for im_id in bop.im_ids(0):
+        for k, gt in enumerate(bop.gt(0, im_id)):
+            mask = cv2.imread(str(bop.scene_dir(0) / "mask_visib" / f"{im_id:06d}_{k:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
+            detections.append(Detection.from_mask(mask, gt.obj_id, 0, im_id, score=0.9))
+    write_detections(root / "detections.json", detections)
+    return root
+
+
+@pytest.fixture(scope="module")
+def serial(dataset, tmp_path_factory):
+    """The serial run's rows, with one torch thread as each Ray worker has."""
+    out = tmp_path_factory.mktemp("serial")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    import subprocess
+
+    result = subprocess.run([sys.executable, "-m", "genflow_cli", "bop-csv", dataset, "--detections", dataset / "detections.json",
+                             "--out-dir", out, *FAST], capture_output=True, text=True, env=env)
+    assert result.returncode == 0, result.stderr
+    return read_results(out / CSV)
+
+
+def poses(rows) -> dict:
+    """Per (image, object) the exact pose and score written (time aside)."""
+    return {(r.scene_id, r.im_id, r.obj_id): (r.score, r.R.tobytes(), r.t.tobytes()) for r in rows}
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray.init(num_cpus=2, logging_level=logging.WARNING)
+    yield
+    ray.shutdown()
+
+
+def test_ray_run_writes_the_serial_runs_rows_and_poses(dataset, serial, tmp_path):
+    result = genflow("bop-csv", dataset, "--detections", dataset / "detections.json", "--out-dir", tmp_path, *FAST,
+                     "--ray", "--ray-workers", "2")
+    assert result.returncode == 0, result.stderr
+    rows = read_results(tmp_path / CSV)
+    assert len(rows) == len(serial) == 8
+    assert poses(rows) == poses(serial)
+
+
+def _dying(marker: Path, models: Path, options: dict):
+    """The estimate work, except that the first worker to get image 1 dies under it (a hard exit,
+    as a crash or the OOM killer ends a process)."""
+    from genflow_cli.cluster import build_estimate_work
+
+    work = build_estimate_work(models, "mm", options)
+
+    def work_or_die(job, image, depth):
+        if job.im_id == 1 and not marker.exists():
+            marker.touch()
+            os._exit(1)
+        return work(job, image, depth)
+
+    return work_or_die
+
+
+def _jobs(dataset: Path):
+    from genflow_cli.pipeline import prepare_bop_jobs
+
+    library = MeshLibrary(dataset / "models")
+    return library, prepare_bop_jobs(BopDataset(dataset), dataset / "detections.json", library)
+
+
+def test_a_worker_that_dies_has_its_image_retried_on_another(dataset, serial, tmp_path, local_ray, caplog):
+    from ray import cloudpickle
+
+    from genflow_cli.cluster import on_ray
+    from genflow_cli.pipeline import run_jobs
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this test module
+    library, jobs = _jobs(dataset)
+    marker = tmp_path / "died"
+    results = on_ray(partial(_dying, marker, (dataset / "models").resolve(), FAST_OPTIONS), workers=2)
+    with caplog.at_level(logging.WARNING, logger="genflow"):
+        written = run_jobs(jobs, library, "estimate", results, tmp_path / CSV, resume=True)
+    assert marker.exists()  # a worker did die
+    assert "died" in caplog.text and "given to another" in caplog.text
+    assert written == 4
+    rows = read_results(tmp_path / CSV)
+    assert len(rows) == 8  # every image once: none lost, none twice
+    assert poses(rows) == poses(serial)
+
+
+def test_a_ray_run_resumes_where_it_stopped(dataset, serial, tmp_path, local_ray):
+    from genflow_cli.cluster import estimate_on_ray
+    from genflow_cli.pipeline import run_jobs
+
+    library, jobs = _jobs(dataset)
+    source = estimate_on_ray(dataset / "models", "mm", FAST_OPTIONS, workers=2)
+
+    def stopped_after_one(todo):
+        for done in source(todo):
+            yield done
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_jobs(jobs, library, "estimate", stopped_after_one, tmp_path / CSV, resume=True)
+    first = read_results(tmp_path / CSV)
+    assert len({r.im_id for r in first}) == 1
+
+    asked = []
+
+    def counted(todo):
+        asked.extend(j.im_id for j in todo)
+        yield from source(todo)
+
+    assert run_jobs(jobs, library, "estimate", counted, tmp_path / CSV, resume=True) == 4
+    assert sorted(asked) == sorted({0, 1, 2, 3} - {first[0].im_id})  # the image done is not redone
+    rows = read_results(tmp_path / CSV)
+    assert len(rows) == 8 and poses(rows) == poses(serial)
+    assert {r.time for r in rows if r.im_id == first[0].im_id} == {first[0].time}
+
+
+def test_ray_not_installed_is_one_line_naming_the_extra(dataset, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray fails as where it is not installed
+    result = genflow_here("bop-csv", dataset, "--detections", dataset / "detections.json", "--out-dir", tmp_path, "--ray")
+    assert_one_line_error(result, "--ray", "genflow-cli[ray]")
+    assert not (tmp_path / CSV).exists()
