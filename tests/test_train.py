@@ -132,3 +132,35 @@ def test_the_shipped_checkpoint_loads_and_was_validated_better_than_its_start():
     assert scores["ar_mspd"] > scores["init_ar_mspd"] + 0.2 and scores["rot_deg"] < scores["init_rot_deg"] / 2
     backend = GenFlowBackend()  # no argument: the shipped one
     assert backend.crop_size == checkpoint["config"]["crop_size"]
+
+
+def _run_of(net: torch.nn.Module, tmp_path):
+    """A training run reduced to what its optimizer step and its checkpoint guard use."""
+    from genflow_cli.train.loop import TrainingRun
+
+    run = TrainingRun.__new__(TrainingRun)
+    run.net, run.optimizer, run.skipped, run.step, run.out = net, torch.optim.AdamW(net.parameters(), 1e-2), 0, 7, tmp_path / "n.pt"
+    return run
+
+
+def test_a_step_whose_gradient_is_not_finite_leaves_the_weights_as_they_were(tmp_path):
+    net = torch.nn.Linear(3, 1)
+    run = _run_of(net, tmp_path)
+    before = [p.detach().clone() for p in net.parameters()]
+    x = torch.tensor([[0.0, 1.0, 2.0]])
+    run.optimize(torch.sqrt(net(x) * 0.0).sum())  # a finite loss (0) whose gradient is NaN (inf * 0)
+    assert run.skipped == 1 and all(torch.equal(a, b) for a, b in zip(before, net.parameters()))
+    run.optimize(torch.tensor(float("nan")) * net(x).sum())  # a loss that is not finite
+    assert run.skipped == 2 and all(torch.equal(a, b) for a, b in zip(before, net.parameters()))
+    run.optimize((net(x) ** 2).sum())
+    assert run.skipped == 2 and not all(torch.equal(a, b) for a, b in zip(before, net.parameters()))
+
+
+def test_weights_that_are_not_finite_are_never_saved(tmp_path):
+    net = torch.nn.Linear(3, 1)
+    run = _run_of(net, tmp_path)
+    with torch.no_grad():
+        net.weight[0, 0] = float("nan")
+    with pytest.raises(RuntimeError, match="no longer finite"):
+        run._save()
+    assert not run.out.exists()

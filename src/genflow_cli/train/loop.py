@@ -105,6 +105,7 @@ class TrainingRun:
         self.log_path = companion(self.out, ".log.jsonl")
         self.step, self.scores = 0, {}
         self.steps_before = 0  # steps the `--from` network had behind it: the run's total is this + step
+        self.skipped = 0  # steps of this run left out for a loss or gradient that was not finite
 
     def start(self, network, read_checkpoint, new_config, resume: bool, start_from: Path | None) -> None:
         """Build the network and its AdamW: resumed from NAME.train.pt (its config, weights, optimizer,
@@ -182,7 +183,7 @@ class TrainingRun:
                 if self.step % c.log_every == 0 or self.step == c.steps:
                     rate = (self.step - first) * c.batch * place.world / (time.perf_counter() - started)
                     losses["samples_per_s"] = rate
-                    self._log({"step": self.step} | losses)
+                    self._log({"step": self.step} | losses | {"skipped": self.skipped})
                     progress.update(task, info=f"{self.describe(losses)}  {rate:.1f} samples/s")
                 if self.step % c.val_every == 0 or self.step == c.steps:
                     self.scores = self.validate()
@@ -207,12 +208,18 @@ class TrainingRun:
         return late
 
     def optimize(self, total: torch.Tensor) -> None:
-        """One AdamW step on the loss `total`, gradients clipped at CLIP_NORM (RAFT's recipe)."""
+        """One AdamW step on the loss `total`, gradients clipped at CLIP_NORM (RAFT's recipe). A loss
+        or a gradient that is not finite (a degenerate sample) makes no step at all: one such step
+        made every weight NaN at step 1225 of the relay, and the checkpoints after it with them."""
         self.optimizer.zero_grad(set_to_none=True)
-        if not torch.isfinite(total):
+        finite = bool(torch.isfinite(total))
+        if not finite:
             total = sum(p.sum() * 0.0 for p in self.net.parameters())  # every rank still joins the all-reduce
         total.backward()
-        torch.nn.utils.clip_grad_norm_(self.net.parameters(), CLIP_NORM)
+        norm = torch.nn.utils.clip_grad_norm_(self.net.parameters(), CLIP_NORM)
+        if not (finite and torch.isfinite(norm)):  # the same on every rank: the gradients are all-reduced
+            self.skipped += 1
+            return
         self.optimizer.step()
 
     def _log(self, record: dict) -> None:
@@ -220,6 +227,8 @@ class TrainingRun:
             f.write(json.dumps(record, default=lambda v: None if isinstance(v, float) and not math.isfinite(v) else v) + "\n")
 
     def _save(self) -> None:
+        if not all(torch.isfinite(p).all() for p in self.net.parameters()):
+            raise RuntimeError(f"the weights are no longer finite at step {self.step}: the checkpoint {self.out} is kept as it was")
         meta = {"step": self.step, "steps_before": self.steps_before, "validation": self.scores,
                 "train_config": asdict(self.config)}
         atomic_save(self.out, lambda p: self.save_network(p, **meta))

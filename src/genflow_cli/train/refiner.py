@@ -85,7 +85,7 @@ class _Run(TrainingRun):
         b = {k: v.to(device) for k, v in batch.items()}
         outputs = self.model(images_to_tensor(b["rgb"]), images_to_tensor(b["render_rgb"]), b["render_depth"], b["K"], b["pose_init"])
         if not all(torch.isfinite(u.certainty).all() and torch.isfinite(u.flow).all() for u in outputs.updates):
-            # a sample the network cannot take (it crashed a run at step 890): a zero step, every rank
+            # a sample the network cannot take (it crashed a run at step 890): no step, every rank
             # still joining the all-reduce, and the log shows NaN for it
             self.optimize(torch.tensor(float("nan"), device=device))
             nan = float("nan")
