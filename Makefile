@@ -27,7 +27,7 @@ demo: setup
 		--init examples/lmo/poses_init.csv --depth examples/lmo/depth --out out/demo/refined.csv --viz out/demo/refine
 	@echo "demo: out/demo/overlay_gt.png (ground truth as contours); out/demo/estimated.csv and"
 	@echo "      out/demo/estimate/*.png (poses estimated from the detections, RGB-D); out/demo/refined.csv and"
-	@echo "      out/demo/refine/*.png (RGB-D refinement from noisy poses: initial red, refined green)"
+	@echo "      out/demo/refine/*.png (RGB-D refinement from noisy poses: before filled, after outlined)"
 
 test: setup
 	$(BIN)/python -m pytest -q

@@ -92,6 +92,8 @@ def test_mapping_file_names_objects(tmp_path):
     (tmp_path / "objects.json").write_text(json.dumps({"7": "mug.ply", "12": "drill.glb"}))
     lib = MeshLibrary(tmp_path)
     assert lib.obj_ids == [7, 12]
+    assert lib.names == {7: "mug", 12: "drill"}  # what pictures label them with
+    assert MeshLibrary(EXAMPLE_MODELS).names == {}  # BOP names: the obj_id alone
     assert lib.get(7).diameter == pytest.approx(50 * np.sqrt(3), rel=1e-5)
     assert lib.get(12).is_textured
 

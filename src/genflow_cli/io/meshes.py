@@ -170,7 +170,7 @@ class MeshLibrary:
         self.units = units
         if not self.folder.is_dir():
             raise InputError(self.folder, "mesh folder not found")
-        self.paths = self._index()
+        self.paths, self.names = self._index()
         if not self.paths:
             raise InputError(
                 self.folder, f"no meshes found: expected obj_NNNNNN{{{','.join(MESH_SUFFIXES)}}} files or {MAPPING_FILE}"
@@ -179,8 +179,11 @@ class MeshLibrary:
         self.symmetries = read_symmetries(info_path) if info_path.is_file() else {}  # checked now, not when a mesh loads
         self._cache: dict[int, ObjectModel] = {}
 
-    def _index(self) -> dict[int, Path]:
+    def _index(self) -> tuple[dict[int, Path], dict[int, str]]:
+        """obj_id -> mesh file, and obj_id -> name (its file's stem) for the objects that objects.json
+        maps: a name the user chose, which pictures show (BOP names say nothing more than the id)."""
         paths: dict[int, Path] = {}
+        names: dict[int, str] = {}
         for file in sorted(self.folder.iterdir()):
             match = BOP_NAME.match(file.stem)
             if match and file.suffix.lower() in MESH_SUFFIXES:
@@ -194,7 +197,8 @@ class MeshLibrary:
                 if not str(key).isdigit() or not isinstance(name, str):
                     raise InputError(mapping_path, f'entry {key!r}: expected "obj_id": "file name"')
                 paths[int(key)] = self.folder / name
-        return paths
+                names[int(key)] = Path(name).stem
+        return paths, names
 
     @property
     def obj_ids(self) -> list[int]:
