@@ -155,3 +155,9 @@ def test_ray_not_installed_is_one_line_naming_the_extra(dataset, tmp_path, monke
     result = genflow_here("bop-csv", dataset, "--detections", dataset / "detections.json", "--out-dir", tmp_path, "--ray")
     assert_one_line_error(result, "--ray", "genflow-cli[ray]")
     assert not (tmp_path / CSV).exists()
+
+
+def test_options_a_worker_cannot_start_with_are_one_line(dataset, tmp_path, local_ray):
+    result = genflow_here("bop-csv", dataset, "--detections", dataset / "detections.json", "--out-dir", tmp_path, *FAST,
+                          "--ray", "--checkpoint", tmp_path / "missing.pt")
+    assert_one_line_error(result, "missing.pt", "no such GenFlow checkpoint")

@@ -46,16 +46,23 @@ class PoseWorker:
         import torch
 
         torch.set_num_threads(threads)
-        self.work = build()
+        self.work, self.problem = None, None
+        try:
+            self.work = build()
+        except InputError as exc:  # the run's options or inputs: the driver stops with this line
+            self.problem = str(exc)
 
-    def ready(self) -> bool:
-        return True
+    def ready(self) -> str | None:
+        """None, or why this worker cannot work (what the serial run would have said)."""
+        return self.problem
 
     def process(self, job):
         """The image's rows, or the message of what went wrong with it (an exception of ours may
         not survive the trip back to the driver; its message does)."""
         from .pipeline import process_job
 
+        if self.problem is not None:
+            return self.problem
         try:
             return process_job(job, self.work)
         except Exception as exc:
@@ -135,13 +142,15 @@ class _Pool:
 
     def __init__(self, ray, start, count: int):
         self.ray, self.start = ray, start
+        self.running: dict = {}  # task -> (worker, job)
         self.idle = [start() for _ in range(count)]
         try:
-            ray.get([worker.ready.remote() for worker in self.idle])
+            problems = [p for p in ray.get([worker.ready.remote() for worker in self.idle]) if p is not None]
         except ray.exceptions.RayActorError as exc:
+            problems = [f"a Ray worker could not start: {_cause(exc)}"]
+        if problems:
             self.close()
-            raise InputError(None, f"a Ray worker could not start: {_cause(exc)}") from None
-        self.running: dict = {}  # task -> (worker, job)
+            raise InputError(None, problems[0]) from None
 
     def dispatch(self, jobs: list):
         """(job, rows or exception) for every job, as the workers finish them; a job whose worker
