@@ -5,7 +5,7 @@
     cam = genflow.read_camera("examples/lmo/camera.json")                  # .K, .width, .height
     dets = genflow.load_detections("examples/lmo/detections.json")
     rgb = genflow.read_image("examples/lmo/rgb/000003.png")                # (H, W, 3) uint8 RGB
-    poses = est.estimate(rgb, cam.K, dets, depth=None)   # [Pose]: obj_id, R (3x3), t (mm), score, matrix
+    poses = est.estimate(rgb, cam.K, dets, depth=None)   # [Pose]: obj_id, R (3x3), t (mm), score, matrix, to_json()
     refined = est.refine(rgb, cam.K, poses, depth=None)
 
 The CLI builds its stages here (`build_pose_estimator`, `make_refiner`), so that the two give the same
@@ -29,6 +29,7 @@ from .io.bop import read_camera
 from .io.detections import Detection, load_detections, usable_detections
 from .io.images import read_rgb as read_image
 from .io.meshes import MeshLibrary
+from .io.poses_json import pose_fields
 from .refine.refiner import ITERATIONS, make_refiner, with_starts
 from .refine.starts import STARTS
 
@@ -54,6 +55,10 @@ class Pose:
         out = np.eye(4)
         out[:3, :3], out[:3, 3] = self.R, self.t
         return out
+
+    def to_json(self) -> dict:
+        """The pose as `--format json` writes it: obj_id, score, matrix (4x4, mm), quaternion_wxyz, t (mm)."""
+        return {"obj_id": self.obj_id, "score": self.score, **pose_fields(self.R, self.t)}
 
     @classmethod
     def from_matrix(cls, obj_id: int, matrix: np.ndarray, score: float = 1.0) -> "Pose":

@@ -1,4 +1,8 @@
-"""`genflow eval`: read a results CSV, score it on a BOP dataset, print the table, write the JSON."""
+"""`genflow eval`: read a results CSV, score it on a BOP dataset, print the table, write the JSON.
+
+Results that cover only some of the target images score 0 on the others, as in BOP: a run on part
+of a dataset is then told so (`--only-present` scores the images it covers alone).
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+from .. import terminal
 from ..errors import InputError
 from ..io.bop import BopDataset, read_targets
 from ..io.outputs import check_output_file
@@ -43,12 +48,14 @@ def run_eval(
     targets_path: Path | None = None,
     json_path: Path | None = None,
     vsd: bool = True,
+    only_present: bool = False,
     out: Console | None = None,
     err: Console | None = None,
 ) -> EvalReport:
-    """Evaluate one results file; the table goes to `out`, VSD's progress bar to `err`."""
-    out = out or Console()
-    err = err or Console(stderr=True)
+    """Evaluate one results file (with `only_present`, on the target images it has rows for); the
+    table goes to `out`, VSD's progress bar to `err` (by default the terminal's, which -q silences)."""
+    out = out or terminal.stdout
+    err = err or terminal.stderr
     dataset = BopDataset(dataset_root, split)
     targets_file = Path(targets_path) if targets_path is not None else dataset.targets_path()
     targets = read_targets(targets_file)
@@ -62,11 +69,14 @@ def run_eval(
         check_output_file(json_path, {"an input file": inputs + scene_files})
     bar = _VsdProgress(err)
     try:
-        report = evaluate(results, dataset, targets, vsd=vsd, results_path=results_path, progress=bar)
+        report = evaluate(results, dataset, targets, vsd=vsd, only_present=only_present, results_path=results_path, progress=bar)
     finally:
         bar.close()
     report.meta.update({"results": str(results_path), "targets": str(targets_file)})
     print_report(report, out)
     if json_path is not None:
         write_json(json_path, report.to_json())
+    if report.n_images_with_results < report.n_images:  # last, under the table it qualifies
+        terminal.warn(f"results cover {report.n_images_with_results} of {report.n_images} target images; the others score 0; "
+                      "--only-present scores those images alone")
     return report

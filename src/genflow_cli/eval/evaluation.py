@@ -210,16 +210,19 @@ def _vsd_errors(
     return out
 
 
-def _vsd_unavailable(dataset: BopDataset, images: list[_Image], want_vsd: bool) -> str | None:
-    """Why VSD cannot be scored (None if it can): not asked for, or depth missing."""
+def _vsd_images(dataset: BopDataset, images: list[_Image], want_vsd: bool) -> tuple[set[tuple[int, int]], str | None]:
+    """The images VSD is scored on, those with depth (VSD compares renders with the sensor's depth),
+    and why it is not scored on all of them (None if it is)."""
     if not want_vsd:
-        return "VSD not requested"
+        return set(), "VSD not requested"
     missing = [im for im in images if not dataset.has_depth(im.scene_id, im.im_id)]
-    if len(missing) == len(images):
-        return "the dataset has no depth images"
+    with_depth = {(im.scene_id, im.im_id) for im in images} - {(im.scene_id, im.im_id) for im in missing}
+    if not with_depth:
+        return set(), "the dataset has no depth images"
     if missing:
-        return f"{len(missing)} of {len(images)} target images have no depth (e.g. scene {missing[0].scene_id} image {missing[0].im_id})"
-    return None
+        return with_depth, (f"{len(missing)} of {len(images)} target images have no depth, e.g. scene {missing[0].scene_id} "
+                            f"image {missing[0].im_id}")
+    return with_depth, None
 
 
 def evaluate(
@@ -228,6 +231,7 @@ def evaluate(
     targets: Sequence[Target] | None = None,
     *,
     vsd: bool = True,
+    only_present: bool = False,
     results_path: str | Path | None = None,
     progress: Progress | None = None,
 ) -> EvalReport:
@@ -236,8 +240,10 @@ def evaluate(
     targets: BOP'19 targets (default: the dataset's test_targets_bop19.json, else _bop24.json); a
     BOP'24 list of images gets its BOP'19 targets from the ground truth (visib_fract >= 0.1). Both
     protocols score the same images. vsd=False skips VSD (slow: two renderings per estimate); so
-    does a dataset without depth, and the report then says AR is the mean of MSSD and MSPD.
-    progress(done, total) is called while VSD runs. Bad input raises InputError naming `results_path`."""
+    does a dataset without depth, and the report then says AR is the mean of MSSD and MSPD. Where
+    only some images have depth, VSD is scored on those, and the report says on how many.
+    only_present: score only the target images the results have rows for (by default the others
+    count too, as misses, as BOP counts them). progress(done, total) is called while VSD runs. Bad input raises InputError naming `results_path`."""
     results = list(results)
     path = Path(results_path) if results_path is not None else None
     infos = dataset.models_info(eval=True)
@@ -248,6 +254,12 @@ def evaluate(
     targets = list(targets)
     if not targets:
         raise InputError(dataset.targets_path(), "lists no targets")
+    if only_present:
+        n_images = len({(t.scene_id, t.im_id) for t in targets})
+        present = {(e.scene_id, e.im_id) for e in results}
+        targets = [t for t in targets if (t.scene_id, t.im_id) in present]
+        if not targets:
+            raise InputError(path, f"has rows for none of the {n_images} target images (--only-present)")
     loc_targets = _localization_targets(dataset, targets)
     strangers = sorted({t.obj_id for t in loc_targets} - set(obj_ids))
     if strangers:
@@ -262,17 +274,18 @@ def evaluate(
     meshes = MeshLibrary(dataset.models_dir(eval=True))
     pairs.compute(results, lambda o: meshes.get(o).vertices.astype(np.float64), infos)
 
-    vsd_note = _vsd_unavailable(dataset, list(images.values()), vsd)
+    vsd_keys, vsd_note = _vsd_images(dataset, list(images.values()), vsd)
     vsd_values = {}
-    if vsd_note is None:
+    if vsd_keys:
         from ..render import get_renderer
 
         try:
             renderer = get_renderer()
         except RuntimeError as exc:  # no OpenGL here: say so, and score without VSD
-            vsd_note = f"cannot render depth: {exc}"
+            vsd_keys, vsd_note = set(), f"cannot render depth: {exc}"
         else:
-            vsd_values = _vsd_errors(renderer, dataset, results, loc_selected, meshes, infos, progress)
+            with_depth = [sel for sel in loc_selected if (sel[0].scene_id, sel[0].im_id) in vsd_keys]
+            vsd_values = _vsd_errors(renderer, dataset, results, with_depth, meshes, infos, progress)
 
     inst_counts: dict[tuple[int, int], dict[int, int]] = {}
     for t in loc_targets:
@@ -282,7 +295,7 @@ def evaluate(
         key = (image.scene_id, image.im_id)
         valid = recall.valid_ground_truth([gt.obj_id for gt in image.gts], image.visib_fract, inst_counts[key])
         errors = pairs.matrix(ests, gt_ids)
-        if vsd_note is None:
+        if key in vsd_keys:
             errors["vsd"] = np.array([vsd_values[(*key, obj_id, i)] for i in ests]).reshape(
                 len(ests), len(gt_ids), len(VSD_TAUS))
         loc_errors.append(recall.TargetErrors(*key, obj_id, valid[gt_ids], errors))
@@ -291,7 +304,7 @@ def evaluate(
                            image.visib_fract[gt_ids], pairs.matrix(ests, gt_ids))
         for image, obj_id, gt_ids, ests in det_selected
     ]
-    return _report(results, loc_errors, det_errors, obj_ids, vsd_note, dataset)
+    return _report(results, loc_errors, det_errors, obj_ids, vsd_note, dataset, images, vsd_keys)
 
 
 def _select_localization(targets: Sequence[Target], images: dict, results: Sequence[PoseEstimate]) -> Selection:
@@ -325,9 +338,11 @@ def _image_order(targets: Sequence[Target]) -> list[tuple[int, int]]:
     return [(s, i) for s, ims in _images_by_scene(targets).items() for i in ims]
 
 
-def _report(results, loc_errors, det_errors, obj_ids, vsd_note, dataset) -> EvalReport:
-    kinds = ("mssd", "mspd") if vsd_note is not None else recall.ERROR_KINDS
-    rec = {k: recall.recalls(loc_errors, k, obj_ids) for k in kinds}
+def _report(results, loc_errors, det_errors, obj_ids, vsd_note, dataset, images, vsd_keys) -> EvalReport:
+    rec = {k: recall.recalls(loc_errors, k, obj_ids) for k in ("mssd", "mspd")}
+    with_vsd = [t for t in loc_errors if "vsd" in t.errors]  # the targets of the images with depth
+    if with_vsd:
+        rec["vsd"] = recall.recalls(with_vsd, "vsd", obj_ids)
     maps = {k: ap.mean_ap(det_errors, k, obj_ids) for k in ap.AP_KINDS}
     n_est_obj = {o: 0 for o in obj_ids}
     for t in loc_errors:
@@ -337,7 +352,7 @@ def _report(results, loc_errors, det_errors, obj_ids, vsd_note, dataset) -> Eval
             obj_id=o,
             n_gt=rec["mssd"].n_gt_per_object[o],
             n_est=n_est_obj[o],
-            ar_vsd=rec["vsd"].object_ar(o) if "vsd" in rec else None,
+            ar_vsd=rec["vsd"].object_ar(o) if "vsd" in rec and rec["vsd"].n_gt_per_object[o] else None,
             ar_mssd=rec["mssd"].object_ar(o),
             ar_mspd=rec["mspd"].object_ar(o),
         )
@@ -359,5 +374,8 @@ def _report(results, loc_errors, det_errors, obj_ids, vsd_note, dataset) -> Eval
         n_gt_bop24=sum(maps["mssd"].n_gt_per_object.values()),
         n_est_bop24=sum(len(g.scores) for g in det_errors),
         vsd_note=vsd_note,
+        n_images=len(images),
+        n_images_with_results=len(images.keys() & {(e.scene_id, e.im_id) for e in results}),
+        vsd_images=len(vsd_keys),
         meta={"dataset": str(dataset.root), "split": dataset.split_dir.name},
     )

@@ -1,8 +1,9 @@
 """What `genflow eval` reports: the numbers (`EvalReport`), their JSON form and the terminal table.
 
-`ar` is BOP'19's AR, the mean of AR_VSD, AR_MSSD and AR_MSPD, only when VSD could be computed;
-otherwise it is the mean of AR_MSSD and AR_MSPD, `ar_vsd` is None and `ar_label` says so, so that a
-number without VSD is never mistaken for a BOP'19 AR.
+`ar` is BOP'19's AR, the mean of AR_VSD, AR_MSSD and AR_MSPD, when VSD could be computed on every
+image; where only some images have depth it is the same mean with AR_VSD over those images, and
+without VSD the mean of AR_MSSD and AR_MSPD (`ar_vsd` None). `ar_label` says which, so that neither
+is mistaken for a BOP'19 AR.
 """
 
 from __future__ import annotations
@@ -50,7 +51,10 @@ class EvalReport:
     map_mspd: float
     n_gt_bop24: int  # instances at least 10% visible in the BOP'24 images
     n_est_bop24: int  # estimates scored for the mAP (at most 100 per image, objects present)
-    vsd_note: str | None = None  # why VSD is unavailable
+    vsd_note: str | None = None  # why VSD is unavailable, or scored on some images only
+    n_images: int = 0  # target images scored
+    n_images_with_results: int = 0  # of them, those the results have rows for
+    vsd_images: int = 0  # of them, those VSD was scored on (the ones with depth)
     meta: dict = field(default_factory=dict)  # dataset, split, targets file, results file
 
     @property
@@ -60,7 +64,12 @@ class EvalReport:
 
     @property
     def ar_label(self) -> str:
-        return AR_LABEL_BOP19 if self.ar_vsd is not None else AR_LABEL_NO_VSD
+        if self.ar_vsd is None:
+            return AR_LABEL_NO_VSD
+        if self.vsd_images < self.n_images:
+            return (f"AR = mean(AR_VSD, AR_MSSD, AR_MSPD), AR_VSD on the {self.vsd_images} of {self.n_images} images "
+                    "with depth: not comparable with BOP'19 AR")
+        return AR_LABEL_BOP19
 
     @property
     def map(self) -> float:
@@ -75,6 +84,9 @@ class EvalReport:
             "ar_mssd": self.ar_mssd,
             "ar_mspd": self.ar_mspd,
             "vsd_note": self.vsd_note,
+            "n_images": self.n_images,
+            "n_images_with_results": self.n_images_with_results,
+            "vsd_images": self.vsd_images,
             "n_gt": self.n_gt,
             "n_est": self.n_est,
             "n_rows": self.n_rows,

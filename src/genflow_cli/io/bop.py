@@ -45,13 +45,16 @@ TARGETS_FILES = {"bop19": "test_targets_bop19.json", "bop24": "test_targets_bop2
 
 
 class ArrayEq:
-    """Dataclass equality that compares numpy fields by value (exact, NaN == NaN)."""
+    """Dataclass equality that compares numpy fields by value (exact, NaN == NaN); fields marked
+    `compare=False` are left out, as a dataclass's own equality leaves them."""
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
             return NotImplemented
-        for name in self.__dataclass_fields__:  # type: ignore[attr-defined]
-            a, b = getattr(self, name), getattr(other, name)
+        for f in self.__dataclass_fields__.values():  # type: ignore[attr-defined]
+            if not f.compare:
+                continue
+            a, b = getattr(self, f.name), getattr(other, f.name)
             if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
                 if a is None or b is None or not np.array_equal(a, b, equal_nan=True):
                     return False

@@ -178,7 +178,8 @@ class Detection:
 
     BOP detections carry scene_id/im_id, and the image's name where the entry has a `file_name` (or
     `image`) field; box-CSV ones carry the image name as written (scene_id/im_id None). `rle` holds the undecoded mask, if any; `source` says where the entry came
-    from (file and entry/line) for error messages.
+    from (file and entry/line) for error messages, `index` its place in the file (0-based; None for
+    one made in code), which a pose made from it carries so that a user can find its detection.
     """
 
     scene_id: int | None
@@ -190,6 +191,7 @@ class Detection:
     image: str | None = None
     rle: dict | None = field(default=None, repr=False)
     source: tuple[Path | None, str] = field(default=(None, ""), repr=False, compare=False)
+    index: int | None = field(default=None, compare=False)
 
     @property
     def image_key(self) -> tuple[int, int] | str:
@@ -308,7 +310,7 @@ def _parse_bop_entry(path: Path, i: int, e: Any) -> Detection:
     image = e.get("file_name", e.get("image"))  # a detector run on a user's images may name them
     if image is not None and not (isinstance(image, str) and image.strip()):
         raise InputError(path, f"{where}: 'file_name' must be the image's file name, got {image!r}")
-    return Detection(scene_id, im_id, obj_id, bbox, score, time, None if image is None else Path(image).name, rle, (path, where))
+    return Detection(scene_id, im_id, obj_id, bbox, score, time, None if image is None else Path(image).name, rle, (path, where), i)
 
 
 def read_bop_detections(path: str | Path, text: str | None = None) -> list[Detection]:
@@ -379,7 +381,7 @@ def read_box_csv(path: str | Path, text: str | None = None) -> list[Detection]:
                 raise InputError(path, f"{where}: score {cells[col['score']]!r} is not a number") from None
             if not math.isfinite(score):
                 raise InputError(path, f"{where}: score must be finite")
-        out.append(Detection(None, None, obj_id, bbox, score, -1.0, image, None, (path, where)))
+        out.append(Detection(None, None, obj_id, bbox, score, -1.0, image, None, (path, where), len(out)))
     if not out:
         raise InputError(path, "file holds no detections")
     return out

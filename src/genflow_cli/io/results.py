@@ -15,7 +15,7 @@ writes a whole file in one piece; a run writes its CSV image by image through `s
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -31,7 +31,9 @@ RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 
 @dataclass(eq=False)
 class PoseEstimate(ArrayEq):
-    """One row of a BOP results CSV: R (3, 3) model-to-camera, t (3,) mm, time in s (-1 unknown)."""
+    """One row of a BOP results CSV: R (3, 3) model-to-camera, t (3,) mm, time in s (-1 unknown).
+    `detection`: the index in the detections file of the detection the pose was made from (None if
+    none), which the JSON results carry and the CSV, BOP's format, does not; equality leaves it out."""
 
     scene_id: int
     im_id: int
@@ -40,6 +42,7 @@ class PoseEstimate(ArrayEq):
     R: np.ndarray
     t: np.ndarray
     time: float = -1.0
+    detection: int | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         self.scene_id, self.im_id, self.obj_id = int(self.scene_id), int(self.im_id), int(self.obj_id)

@@ -4,14 +4,16 @@ Each image's rows are committed together: one write, flushed and synced, so a cr
 full disk never leaves part of an image behind as if it were whole (a failed write is cut back to the
 last whole image).
 
-- `ResultsWriter` (`estimate`, `refine`) makes a new file. The rows go to ``OUT.XXXX.partial``
+- `ResultsWriter` (`estimate`, `refine`, and `bop-csv --format json`) makes a new file, the BOP CSV
+  or, with another `layout` (`poses_json.JsonLayout`), JSON. The rows go to ``OUT.XXXX.partial``
   beside it, and only the finished run renames that onto OUT: an interrupted or failed run leaves
   the previous OUT as it was, and the images it did in the partial file.
 - `ResumableWriter` (`bop-csv`) grows one file over several runs. After each image's rows it appends
   ``scene_id im_id rows bytes`` to a journal beside the CSV (``OUT.journal``); a rerun trusts exactly
   the images the journal lists, cuts off whatever a crash left after them, and does the rest. The
   journal is also the run's lock (flock, released by the system however the process ends): a second
-  run on the same file is refused instead of interleaving its rows with the first one's.
+  run on the same file is refused instead of interleaving its rows with the first one's. It writes
+  the CSV only: its recovery reads the file back row by row.
 """
 
 from __future__ import annotations
@@ -33,11 +35,23 @@ HEADER = (RESULTS_HEADER + "\n").encode()
 JOURNAL_SUFFIX = ".journal"
 
 
-def _image_rows(rows: list[PoseEstimate], key: tuple[int, int]) -> bytes:
-    """The CSV bytes of one image's rows."""
+class CsvLayout:
+    """How a results file is laid out in bytes: the BOP CSV, its header, then each image's lines.
+    `first`: no row is in the file yet (a layout with separators between rows needs to know)."""
+
+    header = HEADER
+    footer = b""
+
+    def image(self, rows: list[PoseEstimate], first: bool) -> bytes:
+        return results_text(rows).encode()
+
+
+CSV = CsvLayout()
+
+
+def _check_image(rows: list[PoseEstimate], key: tuple[int, int]) -> None:
     if any((r.scene_id, r.im_id) != key for r in rows):
         raise ValueError(f"a commit holds the rows of image {key} only")
-    return results_text(rows).encode()
 
 
 def _open(path: Path, mode: str):
@@ -86,13 +100,14 @@ class _Appender:
 
 
 class ResultsWriter:
-    """A new results CSV, written image by image to a partial file and renamed onto `path` when
+    """A new results file, written image by image to a partial file and renamed onto `path` when
     the context manager's block ends without an exception; after one, the partial file stays if it
-    holds any image's rows, and `kept()` says where."""
+    holds any image's rows (closed by the layout's footer, so that it reads), and `kept()` says where."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, layout=CSV):
         self.path = Path(path)
-        self.images = 0
+        self.layout = layout
+        self.images = self.rows = 0
         self.done: set[tuple[int, int]] = set()  # a new file has none yet
         try:
             fd, partial = tempfile.mkstemp(dir=self.path.parent, prefix=f"{self.path.name}.", suffix=".partial")
@@ -102,7 +117,7 @@ class ResultsWriter:
         self.partial = Path(partial)
         self._out = _Appender(f, self.partial, 0)
         try:
-            self._out.append(HEADER, f"{self.path} is left as it was")
+            self._out.append(layout.header, f"{self.path} is left as it was")
         except InputError:
             self._out.close()
             self.partial.unlink()
@@ -110,8 +125,10 @@ class ResultsWriter:
 
     def commit(self, rows: list[PoseEstimate], key: tuple[int, int]) -> None:
         """Add one image's rows, all at once (none is fine)."""
-        self._out.append(_image_rows(rows, key), self.kept())
+        _check_image(rows, key)
+        self._out.append(self.layout.image(rows, first=self.rows == 0), self.kept())
         self.images += 1
+        self.rows += len(rows)
 
     def kept(self) -> str:
         """Where the work is if the run stops now."""
@@ -123,11 +140,20 @@ class ResultsWriter:
         return self
 
     def __exit__(self, exc_type, *_) -> None:
-        self._out.close()
         if exc_type is not None:
+            if self.images:
+                try:
+                    self._out.append(self.layout.footer, self.kept())
+                except InputError:
+                    pass  # the error that ended the run is the one to report
+            self._out.close()
             if self.images == 0:
                 self.partial.unlink(missing_ok=True)
             return
+        try:
+            self._out.append(self.layout.footer, self.kept())
+        finally:
+            self._out.close()
         try:
             os.chmod(self.partial, new_file_mode(self.path))
             os.replace(self.partial, self.path)
@@ -256,7 +282,8 @@ class ResumableWriter:
         """Add one image's rows, all at once (none is fine: the image is done too)."""
         why = f"the {self.images} images done before are kept in {self.path}; run the same command again to go on"
         before = self._csv.size
-        self._csv.append(_image_rows(rows, key), why)
+        _check_image(rows, key)
+        self._csv.append(CSV.image(rows, first=False), why)
         try:
             self._journal.append(f"{key[0]} {key[1]} {len(rows)} {self._csv.size}\n".encode(), why)
         except BaseException:  # the journal does not list the image, so the CSV must not hold it
