@@ -1,4 +1,5 @@
-"""What --help and -v look like to a user: flags without value hints, -v after the subcommand."""
+"""What --help, -v and -q look like to a user: flags without value hints, -v and -q after the
+subcommand, a quiet run silent, a run's time by stage at its end."""
 
 from __future__ import annotations
 
@@ -8,16 +9,18 @@ from pathlib import Path
 
 from typer.testing import CliRunner
 
-from genflow_cli.cli import app, verbose_first
+from cli_helpers import assert_one_line_error, genflow_here, small_world
+from genflow_cli.cli import app, group_flags_first
+from genflow_cli.io.results import read_results
 
 EX = Path(__file__).resolve().parents[1] / "examples" / "lmo"
 
 
 def test_verbose_after_the_subcommand_moves_in_front():
-    assert verbose_first(["render", "x.png", "-v"]) == ["-v", "render", "x.png"]
-    assert verbose_first(["render", "--verbose", "x.png"]) == ["--verbose", "render", "x.png"]
-    assert verbose_first(["-v", "render"]) == ["-v", "render"]
-    assert verbose_first(["render", "x.png"]) == ["render", "x.png"]
+    assert group_flags_first(["render", "x.png", "-v"]) == ["-v", "render", "x.png"]
+    assert group_flags_first(["render", "--verbose", "x.png"]) == ["--verbose", "render", "x.png"]
+    assert group_flags_first(["-v", "render"]) == ["-v", "render"]
+    assert group_flags_first(["render", "x.png"]) == ["render", "x.png"]
 
 
 def test_render_takes_verbose_after_its_arguments(tmp_path):
@@ -33,3 +36,32 @@ def test_boolean_options_show_as_flags():
     text = CliRunner().invoke(app, ["refine", "--help"], env={"COLUMNS": "200"}).output
     line = next(l for l in text.splitlines() if "--no-depth" in l)
     assert "<bool>" not in line and "ignore the dataset's depth" in line
+
+
+def test_quiet_goes_in_front_too_and_not_with_verbose():
+    assert group_flags_first(["refine", "x.png", "-q", "--out", "r.csv"]) == ["-q", "refine", "x.png", "--out", "r.csv"]
+    assert group_flags_first(["refine", "-q", "-v", "-q"]) == ["-q", "-v", "refine"]
+    assert_one_line_error(genflow_here("render", "x.png", "-q", "-v"), "-v or -q")
+
+
+def refine_args(w, out):
+    return ("refine", w["rgb"], "--meshes", w["models"], "--camera", w["camera"], "--init", w["init"], "--depth", w["depth"],
+            "--out", out, "--backend", "classical", "--iterations", "1", "--starts", "1")
+
+
+def test_quiet_run_prints_nothing(tmp_path):
+    w = small_world(tmp_path / "world")
+    done = subprocess.run([sys.executable, "-m", "genflow_cli", *map(str, refine_args(w, tmp_path / "r.csv")), "-q"],
+                          capture_output=True, text=True)
+    assert done.returncode == 0 and (done.stdout, done.stderr) == ("", "")
+    assert len(read_results(tmp_path / "r.csv")) == 1
+
+
+def test_a_run_ends_with_its_time_by_stage_and_verbose_adds_each_image(tmp_path):
+    w = small_world(tmp_path / "world")
+    done = genflow_here(*refine_args(w, tmp_path / "r.csv"), "-v")
+    assert done.returncode == 0, done.stderr
+    table = done.stderr[done.stderr.index("time by stage"):]
+    for row in ("refine.render", "refine.flow", "refine.pnp", "refine.depth", "refine.score", "other", "total", "100%"):
+        assert row in table, table
+    assert "scene 2 image 3 (000003.png): 1 objects, 1 poses" in done.stderr  # -v: the image's line

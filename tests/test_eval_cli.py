@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 from genflow_cli.eval import evaluate
 from genflow_cli.io.bop import BopDataset, read_scene_gt, read_scene_gt_info, targets_from_gt, write_targets
 from genflow_cli.io.results import read_results, write_results
-from cli_helpers import assert_one_line_error, genflow
+from cli_helpers import assert_one_line_error, genflow, genflow_here, small_world
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "lmo"
 
@@ -96,3 +96,37 @@ def test_bad_input_is_one_line(dataset, tmp_path):
     scene = tmp_path / "scene_lmo-test.csv"
     scene.write_text("\n".join(lines[:1] + [lines[1].replace("2,3,", "7,3,", 1)]) + "\n")
     assert_one_line_error(genflow("eval", scene, "--dataset", dataset), "scene 7")
+
+
+WARNING = "genflow: warning: results cover 1 of 3 target images; the others score 0; --only-present scores those images alone"
+
+
+def test_results_for_part_of_the_targets_warn_and_only_present_scores_them_alone(tmp_path):
+    w = small_world(tmp_path / "world")  # three target images; w["init"] is the ground truth of the first
+    part = genflow_here("eval", w["init"], "--dataset", w["bop"], "--json", tmp_path / "all.json")
+    assert part.returncode == 0, part.stderr
+    assert [line for line in part.stderr.splitlines() if "warning" in line] == [WARNING]
+    scores = json.loads((tmp_path / "all.json").read_text())
+    assert scores["ar"] == pytest.approx(1 / 3) and (scores["n_images"], scores["n_images_with_results"]) == (3, 1)
+
+    alone = genflow_here("eval", w["init"], "--dataset", w["bop"], "--only-present", "--json", tmp_path / "alone.json")
+    assert alone.returncode == 0 and "warning" not in alone.stderr, alone.stderr
+    scores = json.loads((tmp_path / "alone.json").read_text())
+    assert scores["ar"] == 1.0 and scores["n_images"] == 1 and scores["n_gt"] == 1
+
+    others = tmp_path / "others.json"
+    others.write_text(json.dumps([{"scene_id": 2, "im_id": i, "obj_id": 1, "inst_count": 1} for i in (4, 5)]))
+    assert_one_line_error(genflow_here("eval", w["init"], "--dataset", w["bop"], "--targets", others, "--only-present"),
+                          "init.csv", "none of the 2 target images")
+
+
+def test_vsd_is_scored_on_the_images_that_have_depth(tmp_path):
+    w = small_world(tmp_path / "world")
+    (w["bop"] / "test" / "000002" / "depth" / "000004.png").unlink()
+    done = genflow_here("eval", w["init"], "--dataset", w["bop"], "--json", tmp_path / "s.json")
+    assert done.returncode == 0, done.stderr
+    scores = json.loads((tmp_path / "s.json").read_text())
+    assert (scores["vsd_images"], scores["n_images"]) == (2, 3)
+    assert scores["ar_vsd"] == 0.5 and scores["ar_mssd"] == pytest.approx(1 / 3)  # image 3 of 3 and 5; of 3, 4 and 5
+    assert "AR_VSD on the 2 of 3 images with depth" in scores["ar_label"] and "not comparable" in scores["ar_label"]
+    assert "AR_VSD on the 2 of 3 images" in " ".join(done.stdout.split())

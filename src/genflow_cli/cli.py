@@ -23,7 +23,9 @@ from .device import DEVICE_HELP, resolve_device
 from .errors import InputError, Interrupted
 from .io.bop import BopDataset
 from .io.meshes import MeshLibrary
+from .io.poses_json import FORMAT, FORMAT_HELP, check_format
 from .pipeline import prepare_jobs
+from .terminal import note, set_quiet, stderr
 from .track import ITERATIONS as TRACK_ITERATIONS, LOST_CERTAINTY
 from .viz import draw_poses
 
@@ -51,7 +53,6 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-stderr = Console(stderr=True)
 
 
 def flag(default: bool, *names: str, **options):
@@ -68,14 +69,19 @@ def _version(value: bool) -> None:
 @app.callback()
 def _main(
     version: bool = flag(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
-    verbose: bool = flag(False, "--verbose", "-v", help="Log debug messages."),
+    verbose: bool = flag(False, "--verbose", "-v", help="Log debug messages, and a line per image of a run (its stages' seconds)."),
+    quiet: bool = flag(False, "--quiet", "-q", help="Print nothing but errors (no progress, timings or notes): for scripts."),
 ) -> None:
+    if verbose and quiet:
+        raise InputError(None, "give -v or -q, not both")
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO,
-        format="%(message)s",
-        handlers=[RichHandler(console=stderr, show_time=False, show_path=False, markup=False)],
+        format="%(message)s",  # a console of its own: -q silences the terminal's, never the errors
+        handlers=[RichHandler(console=Console(stderr=True), show_time=False, show_path=False, markup=False)],
     )
+    logging.getLogger("genflow").setLevel(logging.DEBUG if verbose else logging.ERROR if quiet else logging.INFO)
     logging.getLogger("PIL").setLevel(logging.INFO)  # its chunk-by-chunk debug lines are not ours
+    set_quiet(quiet)
 
 
 ImagesArg = typer.Argument(..., help="An image file, or a folder of images (png, jpg, tif).")
@@ -93,6 +99,7 @@ ScorerOpt = typer.Option(SCORER, "--scorer", help="Coarse scorer of the hypothes
 CoarseCheckpointOpt = typer.Option(None, "--coarse-checkpoint", help="Coarse-model checkpoint for --scorer learned (default: the shipped one).")
 CoarseSearchOpt = typer.Option(COARSE_SEARCH, "--coarse-search", help="Rounds of local search around the best distinct coarse hypotheses, 96 renders each (0: the paper's 2M = 208 only).")
 DeviceOpt = typer.Option("auto", "--device", help=DEVICE_HELP)
+FormatOpt = typer.Option(FORMAT, "--format", help=FORMAT_HELP)
 RefineInMaskOpt = flag(True, "--refine-in-mask/--refine-whole-crop", help="Where a detection has a mask, the refiner sees the image blanked outside it (default) or the whole crop.")
 
 
@@ -102,9 +109,10 @@ def estimate(
     meshes: Path = MeshesOpt,
     camera: Path = CameraOpt,
     detections: Path = typer.Option(..., "--detections", help="BOP/CNOS detection JSON, or a box CSV (image,obj_id,x,y,w,h,score)."),
-    out: Path = typer.Option(..., "--out", help="BOP results CSV to write."),
+    out: Path = typer.Option(..., "--out", help="Results file to write: a BOP results CSV (score in [0, 1]: the detection's score times the pose's fit), or JSON with --format json."),
+    fmt: str = FormatOpt,
     depth: Optional[Path] = typer.Option(None, "--depth", help="Folder of depth PNGs (same names as the images) for RGB-D."),
-    viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for overlays of the estimated poses."),
+    viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for a picture per image (each object: outline, box, axes, id, score) and, for several, an index.html."),
     hypotheses: int = HypothesesOpt,
     iterations: int = IterationsOpt,
     backend: str = BackendOpt,
@@ -122,11 +130,12 @@ def estimate(
     """
     from .pipeline import run_estimate
 
+    check_format(fmt)
     estimator = build_pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask, coarse_search, device)
     library = MeshLibrary(meshes, mesh_units)
     jobs = prepare_jobs(images, camera, detections, library, depth)
-    written = run_estimate([j for j in jobs if j.detections], library, estimator, out, viz)
-    typer.echo(f"wrote {out}: {written} of {sum(bool(j.detections) for j in jobs)} images with detections", err=True)
+    written = run_estimate([j for j in jobs if j.detections], library, estimator, out, viz, fmt=fmt)
+    note(f"wrote {out}: {written} of {sum(bool(j.detections) for j in jobs)} images with detections")
     if written < sum(bool(j.detections) for j in jobs):
         raise typer.Exit(1)
 
@@ -135,7 +144,8 @@ def estimate(
 def refine(
     images: Optional[Path] = typer.Argument(None, help="An image file or a folder of images (or use --dataset)."),
     init: Path = typer.Option(..., "--init", help="Initial poses as a BOP results CSV."),
-    out: Path = typer.Option(..., "--out", help="BOP results CSV of the refined poses (time = wall seconds per image)."),
+    out: Path = typer.Option(..., "--out", help="Results file of the refined poses: a BOP results CSV (score in [0, 1]: the final render's alignment, edges and, with depth, depth agreement; time = wall seconds per image), or JSON with --format json."),
+    fmt: str = FormatOpt,
     meshes: Optional[Path] = typer.Option(None, "--meshes", help="Folder of meshes (default with --dataset: its models/)."),
     camera: Optional[Path] = typer.Option(None, "--camera", help="camera.json or scene_camera.json (image-folder mode)."),
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="A BOP dataset folder instead of IMAGES."),
@@ -147,7 +157,7 @@ def refine(
     iterations: int = IterationsOpt,
     checkpoint: Optional[Path] = CheckpointOpt,
     starts: int = typer.Option(STARTS, "--starts", help="Refine each pose from this many starts around it (the pose, 15-degree turns about the camera axes, 40 mm shifts in depth) and keep the best fitting (1 = the pose alone; each start costs a refinement)."),
-    viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for per-image pictures: initial (red) and refined (green) contours."),
+    viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for a picture per image (each object: before filled, after outlined) and, for several, an index.html."),
     mesh_units: str = UnitsOpt,
     device: str = DeviceOpt,
 ) -> None:
@@ -161,6 +171,7 @@ def refine(
 
     if (images is None) == (dataset is None):
         raise InputError(None, "give either IMAGES (with --meshes and --camera) or --dataset")
+    check_format(fmt)
     refiner = make_refiner(backend, iterations, checkpoint, starts, resolve_device(device))
     if dataset is not None:
         bop = BopDataset(dataset, split)
@@ -173,8 +184,8 @@ def refine(
             raise InputError(None, "the oracle backend needs ground truth: use it with --dataset")
         library = MeshLibrary(meshes, mesh_units)
         jobs = prepare_refine_folder(images, camera, init, library, depth, detections)
-    written = run_refine(jobs, library, refiner, out, viz)
-    typer.echo(f"wrote {out}: {written} of {len(jobs)} images refined", err=True)
+    written = run_refine(jobs, library, refiner, out, viz, fmt=fmt)
+    note(f"wrote {out}: {written} of {len(jobs)} images refined")
     if written < len(jobs):
         raise typer.Exit(1)
 
@@ -183,7 +194,8 @@ def refine(
 def bop_csv(
     dataset_dir: Path = typer.Argument(..., help="A BOP dataset folder (camera.json, models/, test/...)."),
     detections: Path = typer.Option(..., "--detections", help="BOP/CNOS default-detection JSON."),
-    out_dir: Path = typer.Option(..., "--out-dir", help="Folder for METHOD_DATASET-SPLIT.csv."),
+    out_dir: Path = typer.Option(..., "--out-dir", help="Folder for METHOD_DATASET-SPLIT.csv (.json with --format json)."),
+    fmt: str = typer.Option(FORMAT, "--format", help=FORMAT_HELP + " The CSV resumes; a JSON file is written whole at the end, and a rerun onto it is refused."),
     split: str = typer.Option("test", "--split", help="Dataset split folder."),
     targets: Optional[Path] = typer.Option(None, "--targets", help="Targets file (default test_targets_bop19.json, or bop24 with --bop24)."),
     method: str = typer.Option("genflow", "--method", help="Method name in the file name (no underscores)."),
@@ -212,7 +224,8 @@ def bop_csv(
     from .pipeline import estimate_work, in_process, prepare_bop_jobs, run_jobs
 
     bop = BopDataset(dataset_dir.resolve() if ray else dataset_dir, split)  # the workers may not share our folder
-    name = results_filename(method, str(dataset_name or Path(dataset_dir).resolve().name), split)
+    check_format(fmt)
+    name = Path(results_filename(method, str(dataset_name or Path(dataset_dir).resolve().name), split)).with_suffix(f".{fmt}")
     options = dict(backend=backend, iterations=iterations, checkpoint=checkpoint, hypotheses=hypotheses, scorer=scorer,
                    coarse_checkpoint=coarse_checkpoint, refine_in_mask=refine_in_mask, coarse_search=coarse_search, device=device)
     library = MeshLibrary(bop.models_dir())
@@ -224,8 +237,8 @@ def bop_csv(
         results = in_process(estimate_work(build_pose_estimator(**options), library))
     jobs = prepare_bop_jobs(bop, detections, library, targets, bop24, use_depth=depth)
     out = out_dir / name
-    written = run_jobs(jobs, library, "estimate", results, out, resume=True)
-    typer.echo(f"wrote {out}: {written} of {len(jobs)} images", err=True)
+    written = run_jobs(jobs, library, "estimate", results, out, resume=True, fmt=fmt)
+    note(f"wrote {out}: {written} of {len(jobs)} images")
     if written < len(jobs):
         raise typer.Exit(1)
 
@@ -247,7 +260,7 @@ def render(
     Example: genflow render examples/lmo/rgb/000003.png --meshes examples/lmo/models --camera examples/lmo/camera.json --poses examples/lmo/poses_gt.csv --out overlay.png
     """
     path = draw_poses(image, MeshLibrary(meshes, mesh_units), camera, out, poses, im_id, obj_id, pose)
-    typer.echo(f"wrote {path}")
+    note(f"wrote {path}", err=False)
 
 
 @app.command("eval")
@@ -257,7 +270,8 @@ def eval_results(
     split: str = typer.Option("test", "--split", help="Dataset split folder."),
     targets: Optional[Path] = typer.Option(None, "--targets", help="Targets file (default: the dataset's test_targets_bop19.json)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the scores to this JSON file."),
-    no_vsd: bool = flag(False, "--no-vsd", help="Skip VSD (it renders twice per estimate); AR is then labelled mean(MSSD, MSPD)."),
+    no_vsd: bool = flag(False, "--no-vsd", help="Skip VSD (it renders twice per estimate); AR is then labelled mean(MSSD, MSPD). Without it VSD is scored on the images with depth, and the AR says on how many."),
+    only_present: bool = flag(False, "--only-present", help="Score only the target images the results have rows for (by default the others score 0, as in BOP, and a warning says so)."),
 ) -> None:
     """Score poses as the BOP toolkit does: VSD, MSSD, MSPD and AR (BOP'19), and BOP'24 mAP.
 
@@ -265,7 +279,7 @@ def eval_results(
     """
     from .eval.command import run_eval
 
-    run_eval(results, dataset, split, targets, json_out, vsd=not no_vsd)
+    run_eval(results, dataset, split, targets, json_out, vsd=not no_vsd, only_present=only_present)
 
 
 @app.command()
@@ -300,7 +314,7 @@ def synth(
     with Progress(console=stderr) as progress:
         task = progress.add_task("synth", total=scenes * images_per_scene)
         targets = generate_dataset(out_dir, objects, config, on_image=lambda: progress.advance(task))
-    typer.echo(f"wrote {out_dir} ({scenes * images_per_scene} images, {len(targets)} targets)")
+    note(f"wrote {out_dir} ({scenes * images_per_scene} images, {len(targets)} targets)", err=False)
 
 
 @app.command()
@@ -412,8 +426,8 @@ def track(
             write_atomic(image_names_path(out), json.dumps(names, indent=1) + "\n")
     elapsed = time.perf_counter() - started
     n = len({r.im_id for r in rows})
-    typer.echo(f"wrote {out}: {n} frames, {objects} object-frames ({lost} lost), {n / max(elapsed, 1e-9):.2f} frames/s, "
-               f"{elapsed / max(objects, 1):.3f} s per object and frame", err=True)
+    note(f"wrote {out}: {n} frames, {objects} object-frames ({lost} lost), {n / max(elapsed, 1e-9):.2f} frames/s, "
+         f"{elapsed / max(objects, 1):.3f} s per object and frame")
 
 
 train_app = typer.Typer(help="Train genflow's networks on synthetic data it makes itself.", no_args_is_help=True)
@@ -456,7 +470,7 @@ def train_refiner_command(
         raise InputError(start_from, "--from starts a new run; --resume goes on with one: give one of them")
     World.without(without)  # a bad feature name: one line before anything starts
     scores = train_refiner(out, config, resume=resume, device=device, console=stderr, start_from=start_from)
-    typer.echo(f"wrote {out}: " + "  ".join(f"{k} {v:.3f}" for k, v in scores.items()))
+    note(f"wrote {out}: " + "  ".join(f"{k} {v:.3f}" for k, v in scores.items()), err=False)
 
 
 @train_app.command("coarse")
@@ -496,17 +510,17 @@ def train_coarse_command(
                                checkpoint_every=checkpoint_every, max_minutes=max_minutes)
     World.without(without)  # a bad feature name: one line before anything starts
     scores = train_coarse(out, config, resume=resume, device=device, console=stderr, start_from=start_from)
-    typer.echo(f"wrote {out}: " + "  ".join(f"{k} {v:.3f}" for k, v in scores.items()))
+    note(f"wrote {out}: " + "  ".join(f"{k} {v:.3f}" for k, v in scores.items()), err=False)
 
 
-VERBOSE_FLAGS = ("-v", "--verbose")
+GROUP_FLAGS = ("-v", "--verbose", "-q", "--quiet")
 
 
-def verbose_first(args: list[str]) -> list[str]:
-    """`-v` where a user puts it: the flag belongs to the command group, so one given after the
-    subcommand (`genflow render ... -v`) is moved in front of it."""
-    later = [a for a in args[1:] if a in VERBOSE_FLAGS]
-    return later[:1] + [a for k, a in enumerate(args) if k == 0 or a not in VERBOSE_FLAGS] if later else args
+def group_flags_first(args: list[str]) -> list[str]:
+    """`-v` and `-q` where a user puts them: the flags belong to the command group, so those given
+    after the subcommand (`genflow render ... -v`) are moved in front of it."""
+    later = list(dict.fromkeys(a for a in args[1:] if a in GROUP_FLAGS))
+    return later + [a for k, a in enumerate(args) if k == 0 or a not in GROUP_FLAGS] if later else args
 
 
 def main() -> None:
@@ -514,7 +528,7 @@ def main() -> None:
     one line and exit code 2; Ctrl-C one line saying what was kept, and exit code 130 (128 + SIGINT),
     as shells report a command stopped by it."""
     try:
-        app(args=verbose_first(sys.argv[1:]))
+        app(args=group_flags_first(sys.argv[1:]))
     except InputError as exc:
         typer.echo(f"genflow: error: {exc}", err=True)
         sys.exit(EXIT_INPUT_ERROR)

@@ -23,8 +23,12 @@ from .io.detections import Detection, load_detections, match_images, usable_dete
 from .io.images import check_depth, check_image, list_images, read_depth, read_rgb
 from .io.meshes import MeshLibrary
 from .io.outputs import check_not_input, check_output_file, check_output_folder, write_atomic
+from .io.poses_json import FORMAT, JsonLayout
 from .io.results import PoseEstimate, read_result_rows
-from .io.streaming import ResultsWriter, ResumableWriter
+from .io.streaming import CSV, ResultsWriter, ResumableWriter
+from .terminal import quiet, stderr
+from .timing import stage, summary
+from .viz_index import index_path, write_run_index
 
 log = logging.getLogger("genflow")
 
@@ -47,6 +51,12 @@ class ImageJob:
     @property
     def K(self) -> np.ndarray:
         return self.camera.K
+
+    @property
+    def objects(self) -> int:
+        """What the job makes a pose for, the unit of a run's progress: its initial poses (refine),
+        else its detections (estimate)."""
+        return len(self.initial) or len(self.detections)
 
 
 def _im_id(path: Path) -> int | None:
@@ -334,8 +344,9 @@ def viz_path(viz: str | Path, job: ImageJob) -> Path:
     return Path(viz) / f"{job.scene_id:06d}_{job.im_id:06d}.png"
 
 
-def _check_outputs(jobs: list[ImageJob], meshes: MeshLibrary, out: Path, viz: str | Path | None) -> None:
-    """Before any work: the CSV and the pictures can be written, and none of them is an input."""
+def _check_outputs(jobs: list[ImageJob], meshes: MeshLibrary, out: Path, viz: str | Path | None, names: bool) -> None:
+    """Before any work: the results (with `names`, the image names beside them) and the pictures can
+    be written, and none of them is an input."""
     mesh_files = [*meshes.paths.values(), meshes.folder / "models_info.json", meshes.folder / "objects.json"]
     inputs = {
         "an input image": [j.path for j in jobs],
@@ -343,7 +354,7 @@ def _check_outputs(jobs: list[ImageJob], meshes: MeshLibrary, out: Path, viz: st
         "an input file": {p for j in jobs for p in j.sources} | set(mesh_files),
     }
     check_output_file(out, inputs)
-    if _unnumbered(jobs):
+    if names:
         check_output_file(image_names_path(out), inputs)
     if viz is not None:
         if Path(viz).resolve() == out.resolve():
@@ -351,6 +362,7 @@ def _check_outputs(jobs: list[ImageJob], meshes: MeshLibrary, out: Path, viz: st
         check_output_folder(viz)
         for job in jobs:
             check_not_input(viz_path(viz, job), inputs)
+        check_not_input(index_path(viz), inputs)
 
 
 def _pose_problem(row: PoseEstimate) -> str | None:
@@ -366,7 +378,7 @@ def process_job(job: ImageJob, work) -> list[PoseEstimate]:
     run, every pose checked, and time set to the image's wall seconds. Raises if any of it fails."""
     import time
 
-    start = time.perf_counter()
+    start, before = time.perf_counter(), dict(stage.seconds)
     image = read_rgb(job.path)
     depth = None if job.depth_path is None else read_depth(job.depth_path, job.camera.depth_scale)
     rows = work(job, image, depth)
@@ -375,6 +387,9 @@ def process_job(job: ImageJob, work) -> list[PoseEstimate]:
         if problem is not None:
             raise ValueError(f"the pose of obj_id {row.obj_id} came out wrong ({problem})")
     seconds = time.perf_counter() - start
+    spent = ", ".join(f"{name} {s:.2f}" for name, s in sorted(stage.since(before).items()))
+    log.debug("scene %d image %d (%s): %d objects, %d poses, %.2f s (%s)", job.scene_id, job.im_id, job.path.name,
+              job.objects, len(rows), seconds, spent or "no stage")
     return [replace(row, time=seconds) for row in rows]
 
 
@@ -391,40 +406,73 @@ def in_process(work):
     return results
 
 
+def _writer(out: Path, jobs: list[ImageJob], resume: bool, fmt: str):
+    """The results file's writer. `resume` (bop-csv): a rerun goes on where the last one stopped,
+    which the CSV's journal allows; a JSON file is written whole at the end instead, so a second run
+    is refused rather than silently redoing (and replacing) a finished one."""
+    if fmt == "json":
+        if resume and out.exists():
+            raise InputError(out, "exists, and --format json does not resume (the CSV does): move it away to run again, "
+                                  "or use --format csv")
+        return ResultsWriter(out, JsonLayout({(j.scene_id, j.im_id): j.path.name for j in jobs}))
+    return ResumableWriter(out) if resume else ResultsWriter(out, CSV)
+
+
+def _progress(label: str):
+    """A progress bar by object (detection or pose), with the stage at work, elapsed time and ETA;
+    gone when the run ends (the time by stage follows), and never on stderr that is not a terminal,
+    where it would be a line among the errors."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    return Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TextColumn("objects"), TimeElapsedColumn(),
+                    TextColumn("ETA"), TimeRemainingColumn(), TextColumn("{task.fields[now]}"), console=stderr, transient=True)
+
+
 def run_jobs(jobs: list[ImageJob], meshes: MeshLibrary, label: str, results, out: str | Path, resume: bool = False,
-             viz: str | Path | None = None) -> int:
+             viz: str | Path | None = None, fmt: str = FORMAT) -> int:
     """Write the rows that `results(jobs) -> iterator of (job, rows or the exception it raised)`
     makes for the jobs (`in_process(work)` here, `cluster.on_ray(...)` on a Ray cluster, in any
     order), committing each image's rows as soon as they come. One image that failed is reported and
-    skipped; with `resume`, images that the CSV already holds are not asked for. Ctrl-C stops the
-    run with the images done kept (the KeyboardInterrupt says where). Returns the number of images
-    written."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    skipped; with `resume`, images that the CSV already holds are not asked for. The rows go out in
+    `fmt` (csv or json). Ctrl-C stops the run with the images done kept (the KeyboardInterrupt says
+    where). The progress bar counts objects and names the stage at work (of work done in this
+    process); the end is a table of the time by stage. Returns the number of images written."""
+    import time
 
     out = Path(out)
-    _check_outputs(jobs, meshes, out, viz)
-    if _unnumbered(jobs):
-        names = [{"scene_id": j.scene_id, "im_id": j.im_id, "file_name": j.path.name} for j in jobs]
-        write_atomic(image_names_path(out), json.dumps(names, indent=1) + "\n")
-    with ResumableWriter(out) if resume else ResultsWriter(out) as writer, Progress(
-        TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-        TextColumn("{task.fields[last]}"), transient=False,
-    ) as progress:
+    names = fmt == "csv" and _unnumbered(jobs)  # JSON records carry their file's name
+    _check_outputs(jobs, meshes, out, viz, names)
+    if names:
+        listing = [{"scene_id": j.scene_id, "im_id": j.im_id, "file_name": j.path.name} for j in jobs]
+        write_atomic(image_names_path(out), json.dumps(listing, indent=1) + "\n")
+    clock, started = dict(stage.seconds), time.perf_counter()
+    with _writer(out, jobs, resume, fmt) as writer, _progress(label) as progress:
         todo = [job for job in jobs if (job.scene_id, job.im_id) not in writer.done]
         written = len(jobs) - len(todo)
-        task = progress.add_task(label, total=len(jobs), completed=written, last="")
+        total = sum(j.objects for j in jobs)
+        task = progress.add_task(label, total=total, completed=total - sum(j.objects for j in todo), now="")
+        stage.on_enter = lambda name: progress.update(task, now=name)
+        drawn = []  # (job, rows) of the images written: the index page of the pictures lists them
         try:
             for job, rows in results(todo):
-                progress.advance(task)
+                progress.advance(task, job.objects)
                 if isinstance(rows, Exception):
                     log.error("scene %d image %d (%s) skipped: %s", job.scene_id, job.im_id, job.path.name, rows)
                     continue
                 writer.commit(rows, (job.scene_id, job.im_id))
+                drawn.append((job, rows))
                 written += 1
                 if rows:
-                    progress.update(task, last=f"{rows[0].time:.2f} s/image")
+                    progress.update(task, now=f"{rows[0].time:.1f} s/image")
         except KeyboardInterrupt:
             raise KeyboardInterrupt(writer.kept()) from None
+        finally:
+            stage.on_enter = None
+    spent = stage.since(clock)
+    if spent and not quiet():
+        stderr.print(summary(spent, time.perf_counter() - started))
+    if viz is not None:
+        write_run_index(viz, f"genflow {label}", [(viz_path(viz, j), j.path.name, rows) for j, rows in drawn], meshes.names)
     return written
 
 
@@ -440,12 +488,13 @@ def detection_masks(job: ImageJob, models, poses: np.ndarray, image_shape: tuple
     return masks
 
 
-def run_refine(jobs: list[ImageJob], meshes: MeshLibrary, refiner, out: str | Path, viz: str | Path | None = None) -> int:
+def run_refine(jobs: list[ImageJob], meshes: MeshLibrary, refiner, out: str | Path, viz: str | Path | None = None,
+               fmt: str = FORMAT) -> int:
     """Refine every job's poses, each within its detection's mask where the job has detections; with
-    `viz`, a picture of initial and refined contours per image. The score written is the refiner's
+    `viz`, a picture of the initial and the refined poses per image. The score written is the refiner's
     alignment score clipped to [0, 1] as the CSV's scores are: with depth the score falls below 0
     where the sensor contradicts a pose more than it confirms it, and such a pose has no support."""
-    from .viz import draw_refinement
+    from .viz import Label, draw_refinement
 
     def work(job: ImageJob, image: np.ndarray, depth: np.ndarray | None) -> list[PoseEstimate]:
         models = [meshes.get(e.obj_id) for e in job.initial]
@@ -457,41 +506,47 @@ def run_refine(jobs: list[ImageJob], meshes: MeshLibrary, refiner, out: str | Pa
             truth = np.stack(job.truth)
         masks = detection_masks(job, models, poses, image.shape[:2]) if job.detections else None
         result = refiner.refine(image, job.K, models, poses, depth, truth, masks=masks)
-        if viz is not None:
-            draw_refinement(image, job.K, models, poses, result.poses, viz_path(viz, job))
-        return [PoseEstimate(e.scene_id, e.im_id, e.obj_id, float(np.clip(score, 0, 1)), pose[:3, :3], pose[:3, 3])
+        rows = [PoseEstimate(e.scene_id, e.im_id, e.obj_id, float(np.clip(score, 0, 1)), pose[:3, :3], pose[:3, 3])
                 for e, pose, score in zip(job.initial, result.poses, result.scores)]
+        if viz is not None:
+            labels = [Label(r.obj_id, r.score, meshes.names.get(r.obj_id)) for r in rows]
+            draw_refinement(image, job.K, models, poses, result.poses, viz_path(viz, job), labels)
+        return rows
 
-    return run_jobs(jobs, meshes, "refine", in_process(work), out, viz=viz)
+    return run_jobs(jobs, meshes, "refine", in_process(work), out, viz=viz, fmt=fmt)
 
 
-def keep_top_instances(rows: list[PoseEstimate], inst_counts: dict[int, int]) -> list[PoseEstimate]:
-    """BOP'19: per object, the inst_count best-scored estimates of an image (objects not targeted: none)."""
+def keep_top_instances(rows: list[PoseEstimate], inst_counts: dict[int, int]) -> list[int]:
+    """BOP'19: per object, the indices of the inst_count best-scored estimates of an image (objects
+    not targeted: none)."""
     kept = []
     for obj_id, count in inst_counts.items():
-        mine = sorted((r for r in rows if r.obj_id == obj_id), key=lambda r: -r.score)
+        mine = sorted((i for i, r in enumerate(rows) if r.obj_id == obj_id), key=lambda i: -rows[i].score)
         kept += mine[:count]
     return kept
 
 
 def estimate_work(estimator, meshes: MeshLibrary, viz: str | Path | None = None):
-    """`work` for `run_jobs`: a pose per detection of a job; jobs with `inst_counts` keep only that
-    many per object."""
-    from .viz import draw_estimates
+    """`work` for `run_jobs`: a pose per detection of a job, carrying the index of its detection in
+    the detections file; jobs with `inst_counts` keep only that many per object."""
+    from .viz import Label, draw_estimates
 
     def work(job: ImageJob, image: np.ndarray, depth: np.ndarray | None) -> list[PoseEstimate]:
         found = estimator.estimate(image, job.K, job.detections, meshes, depth)
-        rows = [PoseEstimate(job.scene_id, job.im_id, f.detection.obj_id, f.score, f.pose[:3, :3], f.pose[:3, 3]) for f in found]
+        rows = [PoseEstimate(job.scene_id, job.im_id, f.detection.obj_id, f.score, f.pose[:3, :3], f.pose[:3, 3],
+                             detection=f.detection.index) for f in found]
         if job.inst_counts is not None:
-            rows = keep_top_instances(rows, job.inst_counts)
+            kept = keep_top_instances(rows, job.inst_counts)
+            rows, found = [rows[i] for i in kept], [found[i] for i in kept]
         if viz is not None:
-            draw_estimates(image, job.K, [meshes.get(r.obj_id) for r in rows], [r.pose for r in rows], viz_path(viz, job))
+            labels = [Label(r.obj_id, r.score, meshes.names.get(r.obj_id), f.detection.bbox) for r, f in zip(rows, found)]
+            draw_estimates(image, job.K, [meshes.get(r.obj_id) for r in rows], [r.pose for r in rows], viz_path(viz, job), labels)
         return rows
 
     return work
 
 
 def run_estimate(jobs: list[ImageJob], meshes: MeshLibrary, estimator, out: str | Path, viz: str | Path | None = None,
-                 resume: bool = False) -> int:
+                 resume: bool = False, fmt: str = FORMAT) -> int:
     """Estimate the poses of every job here, one image after the other."""
-    return run_jobs(jobs, meshes, "estimate", in_process(estimate_work(estimator, meshes, viz)), out, resume, viz)
+    return run_jobs(jobs, meshes, "estimate", in_process(estimate_work(estimator, meshes, viz)), out, resume, viz, fmt)
