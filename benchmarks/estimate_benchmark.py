@@ -9,6 +9,8 @@ seconds per image, for each --hypotheses value asked for.
     .venv/bin/python benchmarks/estimate_benchmark.py --masks
     .venv/bin/python benchmarks/estimate_benchmark.py --masks --coarse-search 0   # the paper's 2M hypotheses only
     .venv/bin/python benchmarks/estimate_benchmark.py --masks --mask-margin 4   # a sloppier detector's masks
+    .venv/bin/python benchmarks/estimate_benchmark.py --masks --rough-masks   # boundaries 1-3 px off, rough (SAM/CNOS-like)
+    .venv/bin/python benchmarks/estimate_benchmark.py --images 8   # boxes only, the first 8 target images
     .venv/bin/python benchmarks/estimate_benchmark.py --masks --refine-whole-crop   # the refiner ignores the masks
     .venv/bin/python benchmarks/estimate_benchmark.py --masks --hypotheses 1 10 --backend classical
     .venv/bin/python benchmarks/estimate_benchmark.py --masks --scorer learned --coarse-checkpoint out/coarse.pt
@@ -46,10 +48,45 @@ def detector_mask(mask: np.ndarray, margin: int) -> np.ndarray:
     return (cv2.dilate if margin > 0 else cv2.erode)(mask.astype(np.uint8), kernel) > 0
 
 
-def write_gt_detections(dataset: BopDataset, out: Path, with_masks: bool, margin: int = 0) -> int:
+ROUGH_PX = 3.0  # --rough-masks: the boundary moves in and out by up to this many pixels
+ROUGH_SCALE_PX = 3.0  # along the boundary the offset changes over about this many pixels
+
+
+def rough_mask(mask: np.ndarray, rng: np.random.Generator, amplitude: float = ROUGH_PX) -> np.ndarray:
+    """A SAM/CNOS-like mask: `mask` with its boundary moved in or out by a smooth random offset of
+    up to `amplitude` pixels (most of it 1-3 px at the default), plus up to half a pixel of
+    per-pixel jitter, so that the edge is rough; seeded by `rng`."""
+    mask = np.asarray(mask, bool)
+    if not mask.any():
+        return mask
+    u8 = mask.astype(np.uint8)
+    signed = cv2.distanceTransform(u8, cv2.DIST_L2, 5) - cv2.distanceTransform(1 - u8, cv2.DIST_L2, 5)
+    field = cv2.GaussianBlur(rng.standard_normal(mask.shape).astype(np.float32), (0, 0), ROUGH_SCALE_PX)
+    offset = amplitude * np.tanh(field / max(float(field.std()), 1e-6))
+    jitter = rng.uniform(-0.5, 0.5, mask.shape)
+    return signed + offset + jitter > 0
+
+
+def target_images(dataset: BopDataset, images: int | None = None) -> set[tuple[int, int]]:
+    """(scene_id, im_id) of the dataset's target images, the first `images` of them if given."""
+    return set(sorted({(t.scene_id, t.im_id) for t in dataset.targets()})[:images])
+
+
+def write_gt_detections(dataset: BopDataset, out: Path, with_masks: bool, margin: int = 0, rough: bool = False,
+                        seed: int = 0, images: int | None = None) -> int:
+    """A detection per BOP'19 target instance from the ground truth: its visible box or, with
+    `with_masks`, its visible mask grown by `margin` px (shrunk if negative) and, with `rough`, given
+    a rough boundary (`rough_mask`, drawn from `seed`), the box the mask's extent. `images`: only
+    the first that many target images (bop-csv then runs on those alone)."""
     found = []
+    rng = np.random.default_rng(seed)
+    keep = target_images(dataset, images)
     for scene_id, im_id, _, _, g, box, mask in detections(dataset, MeshLibrary(dataset.models_dir()), with_masks):
+        if (scene_id, im_id) not in keep:
+            continue
         mask = None if mask is None else detector_mask(mask, margin)
+        if mask is not None and rough:
+            mask = rough_mask(mask, rng)
         if mask is not None and mask.any():  # (a shrunk sliver may be empty: the box alone then)
             found.append(Detection.from_mask(mask, g.obj_id, scene_id, im_id))
         else:
@@ -63,6 +100,9 @@ def main() -> None:
     parser.add_argument("--dataset", type=Path, default=LMO_DEV)
     parser.add_argument("--masks", action="store_true", help="give the detections visible masks")
     parser.add_argument("--mask-margin", type=int, default=0, help="grow the masks by this many pixels (shrink if negative), as a worse detector")
+    parser.add_argument("--rough-masks", action="store_true", help="with --masks: give the masks a rough boundary, 1-3 px off (rough_mask)")
+    parser.add_argument("--mask-seed", type=int, default=0, help="seed of --rough-masks")
+    parser.add_argument("--images", type=int, default=None, help="only the first N target images (a quicker, noisier figure)")
     parser.add_argument("--hypotheses", type=int, nargs="+", default=[10])
     parser.add_argument("--backend", default="genflow")
     parser.add_argument("--checkpoint", type=Path, default=None, help="GenFlow checkpoint (default: the shipped one)")
@@ -75,15 +115,19 @@ def main() -> None:
     args = parser.parse_args()
     dataset = BopDataset(args.dataset)
     args.out.mkdir(parents=True, exist_ok=True)
-    dets = args.out / f"gt_detections{f'_masks{args.mask_margin:+d}' if args.masks else ''}.json"
-    n = write_gt_detections(dataset, dets, args.masks, args.mask_margin)
-    table = Table(title=f"genflow bop-csv on {args.dataset.name}, {n} detections from GT boxes{f' and masks (grown {args.mask_margin:+d} px)' if args.masks else ''}, "
+    tag = f"_masks{args.mask_margin:+d}{f'_rough{args.mask_seed}' if args.rough_masks else ''}" if args.masks else ""
+    tag += "" if args.images is None else f"_first{args.images}"
+    dets = args.out / f"gt_detections{tag}.json"
+    n = write_gt_detections(dataset, dets, args.masks, args.mask_margin, args.rough_masks, args.mask_seed, args.images)
+    rough = ", rough" if args.rough_masks else ""
+    subset = "" if args.images is None else f" (first {args.images} images)"
+    table = Table(title=f"genflow bop-csv on {args.dataset.name}{subset}, {n} detections from GT boxes{f' and masks (grown {args.mask_margin:+d} px{rough})' if args.masks else ''}, "
                         f"refiner sees {'the whole crop' if args.refine_whole_crop else 'the masked crop'}, backend {args.backend}, scorer {args.scorer}, "
                         f"coarse search {args.coarse_search} rounds ({cpu_model()}, {datetime.date.today()})")
     for col in ("hypotheses", "AR_MSSD", "AR_MSPD", "AR_VSD", "AR", "s/image"):
         table.add_column(col, justify="right")
     for hyps in args.hypotheses:
-        out_dir = args.out / f"h{hyps}{f'_masks{args.mask_margin:+d}' if args.masks else ''}{'_whole' if args.refine_whole_crop else ''}_{args.backend}_{args.scorer}_s{args.coarse_search}"
+        out_dir = args.out / f"h{hyps}{tag}{'_whole' if args.refine_whole_crop else ''}_{args.backend}_{args.scorer}_s{args.coarse_search}"
         csv = out_dir / "genflow_bench-test.csv"
         if csv.exists():
             csv.unlink()
@@ -94,7 +138,8 @@ def main() -> None:
             cmd += [] if value is None else [flag, str(value)]
         subprocess.run(cmd, check=True)
         results = read_results(csv)
-        report = evaluate(results, dataset, dataset.targets())
+        keep = target_images(dataset, args.images)
+        report = evaluate(results, dataset, [t for t in dataset.targets() if (t.scene_id, t.im_id) in keep])
         fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
         seconds = sum({(r.scene_id, r.im_id): r.time for r in results}.values()) / len({(r.scene_id, r.im_id) for r in results})
         table.add_row(str(hyps), fmt(report.ar_mssd), fmt(report.ar_mspd), fmt(report.ar_vsd), fmt(report.ar), f"{seconds:.1f}")

@@ -8,11 +8,12 @@ ADD(-S) < 0.1 d recall, median rotation and translation errors, and seconds per 
     .venv/bin/python benchmarks/refine_benchmark.py                       # lmo-dev, RGB
     .venv/bin/python benchmarks/refine_benchmark.py --dataset out/synth   # a `genflow synth` set, RGB-D
     .venv/bin/python benchmarks/refine_benchmark.py --backends genflow --no-depth --masks   # within GT visible masks
+    .venv/bin/python benchmarks/refine_benchmark.py --backends genflow --no-depth --masks --rough-masks   # SAM/CNOS-like masks
     .venv/bin/python benchmarks/refine_benchmark.py --backends genflow --no-depth --starts 1  # one start per pose
 
 With --masks, `genflow refine` also gets a detection file of every target's visible mask (as
-estimate_benchmark makes it; --mask-margin grows them, as a sloppier detector's) and refines each
-pose within its mask.
+estimate_benchmark makes it; --mask-margin grows them, as a sloppier detector's; --rough-masks gives
+them a rough boundary 1-3 px off, as SAM-based detectors' are) and refines each pose within its mask.
 """
 
 from __future__ import annotations
@@ -93,6 +94,8 @@ def main() -> None:
     parser.add_argument("--starts", type=int, default=None, help="`genflow refine --starts` (default: refine's own)")
     parser.add_argument("--masks", action="store_true", help="refine within the targets' GT visible masks (`refine --detections`)")
     parser.add_argument("--mask-margin", type=int, default=0, help="with --masks: grow them by this many pixels (shrink if negative)")
+    parser.add_argument("--rough-masks", action="store_true", help="with --masks: a rough boundary, 1-3 px off (estimate_benchmark.rough_mask)")
+    parser.add_argument("--mask-seed", type=int, default=0, help="seed of --rough-masks")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "refine_benchmark")
     args = parser.parse_args()
 
@@ -103,8 +106,8 @@ def main() -> None:
     files = {"initial": init}
     masks = []
     if args.masks:
-        detections = args.out / f"gt_masks{args.mask_margin:+d}.json"
-        write_gt_detections(dataset, detections, with_masks=True, margin=args.mask_margin)
+        detections = args.out / f"gt_masks{args.mask_margin:+d}{f'_rough{args.mask_seed}' if args.rough_masks else ''}.json"
+        write_gt_detections(dataset, detections, with_masks=True, margin=args.mask_margin, rough=args.rough_masks, seed=args.mask_seed)
         masks = ["--detections", str(detections)]
     for backend in args.backends:
         out = args.out / f"{backend}.csv"
@@ -117,7 +120,7 @@ def main() -> None:
         subprocess.run(command + masks + (["--no-depth"] if args.no_depth else []), check=True)
         files[backend] = out
 
-    within = f", within GT visible masks grown {args.mask_margin:+d} px" if args.masks else ""
+    within = f", within GT visible masks grown {args.mask_margin:+d} px{', rough' if args.rough_masks else ''}" if args.masks else ""
     table = Table(title=f"Refinement from the paper's noise: {args.dataset.name} ({'RGB' if args.no_depth else 'RGB-D where depth exists'}{within})")
     for column in ("poses", "AR_VSD", "AR_MSSD", "AR_MSPD", "ADD(-S)<0.1d", "median rot (deg)", "median t (mm)", "s/object"):
         table.add_column(column, justify="right")
