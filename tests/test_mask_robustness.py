@@ -56,3 +56,36 @@ def test_detector_mask_grows_and_shrinks_by_the_margin():
     assert np.median(boundary_offsets(detector_mask(mask, 3))) == pytest.approx(3, abs=0.5)
     assert np.median(boundary_offsets(detector_mask(mask, -3))) == pytest.approx(-3, abs=0.5)
     assert detector_mask(mask, 0) is mask
+
+
+@pytest.mark.xfail(strict=True, reason="issue 24 item 1, open: the refiner's depth follows the mask edge "
+                   "(examples/lmo from the truth, masks grown 3 px: median |dz| 37 mm on 2026-12-18)")
+def test_the_depth_does_not_follow_a_mask_edge_3_px_off():
+    """Refined from the true poses within the GT masks grown and shrunk by 3 px, the objects of
+    examples/lmo stay within 15 mm of the truth in depth (median): the mask's edge alone must not set
+    the depth. Within the exact masks the median is about 6 mm (2026-12-18)."""
+    from genflow_cli.io.bop import read_camera, read_scene_gt
+    from genflow_cli.io.images import read_rgb
+    from genflow_cli.io.meshes import MeshLibrary
+    from genflow_cli.refine.refiner import make_refiner
+    from genflow_cli.render import get_renderer
+
+    camera = read_camera(EXAMPLE / "camera.json")
+    gt = read_scene_gt(EXAMPLE / "scene_gt.json")[3]
+    meshes = MeshLibrary(EXAMPLE / "models")
+    models = [meshes.get(g.obj_id) for g in gt]
+    truth = []
+    for g in gt:
+        u, _, vt = np.linalg.svd(g.pose[:3, :3])
+        pose = g.pose.copy()
+        pose[:3, :3] = u @ vt
+        truth.append(pose)
+    truth = np.stack(truth)
+    image = read_rgb(EXAMPLE / "rgb" / "000003.png")
+    instance = get_renderer().render_scene(models, truth, camera.K, image.shape[1], image.shape[0]).instance
+    masks = [detector_mask(instance == i, margin) for margin in (3, -3) for i in range(len(gt))]
+    keep = [i for i, m in enumerate(masks) if m.any()]
+    refiner = make_refiner("genflow", iterations=3)
+    both = np.concatenate([truth, truth])[keep]
+    result = refiner.refine(image, camera.K, [(models + models)[i] for i in keep], both.copy(), masks=[masks[i] for i in keep])
+    assert np.median(np.abs(result.poses[:, 2, 3] - both[:, 2, 3])) < 15.0
