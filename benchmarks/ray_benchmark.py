@@ -2,9 +2,10 @@
 
 1. The same images (the first --images target images of the dataset, GT boxes and visible masks as
    `estimate_benchmark.py --masks` makes them) through `genflow bop-csv` twice, one run after the
-   other: serially with one torch thread, then with `--ray --ray-workers W` (a local Ray started by
+   other: serially with one thread (torch's and Mesa llvmpipe's), then with `--ray --ray-workers W` (a local Ray started by
    the run, one thread per worker). Wall seconds of each whole command (Ray's start included), their
-   ratio, and whether every pose is identical.
+   ratio, and whether every pose is identical; and, as the ceiling of any scale-out on the machine,
+   two serial runs at once, each on half the images, without Ray.
 2. The driver alone: --driver-images jobs whose work returns no pose at once, through `cluster.on_ray`
    and a results writer as `run_jobs` uses them; the driver's CPU seconds and wall seconds per image
    and the time it spends writing (each image's rows synced to disk) are what it costs to hand out an
@@ -39,13 +40,13 @@ from genflow_cli.io.results import read_results
 from machine import cpu_model
 
 ROOT = Path(__file__).resolve().parents[1]
-ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "LP_NUM_THREADS": "1"}  # torch's and Mesa llvmpipe's threads
 
 
 def bop_csv(dataset: Path, detections: Path, targets: Path, out: Path, *extra: str) -> float:
     """Wall seconds of one `genflow bop-csv` command."""
     command = [str(ROOT / ".venv" / "bin" / "genflow"), "bop-csv", str(dataset), "--detections", str(detections),
-               "--targets", str(targets), "--out-dir", str(out), *extra]
+               "--targets", str(targets), "--out-dir", str(out), "--dataset-name", "bench", *extra]
     start = time.perf_counter()
     result = subprocess.run(command, capture_output=True, text=True, env={**os.environ, **ONE_THREAD})
     if result.returncode != 0:
@@ -53,9 +54,23 @@ def bop_csv(dataset: Path, detections: Path, targets: Path, out: Path, *extra: s
     return time.perf_counter() - start
 
 
-def first_targets(dataset: BopDataset, images: int, out: Path) -> Path:
-    """A targets file with the first `images` target images of the dataset."""
-    keep = sorted({(t.scene_id, t.im_id) for t in dataset.targets()})[:images]
+def bop_csv_pair(dataset: Path, detections: Path, halves: tuple[Path, Path], out: Path) -> float:
+    """Wall seconds of two serial `genflow bop-csv` commands at once, one per half of the images:
+    what the machine gives two processes without Ray, the ceiling of any scale-out here."""
+    start = time.perf_counter()
+    commands = [[str(ROOT / ".venv" / "bin" / "genflow"), "bop-csv", str(dataset), "--detections", str(detections),
+                 "--targets", str(half), "--out-dir", str(out / half.stem), "--dataset-name", "bench"] for half in halves]
+    running = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env={**os.environ, **ONE_THREAD})
+               for c in commands]
+    for command, process in zip(commands, running):
+        if process.wait() != 0:
+            sys.exit(f"{' '.join(command)} failed:\n{process.stderr.read()[-2000:]}")
+    return time.perf_counter() - start
+
+
+def first_targets(dataset: BopDataset, images: int, out: Path, part: slice = slice(None)) -> Path:
+    """A targets file with the first `images` target images of the dataset (`part` of them)."""
+    keep = sorted({(t.scene_id, t.im_id) for t in dataset.targets()})[:images][part]
     rows = [{"scene_id": t.scene_id, "im_id": t.im_id, "obj_id": t.obj_id, "inst_count": t.inst_count or 1}
             for t in dataset.targets() if (t.scene_id, t.im_id) in keep]
     out.write_text(json.dumps(rows))
@@ -111,14 +126,20 @@ def main() -> None:
     detections = args.out / "gt_detections_masks.json"
     write_gt_detections(dataset, detections, with_masks=True)
     targets = first_targets(dataset, args.images, args.out / "targets.json")
-    name = f"genflow_{args.dataset.resolve().name}-test.csv"
+    name = "genflow_bench-test.csv"
 
     runs = {}
     for label, extra in (("serial, 1 thread", ()), (f"--ray, {args.workers} workers of 1 thread", ("--ray", "--ray-workers", str(args.workers)))):
         out = Path(tempfile.mkdtemp(dir=args.out))
         wall = bop_csv(args.dataset, detections, targets, out, *extra)
         runs[label] = (wall, read_results(out / name))
-    (serial_wall, serial_rows), (ray_wall, ray_rows) = runs.values()
+    halves = (first_targets(dataset, args.images, args.out / "first_half.json", slice(0, args.images // 2)),
+              first_targets(dataset, args.images, args.out / "second_half.json", slice(args.images // 2, None)))
+    pair_out = Path(tempfile.mkdtemp(dir=args.out))
+    pair_wall = bop_csv_pair(args.dataset, detections, halves, pair_out)
+    runs["2 serial runs at once, half the images each (no Ray)"] = (
+        pair_wall, [r for half in halves for r in read_results(pair_out / half.stem / name)])
+    (serial_wall, serial_rows), (ray_wall, ray_rows), _ = runs.values()
     key = lambda rows: {(r.scene_id, r.im_id, r.obj_id): (r.score, r.R.tobytes(), r.t.tobytes()) for r in rows}
     identical = key(serial_rows) == key(ray_rows)
     images = len({(r.scene_id, r.im_id) for r in serial_rows})

@@ -43,9 +43,14 @@ class PoseWorker:
     """One worker's state: the work function that `build()` makes, built once, for every image it gets."""
 
     def __init__(self, build, threads: int):
+        import os
+
         import torch
 
         torch.set_num_threads(threads)
+        # Mesa's software renderer starts a thread per core of the node for each GL context: N
+        # workers on one node would run N times as many render threads as it has cores
+        os.environ.setdefault("LP_NUM_THREADS", str(threads))
         self.work, self.problem = None, None
         try:
             self.work = build()
