@@ -103,3 +103,27 @@ def small_world(root):
     (bop / "detections.json").write_text(json.dumps([dict(detection, image_id=i) for i in (3, 4, 5)]))
     return {"rgb": root / "rgb", "image": root / "rgb" / "000003.png", "depth": root / "depth", "camera": root / "camera.json",
             "models": root / "models", "detections": root / "detections.json", "init": root / "init.csv", "bop": bop}
+
+
+def synth_with_detections(root: Path, images: int, weak_copies: bool = False) -> Path:
+    """`genflow synth` of two procedural objects in one scene of `images` images, and a detections.json
+    from their visible masks (score 0.9); with `weak_copies`, each image's first object also gets a
+    second, weaker detection (score 0.2)."""
+    import cv2
+
+    from genflow_cli.io.bop import BopDataset
+    from genflow_cli.io.detections import Detection, write_detections
+
+    result = genflow("synth", root, "--procedural", "2", "--scenes", "1", "--images-per-scene", str(images),
+                     "--objects-per-scene", "2", "--distractors", "0", "--seed", "7")
+    assert result.returncode == 0, result.stderr
+    bop = BopDataset(root)
+    detections = []
+    for im_id in bop.im_ids(0):
+        for k, gt in enumerate(bop.gt(0, im_id)):
+            mask = cv2.imread(str(bop.scene_dir(0) / "mask_visib" / f"{im_id:06d}_{k:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
+            detections.append(Detection.from_mask(mask, gt.obj_id, 0, im_id, score=0.9))
+            if weak_copies and k == 0:
+                detections.append(Detection.from_mask(mask, gt.obj_id, 0, im_id, score=0.2))
+    write_detections(root / "detections.json", detections)
+    return root

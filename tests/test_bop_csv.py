@@ -6,12 +6,10 @@ from __future__ import annotations
 
 import shutil
 
-import cv2
 import pytest
 
-from cli_helpers import assert_one_line_error, damage_png_pixels, genflow
+from cli_helpers import assert_one_line_error, damage_png_pixels, genflow, synth_with_detections
 from genflow_cli.io.bop import BopDataset
-from genflow_cli.io.detections import Detection, write_detections
 from genflow_cli.io.results import read_results
 
 FAST = ["--hypotheses", "1", "--iterations", "1", "--coarse-search", "0"]  # these tests are about the files
@@ -21,20 +19,7 @@ FAST = ["--hypotheses", "1", "--iterations", "1", "--coarse-search", "0"]  # the
 def dataset(tmp_path_factory):
     """Two images of two procedural objects, and detections from their visible masks plus, for each
     image, a second weaker detection of the first object (a BOP'19 run keeps one of the two)."""
-    root = tmp_path_factory.mktemp("bop") / "synthset"
-    result = genflow("synth", root, "--procedural", "2", "--scenes", "1", "--images-per-scene", "2",
-                     "--objects-per-scene", "2", "--distractors", "0", "--seed", "7")
-    assert result.returncode == 0, result.stderr
-    bop = BopDataset(root)
-    detections = []
-    for im_id in bop.im_ids(0):
-        for k, gt in enumerate(bop.gt(0, im_id)):
-            mask = cv2.imread(str(bop.scene_dir(0) / "mask_visib" / f"{im_id:06d}_{k:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
-            detections.append(Detection.from_mask(mask, gt.obj_id, 0, im_id, score=0.9))
-            if k == 0:
-                detections.append(Detection.from_mask(mask, gt.obj_id, 0, im_id, score=0.2))
-    write_detections(root / "detections.json", detections)
-    return root
+    return synth_with_detections(tmp_path_factory.mktemp("bop") / "synthset", 2, weak_copies=True)
 
 
 def test_bop19_submission_keeps_inst_count_estimates_per_object(dataset, tmp_path):

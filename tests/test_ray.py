@@ -10,12 +10,10 @@ import sys
 from functools import partial
 from pathlib import Path
 
-import cv2
 import pytest
 
-from cli_helpers import assert_one_line_error, genflow, genflow_here
+from cli_helpers import assert_one_line_error, genflow, genflow_here, synth_with_detections
 from genflow_cli.io.bop import BopDataset
-from genflow_cli.io.detections import Detection, write_detections
 from genflow_cli.io.meshes import MeshLibrary
 from genflow_cli.io.results import read_results
 
@@ -29,18 +27,7 @@ CSV = "genflow_synthset-test.csv"
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     """Four RGB-D images of two procedural objects, with detections from their visible masks."""
-    root = tmp_path_factory.mktemp("ray") / "synthset"
-    result = genflow("synth", root, "--procedural", "2", "--scenes", "1", "--images-per-scene", "4",
-                     "--objects-per-scene", "2", "--distractors", "0", "--seed", "7")
-    assert result.returncode == 0, result.stderr
-    bop = BopDataset(root)
-    detections = []
-    for im_id in bop.im_ids(0):
-        for k, gt in enumerate(bop.gt(0, im_id)):
-            mask = cv2.imread(str(bop.scene_dir(0) / "mask_visib" / f"{im_id:06d}_{k:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
-            detections.append(Detection.from_mask(mask, gt.obj_id, 0, im_id, score=0.9))
-    write_detections(root / "detections.json", detections)
-    return root
+    return synth_with_detections(tmp_path_factory.mktemp("ray") / "synthset", 4)
 
 
 @pytest.fixture(scope="module")
