@@ -34,7 +34,7 @@ from rich.console import Console
 from rich.table import Table
 
 from coarse_benchmark import LMO_DEV
-from estimate_benchmark import write_gt_detections
+from estimate_benchmark import target_images, write_gt_detections
 from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.results import read_results
 from machine import cpu_model
@@ -43,38 +43,35 @@ ROOT = Path(__file__).resolve().parents[1]
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "LP_NUM_THREADS": "1"}  # torch's and Mesa llvmpipe's threads
 
 
-def bop_csv(dataset: Path, detections: Path, targets: Path, out: Path, *extra: str) -> float:
-    """Wall seconds of one `genflow bop-csv` command."""
-    command = [str(ROOT / ".venv" / "bin" / "genflow"), "bop-csv", str(dataset), "--detections", str(detections),
-               "--targets", str(targets), "--out-dir", str(out), "--dataset-name", "bench", *extra]
-    start = time.perf_counter()
-    result = subprocess.run(command, capture_output=True, text=True, env={**os.environ, **ONE_THREAD})
-    if result.returncode != 0:
-        sys.exit(f"{' '.join(command)} failed:\n{result.stderr[-2000:]}")
-    return time.perf_counter() - start
-
-
-def bop_csv_pair(dataset: Path, detections: Path, halves: tuple[Path, Path], out: Path) -> float:
-    """Wall seconds of two serial `genflow bop-csv` commands at once, one per half of the images:
-    what the machine gives two processes without Ray, the ceiling of any scale-out here."""
-    start = time.perf_counter()
+def bop_csv_at_once(dataset: Path, detections: Path, runs: list[tuple[Path, Path, tuple[str, ...]]]) -> float:
+    """Wall seconds of `genflow bop-csv` commands started together, one per (targets, out-dir,
+    extra options) of `runs`, until the last one ends."""
     commands = [[str(ROOT / ".venv" / "bin" / "genflow"), "bop-csv", str(dataset), "--detections", str(detections),
-                 "--targets", str(half), "--out-dir", str(out / half.stem), "--dataset-name", "bench"] for half in halves]
+                 "--targets", str(targets), "--out-dir", str(out), "--dataset-name", "bench", *extra]
+                for targets, out, extra in runs]
+    start = time.perf_counter()
     running = [subprocess.Popen(c, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env={**os.environ, **ONE_THREAD})
                for c in commands]
     for command, process in zip(commands, running):
-        if process.wait() != 0:
-            sys.exit(f"{' '.join(command)} failed:\n{process.stderr.read()[-2000:]}")
+        _, errors = process.communicate()
+        if process.returncode != 0:
+            sys.exit(f"{' '.join(command)} failed:\n{errors[-2000:]}")
     return time.perf_counter() - start
 
 
 def first_targets(dataset: BopDataset, images: int, out: Path, part: slice = slice(None)) -> Path:
     """A targets file with the first `images` target images of the dataset (`part` of them)."""
-    keep = sorted({(t.scene_id, t.im_id) for t in dataset.targets()})[:images][part]
+    keep = sorted(target_images(dataset, images))[part]
     rows = [{"scene_id": t.scene_id, "im_id": t.im_id, "obj_id": t.obj_id, "inst_count": t.inst_count or 1}
             for t in dataset.targets() if (t.scene_id, t.im_id) in keep]
     out.write_text(json.dumps(rows))
     return out
+
+
+def seconds_per_image(rows) -> float:
+    """The mean of the images' own seconds (every row of an image carries its image's time)."""
+    times = {(r.scene_id, r.im_id): r.time for r in rows}
+    return sum(times.values()) / len(times)
 
 
 def no_work():
@@ -131,15 +128,15 @@ def main() -> None:
     runs = {}
     for label, extra in (("serial, 1 thread", ()), (f"--ray, {args.workers} workers of 1 thread", ("--ray", "--ray-workers", str(args.workers)))):
         out = Path(tempfile.mkdtemp(dir=args.out))
-        wall = bop_csv(args.dataset, detections, targets, out, *extra)
+        wall = bop_csv_at_once(args.dataset, detections, [(targets, out, extra)])
         runs[label] = (wall, read_results(out / name))
     halves = (first_targets(dataset, args.images, args.out / "first_half.json", slice(0, args.images // 2)),
               first_targets(dataset, args.images, args.out / "second_half.json", slice(args.images // 2, None)))
     pair_out = Path(tempfile.mkdtemp(dir=args.out))
-    pair_wall = bop_csv_pair(args.dataset, detections, halves, pair_out)
+    pair_wall = bop_csv_at_once(args.dataset, detections, [(half, pair_out / half.stem, ()) for half in halves])
     runs["2 serial runs at once, half the images each (no Ray)"] = (
         pair_wall, [r for half in halves for r in read_results(pair_out / half.stem / name)])
-    (serial_wall, serial_rows), (ray_wall, ray_rows), _ = runs.values()
+    (serial_wall, serial_rows), (_, ray_rows), _ = runs.values()
     key = lambda rows: {(r.scene_id, r.im_id, r.obj_id): (r.score, r.R.tobytes(), r.t.tobytes()) for r in rows}
     identical = key(serial_rows) == key(ray_rows)
     images = len({(r.scene_id, r.im_id) for r in serial_rows})
@@ -149,8 +146,7 @@ def main() -> None:
     for column in ("run", "wall s", "images/hour", "mean s/image (worker)", "speed-up"):
         table.add_column(column)
     for label, (wall, rows) in runs.items():
-        per_image = sum({(r.scene_id, r.im_id): r.time for r in rows}.values()) / images
-        table.add_row(label, f"{wall:.1f}", f"{3600 * images / wall:.0f}", f"{per_image:.1f}", f"{serial_wall / wall:.2f}x")
+        table.add_row(label, f"{wall:.1f}", f"{3600 * images / wall:.0f}", f"{seconds_per_image(rows):.1f}", f"{serial_wall / wall:.2f}x")
     console.print(table)
     console.print(f"identical poses: {identical} ({len(serial_rows)} rows)")
 
@@ -158,7 +154,7 @@ def main() -> None:
     console.print(f"driver, {n} images of no work through {args.workers} workers, per image: {1000 * cpu:.2f} ms CPU, "
                   f"{1000 * writing:.2f} ms writing its rows, {1000 * wall:.2f} ms wall in all")
     d = cpu + writing  # the driver's busy time per image, at most (the CPU also counts the writing's own)
-    worker_s = sum({(r.scene_id, r.im_id): r.time for r in ray_rows}.values()) / images
+    worker_s = seconds_per_image(ray_rows)
     model = Table(title=f"throughput model: 3600 * min(N / {worker_s:.1f} s, 1 / {1000 * d:.2f} ms); the driver limits beyond N = {worker_s / d:.0f}")
     model.add_column("workers N")
     model.add_column("images/hour")

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import os
+import subprocess
 import sys
 from functools import partial
 from pathlib import Path
@@ -35,8 +36,6 @@ def serial(dataset, tmp_path_factory):
     """The serial run's rows, with one torch thread as each Ray worker has."""
     out = tmp_path_factory.mktemp("serial")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    import subprocess
-
     result = subprocess.run([sys.executable, "-m", "genflow_cli", "bop-csv", dataset, "--detections", dataset / "detections.json",
                              "--out-dir", out, *FAST], capture_output=True, text=True, env=env)
     assert result.returncode == 0, result.stderr
