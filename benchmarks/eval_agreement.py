@@ -41,6 +41,8 @@ from scipy.spatial.transform import Rotation
 from genflow_cli.eval import evaluate
 from genflow_cli.io.bop import (
     BopDataset, CameraInfo, GtInfo, GtInstance, Target, read_camera, read_models_info, targets_from_gt,
+)
+from genflow_cli.io.bop_write import (
     write_camera, write_models_info, write_scene_camera, write_scene_gt, write_scene_gt_info, write_targets,
 )
 from genflow_cli.io.meshes import MeshLibrary

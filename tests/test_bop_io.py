@@ -25,6 +25,8 @@ from genflow_cli.io.bop import (
     read_scene_gt_info,
     read_targets,
     targets_from_gt,
+)
+from genflow_cli.io.bop_write import (
     write_camera,
     write_models_info,
     write_scene_camera,

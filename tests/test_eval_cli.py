@@ -12,7 +12,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from genflow_cli.eval import evaluate
-from genflow_cli.io.bop import BopDataset, read_scene_gt, read_scene_gt_info, targets_from_gt, write_targets
+from genflow_cli.io.bop import BopDataset, read_scene_gt, read_scene_gt_info, targets_from_gt
+from genflow_cli.io.bop_write import write_targets
 from genflow_cli.io.results import read_results, write_results
 from cli_helpers import assert_one_line_error, genflow, genflow_here, small_world
 

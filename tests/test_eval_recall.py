@@ -15,9 +15,9 @@ from genflow_cli.eval.ap import DetectionErrors, average_precision, mean_ap
 from genflow_cli.eval.matching import match_greedy, score_order
 from genflow_cli.eval.recall import TargetErrors, recalls, valid_ground_truth
 from genflow_cli.eval.report import AR_LABEL_BOP19, AR_LABEL_NO_VSD
-from genflow_cli.io.bop import (
-    BopDataset, CameraInfo, GtInfo, GtInstance, ModelInfo, Target, targets_from_gt, write_camera,
-    write_models_info, write_scene_camera, write_scene_gt, write_scene_gt_info, write_targets,
+from genflow_cli.io.bop import BopDataset, CameraInfo, GtInfo, GtInstance, ModelInfo, Target, targets_from_gt
+from genflow_cli.io.bop_write import (
+    write_camera, write_models_info, write_scene_camera, write_scene_gt, write_scene_gt_info, write_targets,
 )
 from genflow_cli.io.results import PoseEstimate
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from .errors import InputError
 from .geometry.camera import box_iou, projected_box
-from .io.bop import BopDataset, CameraInfo, camera_of, read_camera_file, rotation_problem
+from .io.bop import BopDataset, CameraInfo, camera_of, read_camera_file
 from .io.detections import Detection, load_detections, match_images, usable_detections
 from .io.images import check_depth, check_image, list_images, read_depth, read_rgb
 from .io.meshes import MeshLibrary
@@ -26,6 +26,7 @@ from .io.outputs import check_not_input, check_output_file, check_output_folder,
 from .io.poses_json import FORMAT, JsonLayout
 from .io.results import PoseEstimate, read_result_rows
 from .io.streaming import CSV, ResultsWriter, ResumableWriter
+from .io.validate import rotation_problem
 from .terminal import quiet, stderr
 from .timing import stage, summary
 from .viz_index import index_path, write_run_index

@@ -17,11 +17,12 @@ import cv2
 import numpy as np
 
 from .errors import InputError
-from .io.bop import camera_of, pose_matrix, read_camera_file, rotation_problem
+from .io.bop import camera_of, pose_matrix, read_camera_file
 from .io.images import check_image, read_rgb
 from .io.meshes import MeshLibrary
 from .io.outputs import check_output_file, write_atomic
 from .io.results import read_result_rows
+from .io.validate import rotation_problem
 
 IMAGE_OUT_SUFFIXES = (".png", ".jpg", ".jpeg")  # what --out of `genflow render` is encoded as, by its suffix
 

@@ -1,4 +1,4 @@
-"""BOP datasets and BOP results files, read and written as the BOP toolkit does.
+"""BOP datasets read as the BOP toolkit reads them, every value checked.
 
 Layout (BOP-scenewise, https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md)::
 
@@ -15,28 +15,26 @@ Layout (BOP-scenewise, https://github.com/thodan/bop_toolkit/blob/master/docs/bo
 SCENE and IMID are zero-padded to 6 digits. Integer JSON keys (im_id, obj_id) come back as ints,
 rotations as (3, 3) float64 arrays and translations as (3,) float64 arrays in millimetres.
 
-Writers produce the layout of the toolkit's `inout.save_json` (one top-level entry per line, keys
-sorted, floats as Python's shortest round-trip repr), so files match the toolkit's byte for byte.
-
-The results CSV lives in `results.py`; pixels are read by `images.py`.
+The files are written by `bop_write.py`, the results CSV lives in `results.py`; pixels are read by
+`images.py`.
 """
 
 from __future__ import annotations
 
-import json
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence, TypeVar
 
 import numpy as np
 
 from ..errors import InputError
 from .images import IMAGE_SUFFIXES, read_depth, read_mask, read_rgb
 from .jsonfile import read_json
-from .outputs import write_atomic
+from .validate import box, int_keyed, integer, number, numbers, required, rotation_problem
 
 TARGETS_FILES = {"bop19": "test_targets_bop19.json", "bop24": "test_targets_bop24.json"}
+
+Annotation = TypeVar("Annotation")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -70,26 +68,6 @@ def pose_matrix(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     pose = np.eye(4)
     pose[:3, :3], pose[:3, 3] = R, t
     return pose
-
-
-# How far R R^T may be from I, and det R from 1. LM-O's own ground truth is off by up to 0.0095 and
-# 0.014 (lmo-dev's 150 poses), so 1e-3 would refuse it; a wrong matrix (zeros, 2R, a reflection) is
-# off by 1 or more.
-ROTATION_TOLERANCE = 0.05
-
-
-def rotation_problem(R: np.ndarray) -> str | None:
-    """What makes a 3x3 matrix not a rotation (non-finite, not orthonormal or a reflection, beyond
-    ROTATION_TOLERANCE), or None. A scaled or zero R renders and scores as something else entirely,
-    so it is refused rather than refined or drawn."""
-    R = np.asarray(R, np.float64).reshape(3, 3)
-    if not np.isfinite(R).all():
-        return "R holds a non-finite number"
-    off = float(np.abs(R @ R.T - np.eye(3)).max())
-    det = float(np.linalg.det(R))
-    if off > ROTATION_TOLERANCE or abs(det - 1) > ROTATION_TOLERANCE:
-        return f"R is not a rotation (R R^T differs from I by {off:.3g}, det {det:.3g}; a row-major rotation matrix is needed)"
-    return None
 
 
 @dataclass(eq=False)
@@ -175,63 +153,6 @@ class ModelInfo(ArrayEq):
 
 
 # ----------------------------------------------------------------------------------------------
-# Parsing helpers (every problem -> InputError naming the file and the entry)
-# ----------------------------------------------------------------------------------------------
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_num(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-def _int_key(path: Path, key: str, what: str) -> int:
-    if not re.fullmatch(r"-?\d+", key):
-        raise InputError(path, f"key {key!r} is not an integer {what}")
-    return int(key)
-
-
-def _int_keyed(path: Path, data: Any, what: str) -> dict[int, Any]:
-    if not isinstance(data, dict):
-        raise InputError(path, f"expected a JSON object keyed by {what}, got {type(data).__name__}")
-    return {_int_key(path, k, what): v for k, v in data.items()}
-
-
-def _field(path: Path, entry: Mapping, key: str, where: str) -> Any:
-    if not isinstance(entry, dict):
-        raise InputError(path, f"{where}: expected a JSON object, got {type(entry).__name__}")
-    if key not in entry:
-        raise InputError(path, f"{where}: missing key {key!r}")
-    return entry[key]
-
-
-def _numbers(path: Path, value: Any, n: int, key: str, where: str) -> np.ndarray:
-    if not isinstance(value, list) or len(value) != n or not all(_is_num(v) for v in value):
-        raise InputError(path, f"{where}: {key!r} must be a list of {n} numbers")
-    return np.asarray(value, np.float64)
-
-
-def _integer(path: Path, value: Any, key: str, where: str) -> int:
-    if not _is_int(value):
-        raise InputError(path, f"{where}: {key!r} must be an integer, got {value!r}")
-    return value
-
-
-def _number(path: Path, value: Any, key: str, where: str) -> float:
-    if not _is_num(value):
-        raise InputError(path, f"{where}: {key!r} must be a number, got {value!r}")
-    return float(value)
-
-
-def _box(path: Path, value: Any, key: str, where: str) -> tuple[int, int, int, int]:
-    if not isinstance(value, list) or len(value) != 4 or not all(_is_num(v) for v in value):
-        raise InputError(path, f"{where}: {key!r} must be a list of 4 numbers [x, y, w, h]")
-    return tuple(int(v) for v in value)  # type: ignore[return-value]
-
-
-# ----------------------------------------------------------------------------------------------
 # Readers of single files
 # ----------------------------------------------------------------------------------------------
 
@@ -244,7 +165,7 @@ def _check_intrinsics(path: Path, K: np.ndarray, depth_scale: float, where: str)
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise InputError(path, f"{where}: fx and fy must be positive (focal lengths in pixels), got fx={K[0, 0]:g}, fy={K[1, 1]:g}")
     if K[1, 0] != 0 or list(K[2]) != [0, 0, 1]:
-        raise InputError(path, f"{where}: K must be [fx, 0, cx, 0, fy, cy, 0, 0, 1] (row-major), got {_flat(K)}")
+        raise InputError(path, f"{where}: K must be [fx, 0, cx, 0, fy, cy, 0, 0, 1] (row-major), got {K.ravel().tolist()}")
     if not np.isfinite(depth_scale) or depth_scale <= 0:
         raise InputError(path, f"{where}: depth_scale must be a positive number (depth value x depth_scale = mm), got {depth_scale:g}")
 
@@ -258,10 +179,10 @@ def read_camera(path: str | Path) -> CameraInfo:
 def _parse_camera(path: Path, data: Any) -> CameraInfo:
     if not isinstance(data, dict):
         raise InputError(path, "expected a JSON object with fx, fy, cx, cy, width, height")
-    vals = {k: _number(path, _field(path, data, k, "camera"), k, "camera") for k in ("fx", "fy", "cx", "cy")}
-    width = _integer(path, _field(path, data, "width", "camera"), "width", "camera")
-    height = _integer(path, _field(path, data, "height", "camera"), "height", "camera")
-    depth_scale = _number(path, data.get("depth_scale", 1.0), "depth_scale", "camera")
+    vals = {k: number(path, required(path, data, k, "camera"), k, "camera") for k in ("fx", "fy", "cx", "cy")}
+    width = integer(path, required(path, data, "width", "camera"), "width", "camera")
+    height = integer(path, required(path, data, "height", "camera"), "height", "camera")
+    depth_scale = number(path, data.get("depth_scale", 1.0), "depth_scale", "camera")
     if width <= 0 or height <= 0:
         raise InputError(path, f"camera: width and height must be positive, got {width}x{height}")
     K = np.array([[vals["fx"], 0.0, vals["cx"]], [0.0, vals["fy"], vals["cy"]], [0.0, 0.0, 1.0]])
@@ -272,14 +193,14 @@ def _parse_camera(path: Path, data: Any) -> CameraInfo:
 def _parse_scene_camera_entry(path: Path, entry: Any, where: str) -> CameraInfo:
     if isinstance(entry, dict) and "cam_K" not in entry and "cam_model" in entry:
         raise InputError(path, f"{where}: non-pinhole 'cam_model' cameras are not supported")
-    K = _numbers(path, _field(path, entry, "cam_K", where), 9, "cam_K", where)
-    depth_scale = _number(path, entry.get("depth_scale", 1.0), "depth_scale", where)
+    K = numbers(path, required(path, entry, "cam_K", where), 9, "cam_K", where)
+    depth_scale = number(path, entry.get("depth_scale", 1.0), "depth_scale", where)
     _check_intrinsics(path, K, depth_scale, where)
     R = t = None
     if "cam_R_w2c" in entry:
-        R = _numbers(path, entry["cam_R_w2c"], 9, "cam_R_w2c", where)
+        R = numbers(path, entry["cam_R_w2c"], 9, "cam_R_w2c", where)
     if "cam_t_w2c" in entry:
-        t = _numbers(path, entry["cam_t_w2c"], 3, "cam_t_w2c", where)
+        t = numbers(path, entry["cam_t_w2c"], 3, "cam_t_w2c", where)
     return CameraInfo(K=K, depth_scale=depth_scale, R_w2c=R, t_w2c=t)
 
 
@@ -290,7 +211,7 @@ def read_scene_camera(path: str | Path) -> dict[int, CameraInfo]:
 
 
 def _parse_scene_camera(path: Path, data: Any) -> dict[int, CameraInfo]:
-    data = _int_keyed(path, data, "im_id")
+    data = int_keyed(path, data, "im_id")
     return {im_id: _parse_scene_camera_entry(path, e, f"image {im_id}") for im_id, e in data.items()}
 
 
@@ -314,50 +235,46 @@ def camera_of(cameras: CameraInfo | dict[int, CameraInfo], im_id: int | None, pa
     return cameras[im_id]
 
 
-def read_scene_gt(path: str | Path) -> dict[int, list[GtInstance]]:
-    """scene_gt.json -> {im_id: [GtInstance, ...]} in file order (the gt_id is the list index)."""
-    path = Path(path)
-    data = _int_keyed(path, read_json(path), "im_id")
-    out: dict[int, list[GtInstance]] = {}
+def _annotations(path: Path, parse: Callable[[Any, str], Annotation]) -> dict[int, list[Annotation]]:
+    """{im_id: [parse(entry, where), ...]} of a file that lists annotations per image, in file order
+    (scene_gt.json, scene_gt_info.json: the gt_id is the list index)."""
+    data = int_keyed(path, read_json(path), "im_id")
+    out: dict[int, list[Annotation]] = {}
     for im_id, entries in data.items():
         if not isinstance(entries, list):
             raise InputError(path, f"image {im_id}: expected a list of annotations")
-        insts = []
-        for gt_id, e in enumerate(entries):
-            where = f"image {im_id}, annotation {gt_id}"
-            obj_id = _integer(path, _field(path, e, "obj_id", where), "obj_id", where)
-            R = _numbers(path, _field(path, e, "cam_R_m2c", where), 9, "cam_R_m2c", where)
-            t = _numbers(path, _field(path, e, "cam_t_m2c", where), 3, "cam_t_m2c", where)
-            insts.append(GtInstance(obj_id, R, t))
-        out[im_id] = insts
+        out[im_id] = [parse(e, f"image {im_id}, annotation {gt_id}") for gt_id, e in enumerate(entries)]
     return out
+
+
+def read_scene_gt(path: str | Path) -> dict[int, list[GtInstance]]:
+    """scene_gt.json -> {im_id: [GtInstance, ...]} in file order (the gt_id is the list index)."""
+    path = Path(path)
+
+    def parse(e: Any, where: str) -> GtInstance:
+        obj_id = integer(path, required(path, e, "obj_id", where), "obj_id", where)
+        R = numbers(path, required(path, e, "cam_R_m2c", where), 9, "cam_R_m2c", where)
+        t = numbers(path, required(path, e, "cam_t_m2c", where), 3, "cam_t_m2c", where)
+        return GtInstance(obj_id, R, t)
+
+    return _annotations(path, parse)
 
 
 def read_scene_gt_info(path: str | Path) -> dict[int, list[GtInfo]]:
     """scene_gt_info.json -> {im_id: [GtInfo, ...]} (same order as scene_gt.json)."""
     path = Path(path)
-    data = _int_keyed(path, read_json(path), "im_id")
-    out: dict[int, list[GtInfo]] = {}
-    for im_id, entries in data.items():
-        if not isinstance(entries, list):
-            raise InputError(path, f"image {im_id}: expected a list of annotations")
-        infos = []
-        for gt_id, e in enumerate(entries):
-            w = f"image {im_id}, annotation {gt_id}"
-            counts = {}
-            for key in ("px_count_all", "px_count_valid", "px_count_visib"):
-                if isinstance(e, dict) and key in e:
-                    counts[key] = _integer(path, e[key], key, w)
-            infos.append(
-                GtInfo(
-                    bbox_obj=_box(path, _field(path, e, "bbox_obj", w), "bbox_obj", w),
-                    bbox_visib=_box(path, _field(path, e, "bbox_visib", w), "bbox_visib", w),
-                    visib_fract=_number(path, _field(path, e, "visib_fract", w), "visib_fract", w),
-                    **counts,
-                )
-            )
-        out[im_id] = infos
-    return out
+
+    def parse(e: Any, where: str) -> GtInfo:
+        counts = {}
+        for key in ("px_count_all", "px_count_valid", "px_count_visib"):
+            if isinstance(e, dict) and key in e:
+                counts[key] = integer(path, e[key], key, where)
+        bbox_obj, bbox_visib = (tuple(int(v) for v in box(path, required(path, e, key, where), key, where))
+                                for key in ("bbox_obj", "bbox_visib"))
+        return GtInfo(bbox_obj=bbox_obj, bbox_visib=bbox_visib,
+                      visib_fract=number(path, required(path, e, "visib_fract", where), "visib_fract", where), **counts)
+
+    return _annotations(path, parse)
 
 
 def _symmetries(path: Path, e: Any, where: str) -> tuple[np.ndarray, list[dict]]:
@@ -367,7 +284,7 @@ def _symmetries(path: Path, e: Any, where: str) -> tuple[np.ndarray, list[dict]]
     disc = e.get("symmetries_discrete", [])
     if not isinstance(disc, list):
         raise InputError(path, f"{where}: 'symmetries_discrete' must be a list of 16-number lists")
-    transforms = np.array([_numbers(path, s, 16, "symmetries_discrete", where) for s in disc]).reshape(-1, 4, 4)
+    transforms = np.array([numbers(path, s, 16, "symmetries_discrete", where) for s in disc]).reshape(-1, 4, 4)
     for k, T in enumerate(transforms):
         problem = rotation_problem(T[:3, :3])
         if problem is None and not (np.isfinite(T).all() and list(T[3]) == [0, 0, 0, 1]):
@@ -379,8 +296,8 @@ def _symmetries(path: Path, e: Any, where: str) -> tuple[np.ndarray, list[dict]]
         raise InputError(path, f"{where}: 'symmetries_continuous' must be a list")
     axes = []
     for s in cont:
-        axis = _numbers(path, _field(path, s, "axis", where), 3, "axis", where)
-        offset = _numbers(path, s.get("offset", [0, 0, 0]), 3, "offset", where)
+        axis = numbers(path, required(path, s, "axis", where), 3, "axis", where)
+        offset = numbers(path, s.get("offset", [0, 0, 0]), 3, "offset", where)
         if not (np.isfinite(axis).all() and np.isfinite(offset).all() and np.linalg.norm(axis) > 0):
             raise InputError(path, f"{where}: a continuous symmetry needs a finite, non-zero 'axis' and a finite 'offset'")
         axes.append({"axis": axis.tolist(), "offset": offset.tolist()})
@@ -391,20 +308,20 @@ def read_symmetries(path: str | Path) -> dict[int, tuple[np.ndarray, list[dict]]
     """{obj_id: (discrete (S, 4, 4), continuous [{axis, offset}])} of a models_info.json, for a mesh
     folder's models_info, which may hold only what it knows (symmetries, no sizes)."""
     path = Path(path)
-    data = _int_keyed(path, read_json(path), "obj_id")
+    data = int_keyed(path, read_json(path), "obj_id")
     return {obj_id: _symmetries(path, e, f"object {obj_id}") for obj_id, e in data.items()}
 
 
 def read_models_info(path: str | Path) -> dict[int, ModelInfo]:
     """models_info.json -> {obj_id: ModelInfo}."""
     path = Path(path)
-    data = _int_keyed(path, read_json(path), "obj_id")
+    data = int_keyed(path, read_json(path), "obj_id")
     out: dict[int, ModelInfo] = {}
     for obj_id, e in data.items():
         w = f"object {obj_id}"
-        diameter = _number(path, _field(path, e, "diameter", w), "diameter", w)
-        mins = [_number(path, _field(path, e, f"min_{a}", w), f"min_{a}", w) for a in "xyz"]
-        sizes = [_number(path, _field(path, e, f"size_{a}", w), f"size_{a}", w) for a in "xyz"]
+        diameter = number(path, required(path, e, "diameter", w), "diameter", w)
+        mins = [number(path, required(path, e, f"min_{a}", w), f"min_{a}", w) for a in "xyz"]
+        sizes = [number(path, required(path, e, f"size_{a}", w), f"size_{a}", w) for a in "xyz"]
         discrete, continuous = _symmetries(path, e, w)
         out[obj_id] = ModelInfo(diameter=diameter, min_xyz=np.array(mins), size_xyz=np.array(sizes),
                                 symmetries_discrete=discrete, symmetries_continuous=continuous)
@@ -421,128 +338,14 @@ def read_targets(path: str | Path) -> list[Target]:
     out = []
     for i, e in enumerate(data):
         w = f"target {i}"
-        scene_id = _integer(path, _field(path, e, "scene_id", w), "scene_id", w)
-        im_id = _integer(path, _field(path, e, "im_id", w), "im_id", w)
+        scene_id = integer(path, required(path, e, "scene_id", w), "scene_id", w)
+        im_id = integer(path, required(path, e, "im_id", w), "im_id", w)
         obj_id = inst_count = None
         if "obj_id" in e or "inst_count" in e:
-            obj_id = _integer(path, _field(path, e, "obj_id", w), "obj_id", w)
-            inst_count = _integer(path, _field(path, e, "inst_count", w), "inst_count", w)
+            obj_id = integer(path, required(path, e, "obj_id", w), "obj_id", w)
+            inst_count = integer(path, required(path, e, "inst_count", w), "inst_count", w)
         out.append(Target(scene_id, im_id, obj_id, inst_count))
     return out
-
-
-# ----------------------------------------------------------------------------------------------
-# Writers, in the layout of bop_toolkit_lib.inout.save_json
-# ----------------------------------------------------------------------------------------------
-
-
-def save_bop_json(path: str | Path, content: Any) -> None:
-    """Write JSON as the BOP toolkit's save_json: a dict one sorted key per line, a list one element
-    per line, each value compact with sorted keys; no trailing newline. In one piece (`write_atomic`)."""
-    if isinstance(content, dict):
-        items = sorted(content.items(), key=lambda kv: kv[0])
-        body = ",\n".join('  "{}": {}'.format(k, json.dumps(v, sort_keys=True)) for k, v in items)
-        text = "{\n" + body + ("\n" if items else "") + "}"
-    elif isinstance(content, list):
-        body = ",\n".join("  {}".format(json.dumps(e, sort_keys=True)) for e in content)
-        text = "[\n" + body + ("\n" if content else "") + "]"
-    else:
-        text = json.dumps(content, sort_keys=True)
-    write_atomic(path, text)
-
-
-def _flat(a: Any) -> list[float]:
-    return [float(v) for v in np.asarray(a, np.float64).ravel()]
-
-
-def camera_to_json(cam: CameraInfo) -> dict:
-    """camera.json content of a CameraInfo (width and height required)."""
-    if cam.width is None or cam.height is None:
-        raise ValueError("camera.json needs width and height")
-    out = {
-        "cx": float(cam.K[0, 2]),
-        "cy": float(cam.K[1, 2]),
-        "depth_scale": float(cam.depth_scale),
-        "fx": float(cam.K[0, 0]),
-        "fy": float(cam.K[1, 1]),
-        "height": int(cam.height),
-        "width": int(cam.width),
-    }
-    return out
-
-
-def write_camera(path: str | Path, cam: CameraInfo) -> None:
-    save_bop_json(path, camera_to_json(cam))
-
-
-def write_scene_camera(path: str | Path, scene_camera: Mapping[int, CameraInfo]) -> None:
-    out = {}
-    for im_id, cam in scene_camera.items():
-        e: dict[str, Any] = {"cam_K": _flat(cam.K), "depth_scale": float(cam.depth_scale)}
-        if cam.R_w2c is not None:
-            e["cam_R_w2c"] = _flat(cam.R_w2c)
-        if cam.t_w2c is not None:
-            e["cam_t_w2c"] = _flat(cam.t_w2c)
-        out[int(im_id)] = e
-    save_bop_json(path, out)
-
-
-def write_scene_gt(path: str | Path, scene_gt: Mapping[int, Sequence[GtInstance]]) -> None:
-    out = {
-        int(im_id): [{"cam_R_m2c": _flat(g.R), "cam_t_m2c": _flat(g.t), "obj_id": int(g.obj_id)} for g in gts]
-        for im_id, gts in scene_gt.items()
-    }
-    save_bop_json(path, out)
-
-
-def write_scene_gt_info(path: str | Path, scene_gt_info: Mapping[int, Sequence[GtInfo]]) -> None:
-    out = {
-        int(im_id): [
-            {
-                "bbox_obj": [int(v) for v in g.bbox_obj],
-                "bbox_visib": [int(v) for v in g.bbox_visib],
-                **{
-                    key: int(getattr(g, key))
-                    for key in ("px_count_all", "px_count_valid", "px_count_visib")
-                    if getattr(g, key) is not None
-                },
-                "visib_fract": float(g.visib_fract),
-            }
-            for g in infos
-        ]
-        for im_id, infos in scene_gt_info.items()
-    }
-    save_bop_json(path, out)
-
-
-def write_models_info(path: str | Path, models_info: Mapping[int, ModelInfo]) -> None:
-    out = {}
-    for obj_id, m in models_info.items():
-        e: dict[str, Any] = {"diameter": float(m.diameter)}
-        for i, a in enumerate("xyz"):
-            e[f"min_{a}"] = float(m.min_xyz[i])
-            e[f"size_{a}"] = float(m.size_xyz[i])
-        if len(m.symmetries_discrete):
-            e["symmetries_discrete"] = [_flat(s) for s in m.symmetries_discrete]
-        if m.symmetries_continuous:
-            e["symmetries_continuous"] = [
-                {"axis": _flat(s["axis"]), "offset": _flat(s.get("offset", [0, 0, 0]))}
-                for s in m.symmetries_continuous
-            ]
-        out[int(obj_id)] = e
-    save_bop_json(path, out)
-
-
-def write_targets(path: str | Path, targets: Iterable[Target]) -> None:
-    """BOP'19 entries where obj_id is set, BOP'24 ({im_id, scene_id}) where it is None."""
-    out = []
-    for t in targets:
-        e: dict[str, Any] = {"im_id": int(t.im_id), "scene_id": int(t.scene_id)}
-        if t.obj_id is not None:
-            e["obj_id"] = int(t.obj_id)
-            e["inst_count"] = int(t.inst_count if t.inst_count is not None else 1)
-        out.append(e)
-    save_bop_json(path, out)
 
 
 def targets_from_gt(

@@ -46,8 +46,9 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from ..errors import InputError
-from .bop import save_bop_json
+from .bop_write import save_bop_json
 from .jsonfile import read_text
+from .validate import box, integer, is_int, number, required
 
 log = logging.getLogger("genflow")
 
@@ -109,7 +110,7 @@ def _check_rle(rle: Any) -> tuple[int, int, Any]:
     if (
         not isinstance(size, (list, tuple))
         or len(size) != 2
-        or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)
+        or not all(is_int(v) and v > 0 for v in size)
     ):
         raise ValueError(f"segmentation 'size' must be [height, width] of positive integers, got {size!r}")
     counts = rle["counts"]
@@ -129,7 +130,7 @@ def rle_to_mask(rle: Mapping) -> np.ndarray:
     h, w, counts = _check_rle(rle)
     n = h * w
     if isinstance(counts, list):
-        if not all(isinstance(c, int) and not isinstance(c, bool) for c in counts):
+        if not all(is_int(c) for c in counts):
             raise ValueError("segmentation 'counts' must be integers")
         arr = np.asarray(counts, np.int64)
         if (arr < 0).any():
@@ -158,13 +159,17 @@ def rle_to_mask(rle: Mapping) -> np.ndarray:
         return mask_util.decode(compressed).astype(bool)
 
 
+def mask_box(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    """(x, y, w, h) around a mask's pixels; None for an empty mask."""
+    ys, xs = np.nonzero(mask)
+    if not len(xs):
+        return None
+    return int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)
+
+
 def _rle_bbox(rle: Mapping) -> tuple[float, float, float, float]:
     """(x, y, w, h) extent of an RLE mask; zeros for an empty mask."""
-    m = rle_to_mask(rle)
-    ys, xs = np.nonzero(m)
-    if not len(xs):
-        return (0.0, 0.0, 0.0, 0.0)
-    return (float(xs.min()), float(ys.min()), float(xs.max() - xs.min() + 1), float(ys.max() - ys.min() + 1))
+    return tuple(float(v) for v in mask_box(rle_to_mask(rle)) or (0, 0, 0, 0))  # type: ignore[return-value]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -231,10 +236,10 @@ class Detection:
     ) -> "Detection":
         """A detection whose box is the mask's extent (e.g. made from ground truth)."""
         mask = np.asarray(mask, bool)
-        ys, xs = np.nonzero(mask)
-        if not len(xs):
+        extent = mask_box(mask)
+        if extent is None:
             raise ValueError("empty mask")
-        bbox = (float(xs.min()), float(ys.min()), float(xs.max() - xs.min() + 1), float(ys.max() - ys.min() + 1))
+        bbox = tuple(float(v) for v in extent)
         return cls(scene_id, im_id, int(obj_id), bbox, float(score), float(time), image, mask_to_rle(mask))
 
 
@@ -243,28 +248,8 @@ class Detection:
 # ----------------------------------------------------------------------------------------------
 
 
-def _int_field(path: Path, e: dict, key: str, where: str) -> int:
-    if key not in e:
-        raise InputError(path, f"{where}: missing key {key!r}")
-    v = e[key]
-    if not isinstance(v, int) or isinstance(v, bool):
-        raise InputError(path, f"{where}: {key!r} must be an integer, got {v!r}")
-    return v
-
-
-def _num_field(path: Path, e: dict, key: str, where: str, default: float | None = None) -> float:
-    if key not in e:
-        if default is not None:
-            return default
-        raise InputError(path, f"{where}: missing key {key!r}")
-    v = e[key]
-    if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-        raise InputError(path, f"{where}: {key!r} must be a finite number, got {v!r}")
-    return float(v)
-
-
-def _check_box(path: Path | None, box: Sequence[float], where: str) -> tuple[float, float, float, float]:
-    x, y, w, h = (float(v) for v in box)
+def _check_box(path: Path | None, values: Sequence[float], where: str) -> tuple[float, float, float, float]:
+    x, y, w, h = (float(v) for v in values)
     if not all(math.isfinite(v) for v in (x, y, w, h)):
         raise InputError(path, f"{where}: box values must be finite numbers")
     if w <= 0 or h <= 0:
@@ -274,13 +259,10 @@ def _check_box(path: Path | None, box: Sequence[float], where: str) -> tuple[flo
 
 def _parse_bop_entry(path: Path, i: int, e: Any) -> Detection:
     where = f"detection {i}"
-    if not isinstance(e, dict):
-        raise InputError(path, f"{where}: expected a JSON object, got {type(e).__name__}")
-    scene_id = _int_field(path, e, "scene_id", where)
-    im_id = _int_field(path, e, "image_id", where)
-    obj_id = _int_field(path, e, "category_id", where)
-    score = _num_field(path, e, "score", where)
-    time = _num_field(path, e, "time", where, default=-1.0)
+    scene_id, im_id, obj_id = (integer(path, required(path, e, key, where), key, where)
+                               for key in ("scene_id", "image_id", "category_id"))
+    score = number(path, required(path, e, "score", where), "score", where, finite=True)
+    time = number(path, e.get("time", -1.0), "time", where, finite=True)
     seg = e.get("segmentation")
     if seg is not None and not (isinstance(seg, dict) and not seg):
         if isinstance(seg, list):
@@ -300,12 +282,8 @@ def _parse_bop_entry(path: Path, i: int, e: Any) -> Detection:
             bbox = _rle_bbox(rle)
         except ValueError as exc:
             raise InputError(path, f"{where}: {exc}") from None
-    elif not (
-        isinstance(bbox, list)
-        and len(bbox) == 4
-        and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in bbox)
-    ):
-        raise InputError(path, f"{where}: 'bbox' must be [x, y, w, h], got {bbox!r}")
+    else:
+        bbox = box(path, bbox, "bbox", where)
     bbox = _check_box(path, bbox, where)
     image = e.get("file_name", e.get("image"))  # a detector run on a user's images may name them
     if image is not None and not (isinstance(image, str) and image.strip()):
@@ -518,6 +496,7 @@ __all__ = [
     "filter_detections",
     "group_by_image",
     "load_detections",
+    "mask_box",
     "mask_to_rle",
     "match_images",
     "read_bop_detections",

@@ -22,9 +22,10 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from ..errors import InputError
-from .bop import ArrayEq, pose_matrix, rotation_problem
+from .bop import ArrayEq, pose_matrix
 from .jsonfile import read_text
 from .outputs import write_atomic
+from .validate import rotation_problem
 
 RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 

@@ -15,15 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..io.bop import (
-    CameraInfo,
-    GtInstance,
-    Target,
-    targets_from_gt,
-    write_camera,
-    write_models_info,
-    write_targets,
-)
+from ..io.bop import CameraInfo, GtInstance, Target, targets_from_gt
+from ..io.bop_write import write_camera, write_models_info, write_targets
 from ..io.meshes import MeshLibrary, ObjectModel
 from ..render import get_renderer
 from .capture import DEPTH_SCALE, capture

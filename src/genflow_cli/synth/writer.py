@@ -14,15 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..io.bop import (
-    CameraInfo,
-    GtInfo,
-    GtInstance,
-    ModelInfo,
-    write_scene_camera,
-    write_scene_gt,
-    write_scene_gt_info,
-)
+from ..io.bop import CameraInfo, GtInfo, GtInstance, ModelInfo
+from ..io.bop_write import write_scene_camera, write_scene_gt, write_scene_gt_info
 from ..io.meshes import ObjectModel
 
 
