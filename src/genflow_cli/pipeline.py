@@ -18,7 +18,7 @@ import numpy as np
 
 from .errors import InputError
 from .geometry.camera import box_iou, projected_box
-from .io.bop import BopDataset, CameraInfo, camera_of, read_camera_file
+from .io.bop import BopDataset, CameraInfo, camera_of, check_image_size, read_camera_file, read_targets
 from .io.detections import Detection, load_detections, match_images, usable_detections
 from .io.images import check_depth, check_image, list_images, read_depth, read_rgb
 from .io.meshes import MeshLibrary
@@ -29,6 +29,7 @@ from .io.streaming import CSV, ResultsWriter, ResumableWriter
 from .io.validate import rotation_problem
 from .terminal import quiet, stderr
 from .timing import stage, summary
+from .viz import Label, draw_estimates, draw_refinement
 from .viz_index import index_path, write_run_index
 
 log = logging.getLogger("genflow")
@@ -74,20 +75,35 @@ def _unnumbered(jobs: list[ImageJob]) -> bool:
     return any(_im_id(j.path) is None for j in jobs)
 
 
-def check_image_size(image: Path, size: tuple[int, int], camera: CameraInfo, camera_path: Path) -> None:
-    """An image must have the size its camera was calibrated at (when the camera file says it)."""
-    if camera.width is not None and camera.height is not None and size != (camera.width, camera.height):
-        raise InputError(image, f"image is {size[0]}x{size[1]} but the camera ({camera_path.name}) is {camera.width}x{camera.height}")
-
-
-def _checked_image(image: Path, camera: CameraInfo, camera_path: Path, depth: Path | None) -> tuple[int, int]:
-    """(width, height) of an image whose file is whole, of its camera's size, and whose depth image
-    (if any) is 16-bit and of the same size: all that can be known before its pixels are read."""
+def _checked_job(image: Path, scene_id: int, im_id: int, camera: CameraInfo, camera_path: Path, depth: Path | None,
+                 detections: list[Detection], **fields) -> ImageJob:
+    """The job of an image whose file is whole and of its camera's size, and whose depth image (if
+    any) is 16-bit and of the same size (all that can be known before its pixels are read), with the
+    detections that a pose can be made from; `fields`: the rest of the ImageJob."""
     size = check_image(image)
     check_image_size(image, size, camera, camera_path)
     if depth is not None:
         check_depth(depth, size)
-    return size
+    return ImageJob(image, scene_id, im_id, camera, depth, detections=usable_detections(detections, *size), **fields)
+
+
+def _folder_job(image: Path, scene_id: int, im_id: int, cameras, camera_path: Path, depth_dir: Path | None,
+                detections: list[Detection], **fields) -> ImageJob:
+    """`_checked_job` of an image of a folder: its camera by its file's number (`read_camera_file`'s
+    `cameras`), its depth image of the same name in `depth_dir`."""
+    camera = camera_of(cameras, _im_id(image), camera_path)
+    depth = None if depth_dir is None else _depth_for(depth_dir, image)
+    return _checked_job(image, scene_id, im_id, camera, camera_path, depth, detections, **fields)
+
+
+def _dataset_job(dataset: BopDataset, scene_id: int, im_id: int, image: Path, use_depth: bool,
+                 detections: list[Detection], **fields) -> ImageJob:
+    """`_checked_job` of an image of a BOP dataset: its camera from scene_camera.json, its depth image
+    where the dataset has one and `use_depth`."""
+    camera = dataset.image_camera(scene_id, im_id)
+    depth = dataset.depth_path(scene_id, im_id) if use_depth and dataset.has_depth(scene_id, im_id) else None
+    camera_path = dataset.scene_dir(scene_id) / "scene_camera.json"
+    return _checked_job(image, scene_id, im_id, camera, camera_path, depth, detections, **fields)
 
 
 def _depth_folder(depth: str | Path | None) -> Path | None:
@@ -171,20 +187,8 @@ def prepare_jobs(
     jobs = []
     for index, image in enumerate(image_paths):
         im_id = _im_id(image)
-        cam = camera_of(cameras, im_id, camera_path)
-        depth_path = None if depth_dir is None else _depth_for(depth_dir, image)
-        width, height = _checked_image(image, cam, camera_path, depth_path)
-        jobs.append(
-            ImageJob(
-                path=image,
-                scene_id=scene_id,
-                im_id=index if im_id is None else im_id,
-                camera=cam,
-                depth_path=depth_path,
-                detections=usable_detections(matched.get(image, []), width, height),
-                sources=(camera_path, detections_path),
-            )
-        )
+        jobs.append(_folder_job(image, scene_id, index if im_id is None else im_id, cameras, camera_path, depth_dir,
+                                matched.get(image, []), sources=(camera_path, detections_path)))
     _no_usable_detections(detections_path, jobs)
     return jobs
 
@@ -224,13 +228,9 @@ def prepare_refine_folder(
         im_id = _im_id(image)
         if im_id not in by_im_id:
             continue
-        cam = camera_of(cameras, im_id, camera_path)
-        depth_path = None if depth_dir is None else _depth_for(depth_dir, image)
-        width, height = _checked_image(image, cam, camera_path, depth_path)
         rows = by_im_id[im_id]
-        jobs.append(ImageJob(image, rows[0].scene_id, im_id, cam, depth_path,
-                             detections=usable_detections(matched.get(image, []), width, height),
-                             initial=rows, truth=[None] * len(rows), sources=sources))
+        jobs.append(_folder_job(image, rows[0].scene_id, im_id, cameras, camera_path, depth_dir, matched.get(image, []),
+                                initial=rows, truth=[None] * len(rows), sources=sources))
     if not jobs:
         raise InputError(init, f"no pose is for any of the {len(image_paths)} input images: the rows are for image ids "
                                f"{_ids(by_im_id)}, matched to images by their file's number")
@@ -286,13 +286,9 @@ def prepare_refine_dataset(dataset: BopDataset, init: str | Path, meshes: MeshLi
                                    f"({exc})") from None
         gt_file = dataset.scene_dir(scene_id) / "scene_gt.json"
         gts = dataset.scene_gt(scene_id).get(im_id, []) if gt_file.is_file() else []
-        depth_path = dataset.depth_path(scene_id, im_id) if use_depth and dataset.has_depth(scene_id, im_id) else None
-        camera = dataset.image_camera(scene_id, im_id)
-        width, height = _checked_image(image, camera, dataset.scene_dir(scene_id) / "scene_camera.json", depth_path)
-        jobs.append(ImageJob(image, scene_id, im_id, camera, depth_path,
-                             detections=usable_detections(found.get((scene_id, im_id), []), width, height),
-                             initial=rows, truth=[_nearest_truth(e, gts) for e in rows],
-                             sources=_dataset_sources(dataset, scene_id, init, detections)))
+        jobs.append(_dataset_job(dataset, scene_id, im_id, image, use_depth, found.get((scene_id, im_id), []),
+                                 initial=rows, truth=[_nearest_truth(e, gts) for e in rows],
+                                 sources=_dataset_sources(dataset, scene_id, init, detections)))
     return jobs
 
 
@@ -300,8 +296,6 @@ def prepare_bop_jobs(dataset: BopDataset, detections: str | Path, meshes: MeshLi
                      bop24: bool = False, use_depth: bool = True) -> list[ImageJob]:
     """One job per target image of a BOP dataset that has detections. BOP'19 (default): the targets'
     objects only, and per object the inst_count best estimates; BOP'24: every detection's estimate."""
-    from .io.bop import read_targets
-
     detections_path = Path(detections)
     _check_split(dataset)
     if targets is not None:
@@ -326,12 +320,9 @@ def prepare_bop_jobs(dataset: BopDataset, detections: str | Path, meshes: MeshLi
         if not dets:
             continue
         check_meshes({d.obj_id for d in dets}, meshes, detections_path)
-        image, camera = dataset.image_path(scene_id, im_id), dataset.image_camera(scene_id, im_id)
-        depth_path = dataset.depth_path(scene_id, im_id) if use_depth and dataset.has_depth(scene_id, im_id) else None
-        width, height = _checked_image(image, camera, dataset.scene_dir(scene_id) / "scene_camera.json", depth_path)
-        jobs.append(ImageJob(image, scene_id, im_id, camera, depth_path, detections=usable_detections(dets, width, height),
-                             inst_counts=None if bop24 else counts,
-                             sources=_dataset_sources(dataset, scene_id, detections_path, targets_path)))
+        jobs.append(_dataset_job(dataset, scene_id, im_id, dataset.image_path(scene_id, im_id), use_depth, dets,
+                                 inst_counts=None if bop24 else counts,
+                                 sources=_dataset_sources(dataset, scene_id, detections_path, targets_path)))
     if not jobs:
         raise InputError(detections_path, f"no detection is for any of the {len(by_image)} target images: the detections are "
                                           f"for scenes {_ids(s for s, _ in found)}, the targets for scenes {_ids(s for s, _ in by_image)}"
@@ -495,7 +486,6 @@ def run_refine(jobs: list[ImageJob], meshes: MeshLibrary, refiner, out: str | Pa
     `viz`, a picture of the initial and the refined poses per image. The score written is the refiner's
     alignment score clipped to [0, 1] as the CSV's scores are: with depth the score falls below 0
     where the sensor contradicts a pose more than it confirms it, and such a pose has no support."""
-    from .viz import Label, draw_refinement
 
     def work(job: ImageJob, image: np.ndarray, depth: np.ndarray | None) -> list[PoseEstimate]:
         models = [meshes.get(e.obj_id) for e in job.initial]
@@ -530,7 +520,6 @@ def keep_top_instances(rows: list[PoseEstimate], inst_counts: dict[int, int]) ->
 def estimate_work(estimator, meshes: MeshLibrary, viz: str | Path | None = None):
     """`work` for `run_jobs`: a pose per detection of a job, carrying the index of its detection in
     the detections file; jobs with `inst_counts` keep only that many per object."""
-    from .viz import Label, draw_estimates
 
     def work(job: ImageJob, image: np.ndarray, depth: np.ndarray | None) -> list[PoseEstimate]:
         found = estimator.estimate(image, job.K, job.detections, meshes, depth)

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from .errors import InputError
-from .io.bop import camera_of, pose_matrix, read_camera_file
+from .io.bop import camera_of, check_image_size, pose_matrix, read_camera_file
 from .io.images import check_image, read_rgb
 from .io.meshes import MeshLibrary
 from .io.outputs import check_output_file, write_atomic
@@ -246,7 +246,6 @@ def draw_poses(
     pose: str | None = None,
 ) -> Path:
     """The `genflow render` command: objects at poses drawn over an image (visible contours) or alone."""
-    from .pipeline import check_image_size
     from .render import get_renderer
 
     if image is not None and im_id is None and image.stem.isdigit():

@@ -235,6 +235,12 @@ def camera_of(cameras: CameraInfo | dict[int, CameraInfo], im_id: int | None, pa
     return cameras[im_id]
 
 
+def check_image_size(image: Path, size: tuple[int, int], camera: CameraInfo, camera_path: Path) -> None:
+    """An image must have the size its camera was calibrated at (when the camera file says it)."""
+    if camera.width is not None and camera.height is not None and size != (camera.width, camera.height):
+        raise InputError(image, f"image is {size[0]}x{size[1]} but the camera ({camera_path.name}) is {camera.width}x{camera.height}")
+
+
 def _annotations(path: Path, parse: Callable[[Any, str], Annotation]) -> dict[int, list[Annotation]]:
     """{im_id: [parse(entry, where), ...]} of a file that lists annotations per image, in file order
     (scene_gt.json, scene_gt_info.json: the gt_id is the list index)."""

@@ -79,14 +79,19 @@ def check_depth(path: str | Path, size: tuple[int, int]) -> None:
         raise InputError(path, f"depth image is {found[0]}x{found[1]} but its RGB image is {size[0]}x{size[1]}")
 
 
+def _decode(path: Path, flags: int, missing: str, undecodable: str) -> np.ndarray:
+    """The file's pixels as OpenCV reads them with `flags`; InputError `missing` or `undecodable`."""
+    if not path.is_file():
+        raise InputError(path, missing)
+    pixels = cv2.imread(str(path), flags)
+    if pixels is None:
+        raise InputError(path, undecodable)
+    return pixels
+
+
 def read_rgb(path: str | Path) -> np.ndarray:
     """(H, W, 3) uint8 RGB; grey images are repeated to three channels, 16-bit ones scaled to 8."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "image file not found")
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise InputError(path, "cannot decode image")
+    image = _decode(Path(path), cv2.IMREAD_UNCHANGED, "image file not found", "cannot decode image")
     if image.dtype != np.uint8:
         image = cv2.normalize(image, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
     if image.ndim == 2:
@@ -99,11 +104,7 @@ def read_rgb(path: str | Path) -> np.ndarray:
 def read_depth(path: str | Path, depth_scale: float = 1.0) -> np.ndarray:
     """(H, W) float32 depth in mm from a 16-bit PNG/TIF (BOP: stored value x depth_scale), 0 = no reading."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "depth image not found")
-    depth = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH)
-    if depth is None:
-        raise InputError(path, "cannot decode depth image")
+    depth = _decode(path, cv2.IMREAD_ANYDEPTH, "depth image not found", "cannot decode depth image")
     if depth.ndim != 2:
         raise InputError(path, f"depth image must have one channel, has shape {depth.shape}")
     if depth.dtype not in (np.uint16, np.float32):
@@ -113,10 +114,5 @@ def read_depth(path: str | Path, depth_scale: float = 1.0) -> np.ndarray:
 
 def read_mask(path: str | Path) -> np.ndarray:
     """A BOP mask PNG as (H, W) bool (non-zero = object)."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "mask not found")
-    mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if mask is None:
-        raise InputError(path, "cannot decode mask")
+    mask = _decode(Path(path), cv2.IMREAD_GRAYSCALE, "mask not found", "cannot decode mask")
     return mask > 0
