@@ -26,11 +26,13 @@ from .io.bop import BopDataset, camera_of, read_camera_file
 from .io.detections import Detection
 from .io.images import list_images, read_depth, read_rgb
 from .io.meshes import MeshLibrary
-from .io.outputs import check_not_input, write_atomic
+from .io.outputs import check_not_input
+from .viz import colour_for, draw_contours, object_masks, write_picture
 
 ITERATIONS = 2  # outer iterations per frame
 LOST_CERTAINTY = 0.35  # mean certainty over the render below which an object is lost
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm")
+LOST_COLOUR = (128, 128, 128)  # a lost object's contour in the overlays
 
 
 @dataclass(frozen=True)
@@ -204,24 +206,18 @@ class Overlays:
     def add(self, frame: Frame, models, tracked: list[TrackedPose]) -> None:
         if (self.folder is None and self.video_path is None) or not tracked:
             return
-        from .render import get_renderer
-        from .viz import colour_for, draw_contours
-
-        h, w = frame.rgb.shape[:2]
-        scene = get_renderer().render_scene(models, np.stack([t.pose for t in tracked]), frame.K, w, h)
-        picture = frame.rgb
-        for j, t in enumerate(tracked):
-            picture = draw_contours(picture, [scene.instance == j], colour=(128, 128, 128) if t.lost else colour_for(j))
-        bgr = cv2.cvtColor(picture, cv2.COLOR_RGB2BGR)
+        masks = object_masks(models, [t.pose for t in tracked], frame.K, frame.rgb.shape)
+        colours = [LOST_COLOUR if t.lost else colour_for(j) for j, t in enumerate(tracked)]
+        picture = draw_contours(frame.rgb, masks, colours=colours)
         if self.folder is not None:
             path = self.folder / f"{Path(frame.name).stem}.png"
             check_not_input(path, self.inputs)
-            _, encoded = cv2.imencode(".png", bgr)
-            write_atomic(path, encoded.tobytes())
+            write_picture(path, picture)
         if self.video_path is not None:
             if self.writer is None:
+                h, w = picture.shape[:2]
                 self.writer = cv2.VideoWriter(str(self.video_path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
-            self.writer.write(bgr)
+            self.writer.write(cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
 
     def close(self) -> None:
         if self.writer is not None:

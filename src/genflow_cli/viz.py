@@ -18,6 +18,7 @@ import numpy as np
 
 from .errors import InputError
 from .io.bop import camera_of, check_image_size, pose_matrix, read_camera_file
+from .io.detections import mask_box
 from .io.images import check_image, read_rgb
 from .io.meshes import MeshLibrary
 from .io.outputs import check_output_file, write_atomic
@@ -59,17 +60,17 @@ class Label:
 
 
 def draw_contours(
-    image: np.ndarray, masks: list[np.ndarray], thickness: int = 2, fill_alpha: float = 0.25, colour: tuple | None = None,
-    halo: bool = False,
+    image: np.ndarray, masks: list[np.ndarray], thickness: int = 2, fill_alpha: float = 0.25,
+    colours: list[tuple[int, int, int]] | None = None, halo: bool = False,
 ) -> np.ndarray:
     """RGB image with each mask's outline drawn (thickness 0: none) and its inside tinted by
-    `fill_alpha`, each in its own colour or all in `colour`. `halo` edges each outline in black, which
-    keeps it visible over a bright background or over a fill of its own colour."""
+    `fill_alpha`, each in its own colour (`colour_for` its index, or `colours`' entry). `halo` edges
+    each outline in black, which keeps it visible over a bright background or over a fill of its own colour."""
     out = np.ascontiguousarray(image[..., :3] if image.ndim == 3 else np.repeat(image[..., None], 3, -1)).copy()
     for index, mask in enumerate(masks):
         if not mask.any():
             continue
-        rgb = colour if colour is not None else colour_for(index)
+        rgb = colours[index] if colours is not None else colour_for(index)
         inside = mask.astype(bool)
         out[inside] = ((1 - fill_alpha) * out[inside] + fill_alpha * np.array(rgb, np.float32)).astype(np.uint8)
         if thickness > 0:
@@ -147,15 +148,7 @@ def draw_legend(picture: np.ndarray, text: str) -> None:
     cv2.putText(picture, text, (4, text_h + 4), FONT, scale, (255, 255, 255), thickness, cv2.LINE_AA)
 
 
-def _mask_box(mask: np.ndarray) -> tuple[int, int, int, int] | None:
-    """(x, y, w, h) around a mask's pixels; None for an empty mask."""
-    ys, xs = np.nonzero(mask)
-    if not len(xs):
-        return None
-    return int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)
-
-
-def _write_png(path: Path, rgb: np.ndarray) -> Path:
+def write_picture(path: Path, rgb: np.ndarray) -> Path:
     """Encode by the name's suffix (.png, .jpg) and write the file in one piece."""
     path = Path(path)
     ok, encoded = cv2.imencode(path.suffix.lower(), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
@@ -164,7 +157,7 @@ def _write_png(path: Path, rgb: np.ndarray) -> Path:
     return write_atomic(path, encoded.tobytes())
 
 
-def _object_masks(models: list, poses, K: np.ndarray, shape: tuple[int, ...]) -> list[np.ndarray]:
+def object_masks(models: list, poses, K: np.ndarray, shape: tuple[int, ...]) -> list[np.ndarray]:
     """Each object's visible pixels (the others in front hide it) at its pose."""
     from .render import get_renderer
 
@@ -177,15 +170,15 @@ def draw_refinement(image: np.ndarray, K: np.ndarray, models: list, initial: np.
     """Each object in its colour: its initial pose's region as a translucent fill, its refined pose
     as an outline with its axes and its label (if `labels` has one per object), and a legend line
     that says which is which."""
-    before = _object_masks(models, initial, K, image.shape)
-    after = _object_masks(models, refined, K, image.shape)
+    before = object_masks(models, initial, K, image.shape)
+    after = object_masks(models, refined, K, image.shape)
     picture = draw_contours(image, before, thickness=0, fill_alpha=BEFORE_ALPHA)
     picture = draw_contours(picture, after, fill_alpha=0.0, halo=True)
     for model, pose in zip(models, refined):
         draw_axes(picture, model, pose, K)
-    draw_labels(picture, labels, [_mask_box(a) or _mask_box(b) for a, b in zip(after, before)])
+    draw_labels(picture, labels, [mask_box(a) or mask_box(b) for a, b in zip(after, before)])
     draw_legend(picture, REFINE_LEGEND)
-    return _write_png(out, picture)
+    return write_picture(out, picture)
 
 
 def draw_estimates(image: np.ndarray, K: np.ndarray, models: list, poses: list, out: Path,
@@ -193,8 +186,8 @@ def draw_estimates(image: np.ndarray, K: np.ndarray, models: list, poses: list, 
     """Each estimated pose in its object's colour: the outline of its render and its axes, and where
     `labels` has one per object, its detection's box and its label (id or name, score)."""
     if not models:
-        return _write_png(out, image)
-    masks = _object_masks(models, poses, K, image.shape)
+        return write_picture(out, image)
+    masks = object_masks(models, poses, K, image.shape)
     picture = draw_contours(image, masks, fill_alpha=0.0, halo=True)
     for model, pose in zip(models, poses):
         draw_axes(picture, model, pose, K)
@@ -202,8 +195,8 @@ def draw_estimates(image: np.ndarray, K: np.ndarray, models: list, poses: list, 
         if label.box is not None:
             x, y, w, h = (int(round(v)) for v in label.box)
             cv2.rectangle(picture, (x, y), (x + w - 1, y + h - 1), colour_for(index), 1, cv2.LINE_AA)
-    draw_labels(picture, labels, [label.box or _mask_box(mask) for label, mask in zip(labels, masks)])
-    return _write_png(out, picture)
+    draw_labels(picture, labels, [label.box or mask_box(mask) for label, mask in zip(labels, masks)])
+    return write_picture(out, picture)
 
 
 def _poses_to_draw(
@@ -269,4 +262,4 @@ def draw_poses(
         result = scene.rgb
     else:
         result = draw_contours(picture, [scene.instance == i for i in range(len(models))])
-    return _write_png(out, result)
+    return write_picture(out, result)
