@@ -20,10 +20,11 @@ from ..io.bop import BopDataset, GtInstance, ModelInfo, Target, targets_from_gt
 from ..io.images import image_size
 from ..io.meshes import MeshLibrary
 from ..io.results import PoseEstimate, check_consistent_times
-from . import ap, recall
+from .ap import AP_KINDS, MAX_ESTIMATES_PER_IMAGE, DetectionErrors, mean_ap
 from .errors import VSD_DELTA, VSD_TAUS, mspd, mssd, sphere_projections_overlap, spheres_overlap
 from .errors import vsd as vsd_error
 from .matching import score_order
+from .recall import TargetErrors, recalls, valid_ground_truth
 from .report import EvalReport, ObjectScores
 from .symmetries import symmetry_transformations
 
@@ -293,15 +294,15 @@ def evaluate(
     loc_errors = []
     for image, obj_id, gt_ids, ests in loc_selected:
         key = (image.scene_id, image.im_id)
-        valid = recall.valid_ground_truth([gt.obj_id for gt in image.gts], image.visib_fract, inst_counts[key])
+        valid = valid_ground_truth([gt.obj_id for gt in image.gts], image.visib_fract, inst_counts[key])
         errors = pairs.matrix(ests, gt_ids)
         if key in vsd_keys:
             errors["vsd"] = np.array([vsd_values[(*key, obj_id, i)] for i in ests]).reshape(
                 len(ests), len(gt_ids), len(VSD_TAUS))
-        loc_errors.append(recall.TargetErrors(*key, obj_id, valid[gt_ids], errors))
+        loc_errors.append(TargetErrors(*key, obj_id, valid[gt_ids], errors))
     det_errors = [
-        ap.DetectionErrors(image.scene_id, image.im_id, obj_id, np.array([results[i].score for i in ests]),
-                           image.visib_fract[gt_ids], pairs.matrix(ests, gt_ids))
+        DetectionErrors(image.scene_id, image.im_id, obj_id, np.array([results[i].score for i in ests]),
+                        image.visib_fract[gt_ids], pairs.matrix(ests, gt_ids))
         for image, obj_id, gt_ids, ests in det_selected
     ]
     return _report(results, loc_errors, det_errors, obj_ids, vsd_note, dataset, images, vsd_keys)
@@ -328,7 +329,7 @@ def _select_detection(images: dict, results: Sequence[PoseEstimate]) -> Selectio
         by_image.setdefault((e.scene_id, e.im_id), []).append(n)
     out = []
     for key, image in images.items():
-        top = _by_score(by_image.get(key, []), results)[: ap.MAX_ESTIMATES_PER_IMAGE]
+        top = _by_score(by_image.get(key, []), results)[:MAX_ESTIMATES_PER_IMAGE]
         for obj_id in dict.fromkeys(gt.obj_id for gt in image.gts):
             out.append((image, obj_id, image.gt_ids(obj_id), [i for i in top if results[i].obj_id == obj_id]))
     return out
@@ -339,11 +340,11 @@ def _image_order(targets: Sequence[Target]) -> list[tuple[int, int]]:
 
 
 def _report(results, loc_errors, det_errors, obj_ids, vsd_note, dataset, images, vsd_keys) -> EvalReport:
-    rec = {k: recall.recalls(loc_errors, k, obj_ids) for k in ("mssd", "mspd")}
+    rec = {k: recalls(loc_errors, k, obj_ids) for k in ("mssd", "mspd")}
     with_vsd = [t for t in loc_errors if "vsd" in t.errors]  # the targets of the images with depth
     if with_vsd:
-        rec["vsd"] = recall.recalls(with_vsd, "vsd", obj_ids)
-    maps = {k: ap.mean_ap(det_errors, k, obj_ids) for k in ap.AP_KINDS}
+        rec["vsd"] = recalls(with_vsd, "vsd", obj_ids)
+    maps = {k: mean_ap(det_errors, k, obj_ids) for k in AP_KINDS}
     n_est_obj = {o: 0 for o in obj_ids}
     for t in loc_errors:
         n_est_obj[t.obj_id] += t.n_est

@@ -17,6 +17,12 @@ AR_LABEL_BOP19 = "AR = mean(AR_VSD, AR_MSSD, AR_MSPD) (BOP'19)"
 AR_LABEL_NO_VSD = "AR = mean(AR_MSSD, AR_MSPD) only: VSD unavailable, not comparable with BOP'19 AR"
 
 
+def average_recall(ar_vsd: float | None, ar_mssd: float, ar_mspd: float) -> float:
+    """The AR of the module docstring: the mean of the three, or of MSSD and MSPD without VSD."""
+    parts = [ar_mssd, ar_mspd] + ([ar_vsd] if ar_vsd is not None else [])
+    return sum(parts) / len(parts)
+
+
 @dataclass
 class ObjectScores:
     """One object's AR values (mean recall over the thresholds) and counts."""
@@ -30,8 +36,7 @@ class ObjectScores:
 
     @property
     def ar(self) -> float:
-        parts = [self.ar_mssd, self.ar_mspd] + ([self.ar_vsd] if self.ar_vsd is not None else [])
-        return sum(parts) / len(parts)
+        return average_recall(self.ar_vsd, self.ar_mssd, self.ar_mspd)
 
 
 @dataclass
@@ -59,8 +64,7 @@ class EvalReport:
 
     @property
     def ar(self) -> float:
-        parts = [self.ar_mssd, self.ar_mspd] + ([self.ar_vsd] if self.ar_vsd is not None else [])
-        return sum(parts) / len(parts)
+        return average_recall(self.ar_vsd, self.ar_mssd, self.ar_mspd)
 
     @property
     def ar_label(self) -> str:
