@@ -33,9 +33,10 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from genflow_cli.coarse.estimator import CoarseConfig, CoarseEstimator
-from genflow_cli.coarse.scorer import ClassicalScorer, make_scorer, mask_iou
-from genflow_cli.coarse.search import SearchConfig
+from genflow_cli.coarse.estimator import CoarseEstimator, top_distinct
+from genflow_cli.coarse.learned import LearnedScorer
+from genflow_cli.coarse.scorer import ClassicalScorer, mask_iou
+from genflow_cli.config import CoarseConfig, SearchConfig
 from genflow_cli.eval import evaluate
 from genflow_cli.eval.symmetries import symmetry_transformations
 from genflow_cli.geometry.se3 import rotation_error_deg
@@ -145,7 +146,7 @@ def run_variant(config, scorer, dets, meshes, dataset, symmetries) -> VariantFig
         rot, trans = _errors(hyps.poses, g, model, symmetries)
         close = (rot < CLOSE_DEG) & (trans < CLOSE_DIAMETERS)
         good.append(close[0])
-        kept = hyps.top(config.hypotheses, config.distinct_deg).poses  # what the refiner gets
+        kept = top_distinct(hyps, config.hypotheses, config.distinct_deg).poses  # what the refiner gets
         kept_rot, kept_trans = _errors(kept, g, model, symmetries)
         top_n.append(((kept_rot < CLOSE_DEG) & (kept_trans < CLOSE_DIAMETERS)).any())
         any_good.append(close.any())
@@ -181,7 +182,7 @@ def main() -> None:
         config, weights = VARIANTS[name]
         config = replace(config, seed=args.seed)
         if weights in ("learned", "learned+mask"):
-            scorer = make_scorer("learned", args.coarse_checkpoint)
+            scorer = LearnedScorer(args.coarse_checkpoint)
             scorer = scorer if weights == "learned" else LearnedAndMask(scorer)
         else:
             scorer = ClassicalScorer() if weights is None else ClassicalScorer(masked=weights, boxed=weights)

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from estimate_benchmark import detector_mask, rough_mask
+from genflow_cli.build import make_refiner
 from genflow_cli.eval import evaluate
 from genflow_cli.geometry.se3 import perturb_pose
 from genflow_cli.io.bop import BopDataset
@@ -178,7 +179,7 @@ def perturb(mask, spec, k):
     return detector_mask(mask, int(spec))
 
 install(args.variant)
-ref = refmod.make_refiner("genflow", starts=args.starts)
+ref = make_refiner(starts=args.starts)
 for spec in args.margins:
     t0 = time.time()
     rows = []

@@ -25,6 +25,7 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
+from genflow_cli.config import GuardConfig, RefineConfig
 from genflow_cli.geometry.se3 import perturb_pose
 from genflow_cli.io.bop import read_camera, read_scene_gt
 from genflow_cli.io.images import read_rgb
@@ -95,10 +96,10 @@ def loop_seconds(net: GenFlowNet, n_objects: int, repeats: int) -> tuple[float, 
     poses = perturb_pose(np.stack([g.pose for g in gt]), np.random.default_rng(0))
     image = read_rgb(EXAMPLE / "rgb" / "000003.png")
     backend = GenFlowBackend(net)
-    backend.min_certainty = 0.0  # an untrained network is unsure: its certainty guard would stop the loop early
+    guards = GuardConfig(min_certainty=0.0)  # an untrained network is unsure: its certainty guard would stop the loop early
     times = {}
     for iterations in (1, 3):
-        refiner = Refiner(backend, iterations=iterations, depth_refiner=None)
+        refiner = Refiner(backend, RefineConfig(iterations=iterations, guards=guards))
         refiner.refine(image, camera.K, models, poses)  # warm-up: meshes uploaded, buffers allocated
         runs = []
         for _ in range(repeats):

@@ -77,3 +77,14 @@ def test_api_refuses_bad_arrays():
         est.estimate(np.zeros((48, 64, 3), np.uint8), np.zeros((3, 3)), [])
     with pytest.raises(InputError, match="same size"):
         est.estimate(np.zeros((48, 64, 3), np.uint8), K, [], depth=np.zeros((10, 10)))
+
+
+def test_a_whole_configuration_is_the_same_as_its_options():
+    """`config=` takes what the CLI leaves out; the keyword options are shorthand for the same config."""
+    config = genflow.PipelineConfig.from_options(device="cpu", **FAST)
+    assert genflow.Estimator(meshes=EX / "models", config=config).config == genflow.Estimator(
+        meshes=EX / "models", device="cpu", **FAST).config
+    with pytest.raises(InputError, match="--hypotheses must be at least 1"):
+        genflow.Estimator(meshes=EX / "models", hypotheses=0)
+    with pytest.raises(TypeError):
+        genflow.Estimator(meshes=EX / "models", hypothesis=3)  # a misspelt option is not ignored

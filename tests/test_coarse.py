@@ -9,20 +9,22 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from genflow_cli.coarse.estimator import CoarseConfig, CoarseEstimator
+from genflow_cli.build import make_refiner
+from genflow_cli.coarse.estimator import CoarseEstimator, top_distinct
 from genflow_cli.coarse.gmm import gmm_rotations
-from genflow_cli.coarse.rotations import geodesic_deg, spacing_deg, super_fibonacci
-from genflow_cli.coarse.scorer import ClassicalScorer, CoarseView, Renders
-from genflow_cli.coarse.search import SearchConfig, distinct, local_search
+from genflow_cli.coarse.rotations import spacing_deg, super_fibonacci
+from genflow_cli.coarse.scorer import ClassicalScorer
+from genflow_cli.coarse.search import distinct, local_search
 from genflow_cli.coarse.translation import translations_from_box
+from genflow_cli.config import CoarseConfig, RefineConfig, SearchConfig, SelectionConfig
 from genflow_cli.estimate import PoseEstimator
-from genflow_cli.eval.errors import extreme_points
 from genflow_cli.geometry.camera import crop_around_box
+from genflow_cli.geometry.poses import extreme_points, rotation_angle_deg
 from genflow_cli.geometry.se3 import perturb_pose, rotation_error_deg
 from genflow_cli.io.detections import Detection
-from genflow_cli.refine.backend import FlowEstimate
-from genflow_cli.refine.refiner import Refiner, make_refiner
+from genflow_cli.refine.refiner import Refiner
 from genflow_cli.render import get_renderer
+from genflow_cli.stages import CoarseView, FlowEstimate, Renders
 from genflow_cli.synth.objects import procedural_object
 from genflow_cli.synth.textures import background_image
 
@@ -59,8 +61,8 @@ def test_super_fibonacci_rotations_cover_so3_better_than_random_ones():
     assert R.shape == (104, 3, 3)
     assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-12) and np.allclose(np.linalg.det(R), 1)
     probes = Rotation.random(2000, random_state=0).as_matrix()
-    covering = geodesic_deg(probes, R).min(1).max()
-    random_covering = geodesic_deg(probes, Rotation.random(104, random_state=1).as_matrix()).min(1).max()
+    covering = rotation_angle_deg(probes[:, None], R[None]).min(1).max()
+    random_covering = rotation_angle_deg(probes[:, None], Rotation.random(104, random_state=1).as_matrix()[None]).min(1).max()
     assert covering < 0.85 * random_covering
     assert spacing_deg(super_fibonacci(576)) < spacing_deg(R)  # more rotations, finer
 
@@ -68,9 +70,9 @@ def test_super_fibonacci_rotations_cover_so3_better_than_random_ones():
 def test_gmm_samples_stay_next_to_their_centres_across_the_angle_wrap():
     centres = Rotation.from_euler("xyz", [[179, 10, -179], [0, 0, 0]], degrees=True).as_matrix()
     samples = gmm_rotations(centres, 400, 5.0, np.random.default_rng(0))
-    nearest = geodesic_deg(samples, centres).min(1)
+    nearest = rotation_angle_deg(samples[:, None], centres[None]).min(1)
     assert nearest.max() < 30.0  # 5 deg per angle: a sample a turn away would be ~180
-    share_first = (geodesic_deg(samples, centres).argmin(1) == 0).mean()
+    share_first = (rotation_angle_deg(samples[:, None], centres[None]).argmin(1) == 0).mean()
     assert 0.4 < share_first < 0.6  # equal weights
 
 
@@ -142,7 +144,7 @@ def test_the_search_puts_a_closer_hypothesis_first(scene):
 
 def test_estimate_from_a_detection_to_the_pose_with_depth(scene):
     model, pose, rgb, depth, mask = scene
-    estimator = PoseEstimator(CoarseEstimator(), make_refiner("classical", 3), hypotheses=10)
+    estimator = PoseEstimator(CoarseEstimator(config=CoarseConfig(hypotheses=10)), make_refiner(backend="classical", iterations=3, starts=1))
     found = estimator.estimate(rgb, K, [Detection.from_mask(mask, 1, score=0.5)], _Library(model), depth)
     assert len(found) == 1
     result = found[0]
@@ -155,11 +157,10 @@ def test_multi_hypothesis_screens_all_then_refines_the_best(scene):
     """All n hypotheses get the first S outer iterations, only the best goes on: n S + (K - S) object
     iterations for a detection instead of n K; the one that goes on is a screened pose, and the pose
     kept is where it ended."""
-    from genflow_cli.estimate import SCREEN_ITERATIONS
-
+    SCREEN_ITERATIONS = SelectionConfig.screen_iterations
     model, pose, rgb, depth, mask = scene
     iterations = SCREEN_ITERATIONS + 2
-    refiner = make_refiner("classical", iterations)
+    refiner = make_refiner(backend="classical", iterations=iterations, starts=1)
     calls, starts, results = [], [], []
     refine = refiner.refine
 
@@ -170,7 +171,7 @@ def test_multi_hypothesis_screens_all_then_refines_the_best(scene):
         return results[-1]
 
     refiner.refine = counting
-    found = PoseEstimator(CoarseEstimator(), refiner, hypotheses=6).estimate(
+    found = PoseEstimator(CoarseEstimator(config=CoarseConfig(hypotheses=6)), refiner).estimate(
         rgb, K, [Detection.from_mask(mask, 1)], _Library(model), depth)
     assert calls == [(6, SCREEN_ITERATIONS), (1, iterations - SCREEN_ITERATIONS)]
     assert any(np.array_equal(starts[1][0], screened) for screened in results[0].poses)
@@ -187,7 +188,7 @@ class _FlatScorer:
 class _StillBackend:
     """Zero flow (every pose stays), matched with certainty 0.9 for the farthest pose, 0.6 otherwise."""
 
-    name, guarded, min_certainty = "still", False, 0.0
+    name, guarded = "still", False
 
     def estimate(self, batch):
         mask = torch.as_tensor(batch.rendered_mask, dtype=torch.float32)
@@ -200,11 +201,11 @@ def test_the_refined_hypothesis_the_network_is_most_certain_of_is_kept(scene):
     """When the scorer cannot choose, the backend's certainty in its last iteration does."""
     model, pose, rgb, depth, mask = scene
     detection = Detection.from_mask(mask, 1)
-    coarse = CoarseEstimator(_FlatScorer())
-    starts = coarse.hypotheses(rgb, K, model, detection.bbox, detection.mask()).top(6).poses
+    coarse = CoarseEstimator(_FlatScorer(), CoarseConfig(hypotheses=6))
+    starts = top_distinct(coarse.hypotheses(rgb, K, model, detection.bbox, detection.mask()), 6).poses
     farthest = int(np.argmax(starts[:, 2, 3]))
     assert farthest != 0  # the flat scorer's first pick would be a different one
-    found = PoseEstimator(coarse, Refiner(_StillBackend(), iterations=4), hypotheses=6).estimate(
+    found = PoseEstimator(coarse, Refiner(_StillBackend(), RefineConfig(iterations=4))).estimate(
         rgb, K, [detection], _Library(model))
     np.testing.assert_allclose(found[0].pose, starts[farthest], atol=1e-6)
 
@@ -227,7 +228,8 @@ class _WatchingBackend(_StillBackend):
 def test_the_refiner_sees_a_masked_detection_without_its_clutter(scene, in_mask):
     model, pose, rgb, depth, mask = scene
     backend = _WatchingBackend(mask)
-    PoseEstimator(CoarseEstimator(_FlatScorer()), Refiner(backend, iterations=2), hypotheses=3, refine_in_mask=in_mask).estimate(
+    PoseEstimator(CoarseEstimator(_FlatScorer(), CoarseConfig(hypotheses=3)), Refiner(backend, RefineConfig(iterations=2)),
+                  SelectionConfig(refine_in_mask=in_mask)).estimate(
         rgb, K, [Detection.from_mask(mask, 1)], _Library(model))
     assert len(backend.seen) == 3 + 3  # two iterations of three hypotheses (all screened)
     for observed, inside in backend.seen:

@@ -14,14 +14,15 @@ import torch.nn.functional as F
 from scipy.spatial.transform import Rotation
 
 from cli_helpers import assert_one_line_error, genflow
+from genflow_cli.build import make_scorer
 from genflow_cli.coarse.estimator import CoarseEstimator
 from genflow_cli.coarse.learned import LearnedScorer
 from genflow_cli.coarse.network import CoarseNet, CoarseNetConfig, load_checkpoint, read_checkpoint, save_checkpoint
-from genflow_cli.coarse.scorer import CoarseView, Renders, make_scorer
-from genflow_cli.coarse.search import SearchConfig
+from genflow_cli.config import PipelineConfig, SearchConfig
 from genflow_cli.errors import InputError
+from genflow_cli.features.encoder import images_to_tensor
 from genflow_cli.geometry.se3 import rotation_error_deg
-from genflow_cli.refine.network import images_to_tensor
+from genflow_cli.stages import CoarseView, Renders
 from genflow_cli.synth.coarse_samples import NEGATIVE_MIN_ROT_DEG
 from genflow_cli.train.coarse_data import CoarseValidationSet
 
@@ -70,7 +71,7 @@ def test_one_logit_per_hypothesis_in_chunks_as_in_one_batch(data):
 def test_stacked_stem_keeps_imagenet_on_a_render_that_matches():
     """With ImageNet weights and the render equal to the crop, the backbone computes what ImageNet's
     Lite0 does on the crop alone: the weights are really loaded, the stem's halves split ImageNet's."""
-    from genflow_cli.refine.encoder import IMAGENET_MEAN, IMAGENET_STD, EfficientNetLite0, load_imagenet_weights
+    from genflow_cli.features.encoder import IMAGENET_MEAN, IMAGENET_STD, EfficientNetLite0, load_imagenet_weights
 
     net = CoarseNet(CoarseNetConfig(input_size=64), imagenet=True).eval()
     lite0 = load_imagenet_weights(EfficientNetLite0()).eval()
@@ -151,14 +152,18 @@ def test_estimator_crops_and_renders_at_the_scorers_size(data):
 def test_scorer_choice_and_its_errors(monkeypatch, tmp_path):
     import genflow_cli.coarse.learned as learned
 
-    assert make_scorer("classical").__class__.__name__ == "ClassicalScorer"
+    def make(**options):
+        return make_scorer(PipelineConfig.from_options(**options), torch.device("cpu"))
+
+    assert make(scorer="classical").__class__.__name__ == "ClassicalScorer"
+    assert make(scorer="learned").__class__.__name__ == "LearnedScorer"  # the shipped one
     monkeypatch.setattr(learned, "DEFAULT_CHECKPOINT", tmp_path / "coarse.pt")
     with pytest.raises(InputError, match="no trained coarse model is installed.*--scorer classical"):
-        make_scorer("learned")
+        make(scorer="learned")
     with pytest.raises(InputError, match="unknown scorer"):
-        make_scorer("magic")
+        make(scorer="magic")
     with pytest.raises(InputError, match="is for --scorer learned"):
-        make_scorer("classical", tmp_path / "c.pt")
+        make(scorer="classical", coarse_checkpoint=tmp_path / "c.pt")
 
 
 def test_train_command_resumes_and_its_checkpoint_scores_in_estimate(tmp_path):

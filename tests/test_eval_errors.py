@@ -9,9 +9,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from genflow_cli.eval.errors import (
-    add, adds, distance_image, extreme_points, mspd, mssd, sphere_projections_overlap, spheres_overlap, vsd,
+    add, adds, distance_image, mspd, mssd, sphere_projections_overlap, spheres_overlap, vsd,
 )
 from genflow_cli.eval.symmetries import symmetry_transformations
+from genflow_cli.geometry.poses import extreme_points
 from genflow_cli.io.bop import ModelInfo
 
 I = np.eye(3)

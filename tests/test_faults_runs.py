@@ -43,7 +43,7 @@ class Stub:
         self.boxes = []
 
     def estimate(self, image, K, detections, meshes, depth=None):
-        from genflow_cli.estimate import DetectionPose
+        from genflow_cli.stages import DetectionPose
 
         self.images += 1
         self.boxes += [tuple(d.bbox) for d in detections]
@@ -370,7 +370,7 @@ def test_an_image_that_does_not_decode_is_skipped_and_the_run_goes_on(world, tmp
 
 
 def test_refine_scores_are_clipped_and_a_nan_refinement_is_not_written(world, tmp_path, monkeypatch):
-    from genflow_cli.refine.refiner import RefineResult
+    from genflow_cli.stages import RefineResult
 
     class Refiner:
         class backend:
@@ -384,7 +384,7 @@ def test_refine_scores_are_clipped_and_a_nan_refinement_is_not_written(world, tm
             n = len(poses)
             return RefineResult(out, np.full(n, -0.4), ["ok"] * n, np.zeros(n, np.int64), np.ones(n))
 
-    monkeypatch.setattr("genflow_cli.refine.refiner.make_refiner", lambda *a, **k: Refiner())
+    monkeypatch.setattr("genflow_cli.cli.make_refiner", lambda *a, **k: Refiner())
     images, _ = two_images(world, tmp_path)
     init = tmp_path / "init.csv"
     init.write_text(RESULTS_HEADER + "\n" + GT_ROW + "\n" + GT_ROW.replace("2,3,", "2,4,", 1) + "\n")

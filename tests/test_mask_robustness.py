@@ -67,7 +67,7 @@ def test_the_depth_does_not_follow_a_mask_edge_3_px_off():
     from genflow_cli.io.bop import read_camera, read_scene_gt
     from genflow_cli.io.images import read_rgb
     from genflow_cli.io.meshes import MeshLibrary
-    from genflow_cli.refine.refiner import make_refiner
+    from genflow_cli.build import make_refiner
     from genflow_cli.render import get_renderer
 
     camera = read_camera(EXAMPLE / "camera.json")
@@ -85,7 +85,7 @@ def test_the_depth_does_not_follow_a_mask_edge_3_px_off():
     instance = get_renderer().render_scene(models, truth, camera.K, image.shape[1], image.shape[0]).instance
     masks = [detector_mask(instance == i, margin) for margin in (3, -3) for i in range(len(gt))]
     keep = [i for i, m in enumerate(masks) if m.any()]
-    refiner = make_refiner("genflow", iterations=3)
+    refiner = make_refiner(iterations=3, starts=1)
     both = np.concatenate([truth, truth])[keep]
     result = refiner.refine(image, camera.K, [(models + models)[i] for i in keep], both.copy(), masks=[masks[i] for i in keep])
     assert np.median(np.abs(result.poses[:, 2, 3] - both[:, 2, 3])) < 15.0

@@ -16,23 +16,23 @@ from scipy.spatial.transform import Rotation
 
 from genflow_cli.errors import InputError
 from genflow_cli.geometry.flow import pixel_grid, pose_induced_flow
-from genflow_cli.io.meshes import ObjectModel
-from genflow_cli.refine import network
-from genflow_cli.refine.correlation import CorrelationPyramid
-from genflow_cli.refine.encoder import (
+from genflow_cli.features.encoder import (
     IMAGENET_MEAN,
     IMAGENET_STD,
     EfficientNetLite0,
     Lite0Pyramid,
     fold_batchnorm,
+    images_to_tensor,
     load_imagenet_weights,
 )
+from genflow_cli.io.meshes import ObjectModel
+from genflow_cli.refine import network
+from genflow_cli.refine.correlation import CorrelationPyramid
 from genflow_cli.refine.genflow_backend import GenFlowBackend
 from genflow_cli.refine.genflow_module import convex_upsample
 from genflow_cli.refine.network import (
     PRESETS,
     GenFlowNet,
-    images_to_tensor,
     load_checkpoint,
     save_checkpoint,
 )
@@ -322,8 +322,9 @@ def test_bad_checkpoints_are_input_errors_naming_the_file(tmp_path):
 
 
 def test_backend_answers_the_refinement_loop(tmp_path, batch):
-    from genflow_cli.refine.backend import CropBatch
+    from genflow_cli.config import RefineConfig
     from genflow_cli.refine.refiner import Refiner
+    from genflow_cli.stages import CropBatch
 
     torch.manual_seed(0)
     net = GenFlowNet(SMALL)
@@ -346,5 +347,5 @@ def test_backend_answers_the_refinement_loop(tmp_path, batch):
     K = batch["K_crop"][0].numpy().copy()
     K[:2] *= 4  # a 256 x 256 image of the same view
     image = get_renderer().render(model, batch["gt_pose"][0].numpy(), K, 256, 256).rgb[0]
-    result = Refiner(backend, iterations=1, crop_size=64).refine(image, K, [model], batch["pose_init"][:1].numpy())
+    result = Refiner(backend, RefineConfig(iterations=1, crop_size=64)).refine(image, K, [model], batch["pose_init"][:1].numpy())
     assert np.isfinite(result.poses).all() and result.poses.shape == (1, 4, 4)

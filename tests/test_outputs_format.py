@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cli_helpers import EXAMPLE, assert_one_line_error, genflow_here, small_world
-from genflow_cli.api import Pose
+from genflow_cli.stages import Pose
 from genflow_cli.io.poses_json import JsonLayout
 from genflow_cli.io.results import PoseEstimate, read_results, write_results
 from genflow_cli.io.streaming import CSV, ResultsWriter
@@ -94,7 +94,7 @@ class GroundTruth:
     """Stands in for the pose estimator: each detection's pose is the example's ground truth."""
 
     def estimate(self, image, K, detections, meshes, depth=None):
-        from genflow_cli.estimate import DetectionPose
+        from genflow_cli.stages import DetectionPose
 
         truth = read_results(EXAMPLE / "poses_gt.csv")[0].pose
         return [DetectionPose(d, truth, d.score, truth) for d in detections]

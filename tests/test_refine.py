@@ -14,9 +14,11 @@ from genflow_cli.io.bop import read_camera, read_scene_gt
 from genflow_cli.io.images import read_rgb
 from genflow_cli.io.meshes import MeshLibrary
 from genflow_cli.io.results import PoseEstimate, read_results, write_results
-from genflow_cli.refine.backend import FlowEstimate
+from genflow_cli.build import make_refiner
+from genflow_cli.config import GuardConfig, RefineConfig
 from genflow_cli.refine.oracle import OracleBackend
-from genflow_cli.refine.refiner import STATUS_DIVERGED, Refiner
+from genflow_cli.refine.refiner import Refiner
+from genflow_cli.stages import STATUS_DIVERGED, FlowEstimate, RefineResult
 from cli_helpers import damage_png_pixels, genflow
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "lmo"
@@ -42,7 +44,7 @@ def scene():
 
 def test_oracle_flow_recovers_the_pose_from_paper_noise(scene):
     image, K, models, truth, initial = scene
-    result = Refiner(OracleBackend(), iterations=5).refine(image, K, models, initial, gt_poses=truth)
+    result = Refiner(OracleBackend(), RefineConfig(iterations=5)).refine(image, K, models, initial, gt_poses=truth)
     assert result.status == ["ok"] * len(models)
     for pose, true in zip(result.poses, truth):
         assert rotation_error_deg(pose[:3, :3], true[:3, :3]) < 0.05
@@ -54,7 +56,7 @@ def test_oracle_flow_recovers_the_pose_from_paper_noise(scene):
 class WildBackend:
     """Flow that throws every pixel 5000 px away: the guard must keep the last good pose."""
 
-    name, guarded, min_certainty = "wild", False, 0.0
+    name, guarded = "wild", False
 
     def estimate(self, batch):
         mask = torch.as_tensor(batch.rendered_mask, dtype=torch.float32)
@@ -64,7 +66,7 @@ class WildBackend:
 
 def test_divergence_guard_keeps_the_last_good_pose(scene):
     image, K, models, _, initial = scene
-    result = Refiner(WildBackend(), iterations=3).refine(image, K, models[:2], initial[:2])
+    result = Refiner(WildBackend(), RefineConfig(iterations=3)).refine(image, K, models[:2], initial[:2])
     assert result.status == [STATUS_DIVERGED] * 2
     np.testing.assert_array_equal(result.poses, initial[:2])
     assert (result.accepted == 0).all()
@@ -73,9 +75,6 @@ def test_divergence_guard_keeps_the_last_good_pose(scene):
 class DoubtfulOracle(OracleBackend):
     """The true flow, but matched with certainty 0.5 everywhere."""
 
-    def __init__(self, min_certainty: float):
-        self.min_certainty = min_certainty
-
     def estimate(self, batch):
         estimate = super().estimate(batch)
         return FlowEstimate(estimate.flow, 0.5 * estimate.certainty, estimate.sensitivity)
@@ -83,11 +82,11 @@ class DoubtfulOracle(OracleBackend):
 
 def test_an_update_the_backend_is_unsure_of_is_refused(scene):
     image, K, models, truth, initial = scene
-    refused = Refiner(DoubtfulOracle(0.7), iterations=2).refine(image, K, models[:2], initial[:2], gt_poses=truth[:2])
+    refused = Refiner(DoubtfulOracle(), RefineConfig(iterations=2, guards=GuardConfig(min_certainty=0.7))).refine(image, K, models[:2], initial[:2], gt_poses=truth[:2])
     assert refused.status == ["ok"] * 2 and (refused.accepted == 0).all()
     np.testing.assert_array_equal(refused.poses, initial[:2])
     assert np.all((refused.certainty > 0.3) & (refused.certainty <= 0.5))  # the mean over each render
-    kept = Refiner(DoubtfulOracle(0.4), iterations=2).refine(image, K, models[:2], initial[:2], gt_poses=truth[:2])
+    kept = Refiner(DoubtfulOracle(), RefineConfig(iterations=2, guards=GuardConfig(min_certainty=0.4))).refine(image, K, models[:2], initial[:2], gt_poses=truth[:2])
     assert (kept.accepted == 2).all()
     assert all(np.linalg.norm(p[:3, 3] - t[:3, 3]) < 1.0 for p, t in zip(kept.poses, truth[:2]))
 
@@ -151,12 +150,11 @@ def render_over_floor(model, floor_gap_mm: float, folder: Path):
 def test_depth_alignment_recovers_a_rendered_rgbd_scene(scene, tmp_path):
     """A rendered RGB-D image with a known pose: the classical backend's flow is poor, but the depth
     step (ICP against the sensor's depth) brings the pose home."""
-    from genflow_cli.refine.refiner import make_refiner
 
     drill = next(m for m in scene[2] if m.obj_id == 5)
     rgb, depth, K, truth = render_over_floor(drill, 200, tmp_path)
     initial = perturb_pose(truth, np.random.default_rng(3), rot_std_deg=5.0, trans_std_mm=(5.0, 5.0, 20.0))
-    result = make_refiner("classical", 5).refine(rgb, K, [drill], initial[None], depth)
+    result = make_refiner(backend="classical", iterations=5, starts=1).refine(rgb, K, [drill], initial[None], depth)
     before = np.linalg.norm(initial[:3, 3] - truth[:3, 3])
     after = np.linalg.norm(result.poses[0][:3, 3] - truth[:3, 3])
     assert after < 2.0 < before
@@ -169,7 +167,6 @@ def test_depth_alignment_recovers_the_papers_noise(scene, tmp_path):
     fix, mean shift and turned starts bring it home."""
     from scipy.spatial.transform import Rotation
 
-    from genflow_cli.refine.refiner import make_refiner
 
     ape = next(m for m in scene[2] if m.obj_id == 1)
     rgb, depth, K, truth = render_over_floor(ape, 0.8 * ape.diameter, tmp_path)
@@ -177,7 +174,7 @@ def test_depth_alignment_recovers_the_papers_noise(scene, tmp_path):
     axis = np.array([0.3, 0.9, 0.3]) / np.linalg.norm([0.3, 0.9, 0.3])
     initial[:3, :3] = truth[:3, :3] @ Rotation.from_rotvec(np.radians(25) * axis).as_matrix()
     initial[:3, 3] += (10, 10, -50)
-    result = make_refiner("classical", 5).refine(rgb, K, [ape], initial[None], depth)
+    result = make_refiner(backend="classical", iterations=5, starts=1).refine(rgb, K, [ape], initial[None], depth)
     assert np.linalg.norm(result.poses[0][:3, 3] - truth[:3, 3]) < 2.0
     assert rotation_error_deg(result.poses[0][:3, :3], truth[:3, :3]) < 2.0
 
@@ -190,7 +187,6 @@ def test_depth_alignment_does_not_turn_what_the_depth_cannot_see(scene):
 
     from genflow_cli.io.meshes import ObjectModel
     from genflow_cli.refine.depth import DepthRefiner
-    from genflow_cli.refine.refiner import make_refiner
     from genflow_cli.render import get_renderer
 
     _, K, _, _, _ = scene
@@ -207,7 +203,7 @@ def test_depth_alignment_does_not_turn_what_the_depth_cannot_see(scene):
     initial = truth.copy()
     initial[:3, :3] = truth[:3, :3] @ Rotation.from_euler("z", 35, degrees=True).as_matrix()  # about its axis
     initial[:3, 3] += (5, -5, 30)
-    refiner = make_refiner("classical", 5)
+    refiner = make_refiner(backend="classical", iterations=5, starts=1)
     assert isinstance(refiner.depth_refiner, DepthRefiner)
     result = refiner.refine(rendered.rgb[0], K, [cylinder], initial[None], rendered.depth[0])
     assert np.linalg.norm(result.poses[0][:3, 3] - truth[:3, 3]) < 2.0
@@ -243,8 +239,6 @@ class _RecordingRefiner:
         self.masks = None
 
     def refine(self, image, K, models, poses, depth=None, gt_poses=None, masks=None):
-        from genflow_cli.refine.refiner import RefineResult
-
         self.masks = masks
         n = len(poses)
         return RefineResult(poses, np.ones(n), ["ok"] * n, np.zeros(n, np.int64), np.ones(n))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -12,10 +13,14 @@ from genflow_cli.geometry.se3 import rotation_error_deg
 from genflow_cli.io.bop import read_camera, read_scene_gt
 from genflow_cli.io.images import read_rgb
 from genflow_cli.io.meshes import MeshLibrary
-from genflow_cli.refine.backend import FlowEstimate
-from genflow_cli.refine.refiner import RefineResult, Refiner
-from genflow_cli.refine.starts import START_ANGLE_DEG, START_DEPTH_MM, MultiStartRefiner, start_offsets, start_poses
+from genflow_cli.config import RefineConfig, StartsConfig
+from genflow_cli.refine.refiner import Refiner
+from genflow_cli.refine.starts import MultiStartRefiner, start_offsets, start_poses
+from genflow_cli.stages import FlowEstimate, RefineResult
 from cli_helpers import genflow
+
+NINE = StartsConfig(count=9)
+START_ANGLE_DEG, START_DEPTH_MM = NINE.angle_deg, NINE.depth_mm
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "lmo"
 
@@ -29,7 +34,7 @@ def a_pose() -> np.ndarray:
 
 def test_starts_are_the_pose_its_turns_and_its_shifts_along_the_line_of_sight():
     pose = a_pose()
-    starts = start_poses(pose, 13)
+    starts = start_poses(pose, StartsConfig(count=13))
     np.testing.assert_array_equal(starts[0], pose)
     for turned in starts[1:7]:
         assert abs(rotation_error_deg(turned[:3, :3], pose[:3, :3]) - START_ANGLE_DEG) < 1e-6
@@ -46,7 +51,7 @@ class StillBackend:
     """No flow (poses stay where they are); certainty 1 over the render at the true pose, falling off
     within a few degrees and millimetres of it: the multi-start refiner must keep the true start."""
 
-    name, guarded, min_certainty = "still", False, 0.0
+    name, guarded = "still", False
 
     def estimate(self, batch):
         mask = torch.as_tensor(batch.rendered_mask, dtype=torch.float32)
@@ -67,13 +72,13 @@ def test_each_pose_keeps_the_start_that_fits_best():
     # the first object's truth is its initial pose's 4th start (a turn about y), the second's its
     # 9th (a shift away from the camera)
     initial = truth.copy()
-    initial[0, :3, :3] = Rotation.from_rotvec(start_offsets(9)[3][0]).as_matrix().T @ truth[0, :3, :3]
+    initial[0, :3, :3] = Rotation.from_rotvec(start_offsets(9, NINE)[3][0]).as_matrix().T @ truth[0, :3, :3]
     z = truth[1, 2, 3]
     initial[1, :3, 3] = truth[1, :3, 3] * (z + START_DEPTH_MM) / z
-    np.testing.assert_allclose(start_poses(initial[0], 9)[3], truth[0], atol=1e-9)
-    np.testing.assert_allclose(start_poses(initial[1], 9)[8], truth[1], atol=1e-9)
+    np.testing.assert_allclose(start_poses(initial[0], NINE)[3], truth[0], atol=1e-9)
+    np.testing.assert_allclose(start_poses(initial[1], NINE)[8], truth[1], atol=1e-9)
 
-    refiner = MultiStartRefiner(Refiner(StillBackend(), iterations=1), starts=9)
+    refiner = MultiStartRefiner(Refiner(StillBackend(), RefineConfig(iterations=1)), NINE)
     result = refiner.refine(read_rgb(EXAMPLE / "rgb" / "000003.png"), camera.K, [meshes.get(g.obj_id) for g in gt], initial, gt_poses=truth)
     for pose, true in zip(result.poses, truth):
         assert rotation_error_deg(pose[:3, :3], true[:3, :3]) < 0.1
@@ -82,16 +87,22 @@ def test_each_pose_keeps_the_start_that_fits_best():
 
 
 class FixedFits:
-    """An inner refiner that leaves every start where it is and rates them as told: the pick among
-    the starts is then down to their fits and the prior against moving far."""
+    """An inner refiner that leaves every start where it is (or where `ends` puts start i) and rates
+    them as told (alignment scores `fits`, final certainty 0): the pick among the starts is then down
+    to their fits and the prior against moving far, and for a guarded backend to its guard."""
 
-    backend = None
+    config, iterations = RefineConfig(), 1
 
-    def __init__(self, fits):
+    def __init__(self, fits, guarded: bool = False, ends: dict | None = None):
         self.fits = np.asarray(fits, np.float64)
+        self.backend = SimpleNamespace(guarded=guarded)
+        self.ends = ends or {}
 
     def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False):
         fits = np.tile(self.fits, len(poses) // len(self.fits))
+        poses = np.array(poses)
+        for i, end in self.ends.items():
+            poses[i] = end
         return RefineResult(poses, fits, ["ok"] * len(poses), np.zeros(len(poses)), fits, np.zeros(len(poses)))
 
 
@@ -103,11 +114,29 @@ class Round:
 def test_a_start_that_moved_far_must_fit_better_by_the_move_prior():
     # start 8 is 40 mm nearer the camera and fits 0.1 better than the pose itself (start 0)
     fits = [0.5, 0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 0.6]
-    refiner = MultiStartRefiner(FixedFits(fits), starts=9)
+    refiner = MultiStartRefiner(FixedFits(fits), NINE)
     pose = a_pose()
-    for diameter, kept in ((200.0, 8), (50.0, 0)):  # 0.3 (40 / d)^2 = 0.012 or 0.192
+    for diameter, kept in ((200.0, 8), (50.0, 0)):  # fit 0.05 better; prior 0.15 (40 / d)^2 = 0.006 or 0.096
         result = refiner.refine(None, None, [Round(diameter)], pose[None])
-        np.testing.assert_allclose(result.poses[0], start_poses(pose, 9)[kept])
+        np.testing.assert_allclose(result.poses[0], start_poses(pose, NINE)[kept])
+
+
+def test_a_guarded_backend_takes_another_start_only_past_its_guard():
+    """Classical flow is guarded: an update must be a small step that raises the alignment score by
+    the margin, and so must another start's result against the given pose, however the fit ranks it
+    (the pose's own refinement is guarded step by step): more starts never undo the guard."""
+    margin = RefineConfig().guards.score_margin
+    pose = a_pose()
+    near = pose.copy()  # where start 4 (a 15-degree turn about y) may end: 2 degrees from the pose
+    near[:3, :3] = Rotation.from_rotvec([0, 0, np.radians(2.0)]).as_matrix() @ pose[:3, :3]
+    for gain, guarded, end, kept in ((margin / 2, False, None, 4), (margin / 2, True, near, 0), (2 * margin, True, near, 4),
+                                     (2 * margin, True, None, 0)):  # no end: it stays 15 degrees away
+        fits = [0.5] * 9
+        fits[4] += gain  # a turn: no move, so the prior does not decide
+        refiner = MultiStartRefiner(FixedFits(fits, guarded, None if end is None else {4: end}), NINE)
+        result = refiner.refine(None, None, [Round(100.0)], pose[None])
+        expected = start_poses(pose, NINE)[kept] if kept == 0 or end is None else end
+        np.testing.assert_allclose(result.poses[0], expected)
 
 
 def test_starts_below_one_are_an_input_error(tmp_path):

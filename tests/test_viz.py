@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from genflow_cli.errors import InputError
-from genflow_cli.estimate import DetectionPose
+from genflow_cli.stages import DetectionPose
 from genflow_cli.io.bop import camera_of, read_camera_file
 from genflow_cli.io.images import read_rgb
 from genflow_cli.io.meshes import MeshLibrary

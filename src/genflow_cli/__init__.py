@@ -9,7 +9,7 @@ does not pay for torch:
 
 __version__ = "0.1.0"
 
-_API = ("Estimator", "Pose", "build_pose_estimator", "load_detections", "read_camera", "read_image")
+_API = ("Estimator", "PipelineConfig", "Pose", "load_detections", "read_camera", "read_image")
 __all__ = ["__version__", *_API]
 
 

@@ -18,8 +18,9 @@ from typer.core import TyperGroup
 from rich.logging import RichHandler
 
 from . import __version__
-from .api import BACKEND, COARSE_SEARCH, HYPOTHESES, ITERATIONS, SCORER, STARTS, build_pose_estimator
-from .device import DEVICE_HELP, resolve_device
+from .build import build_pose_estimator, make_refiner
+from .config import CoarseConfig, PipelineConfig, RefineConfig, SearchConfig, SelectionConfig, StartsConfig
+from .device import DEVICE_HELP
 from .errors import InputError, Interrupted
 from .io.bop import BopDataset
 from .io.meshes import MeshLibrary
@@ -27,6 +28,8 @@ from .io.poses_json import FORMAT, FORMAT_HELP, check_format
 from .pipeline import prepare_jobs
 from .terminal import note, set_quiet, stderr
 from .track import ITERATIONS as TRACK_ITERATIONS, LOST_CERTAINTY
+from .train.coarse import CoarseTrainConfig
+from .train.refiner import TrainConfig
 from .viz import draw_poses
 
 EXIT_INPUT_ERROR = 2
@@ -90,17 +93,17 @@ CameraOpt = typer.Option(..., "--camera", help="camera.json (one K for all image
 UnitsOpt = typer.Option("mm", "--mesh-units", help="Unit of the mesh files: mm (BOP), cm or m.")
 
 
-BackendOpt = typer.Option(BACKEND, "--backend", help="Flow backend: genflow (the learned network; the default, it measures better on lmo-dev) or classical (weights-free).")
-RefineBackendOpt = typer.Option(BACKEND, "--backend", help="Flow backend: genflow (the learned network; the default, it measures better on lmo-dev); classical (weights-free); oracle (ground-truth flow; benchmarks, needs --dataset).")
+BackendOpt = typer.Option(PipelineConfig.backend, "--backend", help="Flow backend: genflow (the learned network; the default, it measures better on lmo-dev) or classical (weights-free).")
+RefineBackendOpt = typer.Option(PipelineConfig.backend, "--backend", help="Flow backend: genflow (the learned network; the default, it measures better on lmo-dev); classical (weights-free); oracle (ground-truth flow; benchmarks, needs --dataset).")
 CheckpointOpt = typer.Option(None, "--checkpoint", help="GenFlow checkpoint for --backend genflow (default: the shipped one).")
-HypothesesOpt = typer.Option(HYPOTHESES, "--hypotheses", help="Coarse hypotheses refined per detection; the best refined one is kept (1 = winner takes all).")
-IterationsOpt = typer.Option(ITERATIONS, "--iterations", help="Outer refinement iterations.")
-ScorerOpt = typer.Option(SCORER, "--scorer", help="Coarse scorer of the hypotheses (and of the refined ones): classical (mask, edges, colour; weights-free) or learned (the coarse model, at its checkpoint's crop size; one ships).")
+HypothesesOpt = typer.Option(CoarseConfig.hypotheses, "--hypotheses", help="Coarse hypotheses refined per detection; the best refined one is kept (1 = winner takes all).")
+IterationsOpt = typer.Option(RefineConfig.iterations, "--iterations", help="Outer refinement iterations.")
+ScorerOpt = typer.Option(PipelineConfig.scorer, "--scorer", help="Coarse scorer of the hypotheses (and of the refined ones): classical (mask, edges, colour; weights-free) or learned (the coarse model, at its checkpoint's crop size; one ships).")
 CoarseCheckpointOpt = typer.Option(None, "--coarse-checkpoint", help="Coarse-model checkpoint for --scorer learned (default: the shipped one).")
-CoarseSearchOpt = typer.Option(COARSE_SEARCH, "--coarse-search", help="Rounds of local search around the best distinct coarse hypotheses, 96 renders each (0: the paper's 2M = 208 only).")
-DeviceOpt = typer.Option("auto", "--device", help=DEVICE_HELP)
+CoarseSearchOpt = typer.Option(SearchConfig.rounds, "--coarse-search", help="Rounds of local search around the best distinct coarse hypotheses, 96 renders each (0: the paper's 2M = 208 only).")
+DeviceOpt = typer.Option(PipelineConfig.device, "--device", help=DEVICE_HELP)
 FormatOpt = typer.Option(FORMAT, "--format", help=FORMAT_HELP)
-RefineInMaskOpt = flag(True, "--refine-in-mask/--refine-whole-crop", help="Where a detection has a mask, the refiner sees the image blanked outside it (default) or the whole crop.")
+RefineInMaskOpt = flag(SelectionConfig.refine_in_mask, "--refine-in-mask/--refine-whole-crop", help="Where a detection has a mask, the refiner sees the image blanked outside it (default) or the whole crop.")
 
 
 @app.command()
@@ -131,7 +134,9 @@ def estimate(
     from .pipeline import run_estimate
 
     check_format(fmt)
-    estimator = build_pose_estimator(backend, iterations, checkpoint, hypotheses, scorer, coarse_checkpoint, refine_in_mask, coarse_search, device)
+    estimator = build_pose_estimator(backend=backend, iterations=iterations, checkpoint=checkpoint, hypotheses=hypotheses, scorer=scorer,
+                                     coarse_checkpoint=coarse_checkpoint, refine_in_mask=refine_in_mask, coarse_search=coarse_search,
+                                     device=device)
     library = MeshLibrary(meshes, mesh_units)
     jobs = prepare_jobs(images, camera, detections, library, depth)
     written = run_estimate([j for j in jobs if j.detections], library, estimator, out, viz, fmt=fmt)
@@ -156,7 +161,7 @@ def refine(
     backend: str = RefineBackendOpt,
     iterations: int = IterationsOpt,
     checkpoint: Optional[Path] = CheckpointOpt,
-    starts: int = typer.Option(STARTS, "--starts", help="Refine each pose from this many starts around it (the pose, 15-degree turns about the camera axes, 40 mm shifts in depth) and keep the best fitting (1 = the pose alone; each start costs a refinement)."),
+    starts: int = typer.Option(StartsConfig.count, "--starts", help="Refine each pose from this many starts around it (the pose, 15-degree turns about the camera axes, 40 mm shifts in depth) and keep the best fitting (1 = the pose alone; each start costs a refinement)."),
     viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for a picture per image (each object: before filled, after outlined) and, for several, an index.html."),
     mesh_units: str = UnitsOpt,
     device: str = DeviceOpt,
@@ -167,12 +172,11 @@ def refine(
     genflow refine --dataset ../shared/data/lmo-dev --init initial.csv --out refined.csv
     """
     from .pipeline import prepare_refine_dataset, prepare_refine_folder, run_refine
-    from .refine.refiner import make_refiner
 
     if (images is None) == (dataset is None):
         raise InputError(None, "give either IMAGES (with --meshes and --camera) or --dataset")
     check_format(fmt)
-    refiner = make_refiner(backend, iterations, checkpoint, starts, resolve_device(device))
+    refiner = make_refiner(backend=backend, iterations=iterations, checkpoint=checkpoint, starts=starts, device=device)
     if dataset is not None:
         bop = BopDataset(dataset, split)
         library = MeshLibrary(meshes or bop.models_dir(), mesh_units)
@@ -354,7 +358,6 @@ def track(
     from .io.outputs import check_output_file, check_output_folder, write_atomic
     from .io.results import PoseEstimate, read_results, write_results
     from .pipeline import image_names_path
-    from .refine.refiner import make_refiner
     from .track import Overlays, Tracker, TrackConfig, dataset_frames, first_frame_poses, folder_frames
     from .track import number_in as _frame_number
 
@@ -366,7 +369,6 @@ def track(
         raise InputError(None, "--iterations must be at least 1 and --lost-certainty within 0..1")
     if backend == "oracle":
         raise InputError(None, "the oracle backend needs ground truth: it is for `genflow refine --dataset` only")
-    where = resolve_device(device)
     if dataset is not None:
         bop = BopDataset(dataset)
         library = MeshLibrary(meshes or bop.models_dir(), mesh_units)
@@ -389,9 +391,10 @@ def track(
     if detections is not None:
         for det in load_detections(detections):  # a frame's: those naming its file, else its number
             by_image.setdefault(det.image if det.image is not None else det.im_id, []).append(det)
-    estimator = (build_pose_estimator(backend, checkpoint=checkpoint, hypotheses=hypotheses, coarse_search=coarse_search, device=device)
+    estimator = (build_pose_estimator(backend=backend, checkpoint=checkpoint, hypotheses=hypotheses, coarse_search=coarse_search, device=device)
                  if detections is not None else None)
-    tracker = Tracker(make_refiner(backend, iterations, checkpoint, 1, where), library, TrackConfig(iterations, lost_certainty), estimator)
+    refiner = make_refiner(backend=backend, iterations=iterations, checkpoint=checkpoint, starts=1, device=device)
+    tracker = Tracker(refiner, library, TrackConfig(iterations, lost_certainty), estimator)
     overlays = Overlays(viz, video, {"an input": [*inputs, init, detections]})
     rows, names, started, objects, lost = [], [], time.perf_counter(), 0, 0
     try:
@@ -437,29 +440,29 @@ app.add_typer(train_app, name="train")
 @train_app.command("refiner")
 def train_refiner_command(
     out: Path = typer.Option(..., "--out", help="Checkpoint to write (NAME.pt; NAME.train.pt and NAME.log.jsonl beside it)."),
-    steps: int = typer.Option(20000, "--steps", help="Total optimizer steps (a resumed run goes on to this many)."),
-    batch: int = typer.Option(8, "--batch", help="Samples per step and process."),
-    lr: float = typer.Option(4e-4, "--lr", help="Peak learning rate (AdamW)."),
-    preset: str = typer.Option("small", "--preset", help="Network size: small (128 px crops, for CPUs) or default (256 px)."),
+    steps: int = typer.Option(TrainConfig.steps, "--steps", help="Total optimizer steps (a resumed run goes on to this many)."),
+    batch: int = typer.Option(TrainConfig.batch, "--batch", help="Samples per step and process."),
+    lr: float = typer.Option(TrainConfig.lr, "--lr", help="Peak learning rate (AdamW)."),
+    preset: str = typer.Option(TrainConfig.preset, "--preset", help="Network size: small (128 px crops, for CPUs) or default (256 px)."),
     resume: bool = flag(False, "--resume", help="Go on from NAME.train.pt."),
     start_from: Optional[Path] = typer.Option(None, "--from", help="Start from this network checkpoint (e.g. the shipped one) instead of ImageNet."),
     device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
-    workers: int = typer.Option(1, "--workers", help="Processes making samples."),
-    objects: int = typer.Option(256, "--objects", help="Procedural training objects."),
-    without: str = typer.Option("", "--without", help="World features to leave out of the training samples, comma-separated: photos, meshes, lighting, camera, clutter, grey-cad (photos and meshes need `make assets`)."),
-    seed: int = typer.Option(0, "--seed"),
-    val_every: int = typer.Option(500, "--val-every", help="Steps between validations (and checkpoints)."),
-    val_size: int = typer.Option(32, "--val-size", help="Validation samples (held-out procedural objects)."),
-    checkpoint_every: int = typer.Option(100, "--checkpoint-every"),
-    max_minutes: float = typer.Option(0.0, "--max-minutes", help="Stop, checkpointed, after this many minutes of wall time (0: run to --steps)."),
-    pose_start: int = typer.Option(2000, "--pose-start", help="Steps before the pose loss ramps in (over as many again)."),
+    workers: int = typer.Option(TrainConfig.workers, "--workers", help="Processes making samples."),
+    objects: int = typer.Option(TrainConfig.objects, "--objects", help="Procedural training objects."),
+    without: str = typer.Option(TrainConfig.without, "--without", help="World features to leave out of the training samples, comma-separated: photos, meshes, lighting, camera, clutter, grey-cad (photos and meshes need `make assets`)."),
+    seed: int = typer.Option(TrainConfig.seed, "--seed"),
+    val_every: int = typer.Option(TrainConfig.val_every, "--val-every", help="Steps between validations (and checkpoints)."),
+    val_size: int = typer.Option(TrainConfig.val_size, "--val-size", help="Validation samples (held-out procedural objects)."),
+    checkpoint_every: int = typer.Option(TrainConfig.checkpoint_every, "--checkpoint-every"),
+    max_minutes: float = typer.Option(TrainConfig.max_minutes, "--max-minutes", help="Stop, checkpointed, after this many minutes of wall time (0: run to --steps)."),
+    pose_start: int = typer.Option(TrainConfig.pose_start, "--pose-start", help="Steps before the pose loss ramps in (over as many again)."),
 ) -> None:
     """Train the GenFlow refiner; runs under torchrun for several processes or GPUs.
 
     Example: genflow train refiner --out out/genflow.pt --steps 20000
     """
     from .synth.world import World
-    from .train.refiner import TrainConfig, train_refiner
+    from .train.refiner import train_refiner
 
     if min(steps, batch, val_size, val_every, checkpoint_every) < 1 or workers < 0:
         raise InputError(None, "--steps, --batch, --val-size, --val-every and --checkpoint-every must be at least 1, --workers at least 0")
@@ -476,30 +479,30 @@ def train_refiner_command(
 @train_app.command("coarse")
 def train_coarse_command(
     out: Path = typer.Option(..., "--out", help="Checkpoint to write (NAME.pt; NAME.train.pt and NAME.log.jsonl beside it)."),
-    steps: int = typer.Option(20000, "--steps", help="Total optimizer steps (a resumed run goes on to this many)."),
-    batch: int = typer.Option(8, "--batch", help="Detections per step and process."),
-    hypotheses: int = typer.Option(4, "--hypotheses", help="Labelled hypotheses per detection (half positive)."),
-    lr: float = typer.Option(3e-4, "--lr", help="Peak learning rate (AdamW)."),
-    blocks: int = typer.Option(16, "--blocks", help="EfficientNet-Lite0 blocks kept (16: all, the paper-size model; fewer: faster on CPUs)."),
-    input_size: Optional[int] = typer.Option(None, "--input-size", help="Crop and render side in pixels (default 224, the paper's; with --from, the checkpoint's)."),
+    steps: int = typer.Option(CoarseTrainConfig.steps, "--steps", help="Total optimizer steps (a resumed run goes on to this many)."),
+    batch: int = typer.Option(CoarseTrainConfig.batch, "--batch", help="Detections per step and process."),
+    hypotheses: int = typer.Option(CoarseTrainConfig.hypotheses, "--hypotheses", help="Labelled hypotheses per detection (half positive)."),
+    lr: float = typer.Option(CoarseTrainConfig.lr, "--lr", help="Peak learning rate (AdamW)."),
+    blocks: int = typer.Option(CoarseTrainConfig.blocks, "--blocks", help="EfficientNet-Lite0 blocks kept (16: all, the paper-size model; fewer: faster on CPUs)."),
+    input_size: Optional[int] = typer.Option(CoarseTrainConfig.input_size, "--input-size", help="Crop and render side in pixels (default 224, the paper's; with --from, the checkpoint's)."),
     resume: bool = flag(False, "--resume", help="Go on from NAME.train.pt."),
     start_from: Optional[Path] = typer.Option(None, "--from", help="Start from this coarse checkpoint instead of ImageNet."),
     device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
-    workers: int = typer.Option(1, "--workers", help="Processes making samples."),
-    objects: int = typer.Option(256, "--objects", help="Procedural training objects."),
-    without: str = typer.Option("", "--without", help="World features to leave out of the training samples, comma-separated: photos, meshes, lighting, camera, clutter, grey-cad (photos and meshes need `make assets`)."),
-    seed: int = typer.Option(0, "--seed"),
-    val_every: int = typer.Option(500, "--val-every", help="Steps between validations (and checkpoints)."),
-    val_size: int = typer.Option(16, "--val-size", help="Validation detections (held-out procedural objects), each ranked over its 2M hypotheses."),
-    checkpoint_every: int = typer.Option(100, "--checkpoint-every"),
-    max_minutes: float = typer.Option(0.0, "--max-minutes", help="Stop, checkpointed, after this many minutes of wall time (0: run to --steps)."),
+    workers: int = typer.Option(CoarseTrainConfig.workers, "--workers", help="Processes making samples."),
+    objects: int = typer.Option(CoarseTrainConfig.objects, "--objects", help="Procedural training objects."),
+    without: str = typer.Option(CoarseTrainConfig.without, "--without", help="World features to leave out of the training samples, comma-separated: photos, meshes, lighting, camera, clutter, grey-cad (photos and meshes need `make assets`)."),
+    seed: int = typer.Option(CoarseTrainConfig.seed, "--seed"),
+    val_every: int = typer.Option(CoarseTrainConfig.val_every, "--val-every", help="Steps between validations (and checkpoints)."),
+    val_size: int = typer.Option(CoarseTrainConfig.val_size, "--val-size", help="Validation detections (held-out procedural objects), each ranked over its 2M hypotheses."),
+    checkpoint_every: int = typer.Option(CoarseTrainConfig.checkpoint_every, "--checkpoint-every"),
+    max_minutes: float = typer.Option(CoarseTrainConfig.max_minutes, "--max-minutes", help="Stop, checkpointed, after this many minutes of wall time (0: run to --steps)."),
 ) -> None:
     """Train the coarse model (is this hypothesis within the refiner's reach?); runs under torchrun for several processes or GPUs.
 
     Example: genflow train coarse --out out/coarse.pt --steps 20000
     """
     from .synth.world import World
-    from .train.coarse import CoarseTrainConfig, train_coarse
+    from .train.coarse import train_coarse
 
     if min(steps, batch, val_size, val_every, checkpoint_every) < 1 or workers < 0:
         raise InputError(None, "--steps, --batch, --val-size, --val-every and --checkpoint-every must be at least 1, --workers at least 0")

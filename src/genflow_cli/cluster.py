@@ -75,9 +75,9 @@ class PoseWorker:
 
 
 def build_estimate_work(models: Path, mesh_units: str, options: dict):
-    """`bop-csv`'s work, made on the worker: the pipeline for `options` (`build_pose_estimator`'s
-    arguments) over the meshes in `models`."""
-    from .api import build_pose_estimator
+    """`bop-csv`'s work, made on the worker: the pipeline for `options` (the CLI's, as
+    `build.build_pose_estimator` takes them) over the meshes in `models`."""
+    from .build import build_pose_estimator
     from .io.meshes import MeshLibrary
     from .pipeline import estimate_work
 

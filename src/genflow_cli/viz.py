@@ -17,7 +17,8 @@ import cv2
 import numpy as np
 
 from .errors import InputError
-from .io.bop import camera_of, check_image_size, pose_matrix, read_camera_file
+from .geometry.poses import pose_matrix
+from .io.bop import camera_of, check_image_size, read_camera_file
 from .io.detections import mask_box
 from .io.images import check_image, read_rgb
 from .io.meshes import MeshLibrary

@@ -16,50 +16,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..eval.errors import extreme_points
+from ..config import CoarseConfig
 from ..geometry.camera import crop_around_box
-from ..io.meshes import ObjectModel
+from ..geometry.poses import extreme_points
+from ..io.meshes import ObjectModel, PerModel
 from ..render import get_renderer
+from ..stages import CoarseView, Hypotheses, Renders, Scorer
 from ..timing import stage
+from .gmm import gmm_rotations
 from .proxy import coarse_proxy
-from .gmm import K_DEFAULT, gmm_rotations
-from .rotations import M_DEFAULT, spacing_deg, super_fibonacci
-from .scorer import ClassicalScorer, CoarseView, Renders, Scorer
-from .search import SearchConfig, distinct, local_search
+from .rotations import spacing_deg, super_fibonacci
+from .scorer import ClassicalScorer
+from .search import distinct, local_search
 from .translation import translations_from_box
-
-HYPOTHESES = 10  # the paper's n
-CROP_SIZE = 128  # scoring resolution: edges and masks need no more, and renders cost per pixel
-SIGMA_FRACTION = 0.5  # GMM std per Euler angle, as a share of the grid's spacing
-
-
-@dataclass(frozen=True)
-class CoarseConfig:
-    rotations: int = M_DEFAULT  # M
-    top_k: int = K_DEFAULT  # k
-    hypotheses: int = HYPOTHESES  # n
-    sigma_fraction: float = SIGMA_FRACTION
-    gmm: bool = True  # False: score the M grid rotations only (the paper's naive sampling)
-    crop_size: int = CROP_SIZE
-    search: SearchConfig = SearchConfig()
-    distinct_deg: float = 30.0  # the n hypotheses for the refiner are this far apart (Hypotheses.top)
-    seed: int = 0
-
-
-@dataclass
-class Hypotheses:
-    """Every scored hypothesis of one detection, best first."""
-
-    poses: np.ndarray  # (H, 4, 4)
-    scores: np.ndarray  # (H,)
-
-    def top(self, n: int, separation_deg: float = 0.0) -> "Hypotheses":
-        """The best n, each at least `separation_deg` from the better ones kept while there are such,
-        then the next best: the refiner gets distinct starts, not n copies of one peak."""
-        keep = distinct(self.poses[:, :3, :3], np.arange(len(self.poses)), n, separation_deg)
-        keep = sorted(keep + [i for i in range(len(self.poses)) if i not in keep][: n - len(keep)])
-        return Hypotheses(self.poses[keep], self.scores[keep])
-
 
 @dataclass
 class CoarseEstimator:
@@ -70,7 +39,7 @@ class CoarseEstimator:
         self.crop_size = getattr(self.scorer, "crop_size", self.config.crop_size)  # a network's: what it was trained at
         self.grid = super_fibonacci(self.config.rotations)
         self.sigma_deg = self.config.sigma_fraction * spacing_deg(self.grid)
-        self._prepared: dict[int, tuple[np.ndarray, ObjectModel]] = {}  # per model: extreme points, render proxy
+        self._prepared = PerModel(lambda model: (extreme_points(model.vertices), coarse_proxy(model)))  # and the render proxy
 
     def _view(self, image: np.ndarray, K: np.ndarray, bbox_xywh, mask: np.ndarray | None):
         crop = crop_around_box(bbox_xywh, self.crop_size)
@@ -95,25 +64,32 @@ class CoarseEstimator:
         order = np.argsort(-scores, kind="stable")
         return Hypotheses(poses[order], scores[order])
 
+    def best(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None = None) -> Hypotheses:
+        """What the refiner starts from: the config's n best hypotheses, distinct (`top_distinct`)."""
+        return top_distinct(self.hypotheses(image, K, model, bbox_xywh, mask), self.config.hypotheses, self.config.distinct_deg)
+
     def score_poses(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None, poses: np.ndarray) -> np.ndarray:
         """(P,) the scorer's scores of given poses (refined hypotheses) in the detection's crop."""
         view, K_crop = self._view(image, K, bbox_xywh, mask)
         return self._score(view, model, poses, K_crop)
 
-    def _prepare(self, model: ObjectModel) -> tuple[np.ndarray, ObjectModel]:
-        if id(model) not in self._prepared:
-            self._prepared[id(model)] = (extreme_points(model.vertices), coarse_proxy(model))
-        return self._prepared[id(model)]
-
     def _poses(self, model: ObjectModel, rotations: np.ndarray, bbox, K) -> np.ndarray:
         poses = np.tile(np.eye(4), (len(rotations), 1, 1))
         poses[:, :3, :3] = rotations
-        poses[:, :3, 3] = translations_from_box(self._prepare(model)[0], rotations, bbox, K, model.diameter)
+        poses[:, :3, 3] = translations_from_box(self._prepared(model)[0], rotations, bbox, K, model.diameter)
         return poses
 
     def _score(self, view: CoarseView, model: ObjectModel, poses: np.ndarray, K_crop) -> np.ndarray:
         S = self.crop_size
         with stage("coarse.render"):
-            out = get_renderer().render(self._prepare(model)[1], poses, K_crop, S, S)
+            out = get_renderer().render(self._prepared(model)[1], poses, K_crop, S, S)
         with stage("coarse.score"):
             return self.scorer.score(view, Renders(out.rgb, out.mask))
+
+
+def top_distinct(hyps: Hypotheses, n: int, separation_deg: float = 0.0) -> Hypotheses:
+    """The best n of `hyps`, each at least `separation_deg` from the better ones kept while there are
+    such, then the next best: the refiner gets distinct starts, not n copies of one peak."""
+    keep = distinct(hyps.poses[:, :3, :3], np.arange(len(hyps.poses)), n, separation_deg)
+    keep = sorted(keep + [i for i in range(len(hyps.poses)) if i not in keep][: n - len(keep)])
+    return Hypotheses(hyps.poses[keep], hyps.scores[keep])

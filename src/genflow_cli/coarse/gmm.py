@@ -14,7 +14,6 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 EULER = "xyz"
-K_DEFAULT = 16
 
 
 def wrap_angles(x: np.ndarray) -> np.ndarray:

@@ -17,9 +17,9 @@ import torch
 from scipy.special import expit
 
 from ..errors import InputError
-from ..refine.network import images_to_tensor
+from ..features.encoder import images_to_tensor
+from ..stages import CoarseView, Renders
 from .network import CoarseNet, load_checkpoint
-from .scorer import CoarseView, Renders
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "coarse.pt"
 CHUNK = 52  # hypotheses per forward pass: 208 = 4 chunks

@@ -7,7 +7,7 @@ refiner would bring it to the truth?
 
 One logit per (observed crop, render) pair; a detection's 2M hypotheses are one batch of pairs that
 share the observed crop. The paper uses an ImageNet ConvNeXt; here it is the project's Lite0
-(`refine/encoder.py`), whose weights ship as a PyPI package, with its BatchNorm folded into the
+(`features/encoder.py`), whose weights ship as a PyPI package, with its BatchNorm folded into the
 convolutions as the refiner's encoders have it (ImageNet's statistics kept: batches of hypotheses
 of one object would make poor ones).
 
@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from ..io import checkpoints
-from ..refine.encoder import (
+from ..features.encoder import (
     HEAD_CHANNELS,
     IMAGENET_MEAN,
     IMAGENET_STD,

@@ -13,12 +13,13 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-M_DEFAULT = 104
+from ..geometry.poses import rotation_angle_deg
+
 PHI = np.sqrt(2.0)
 PSI = 1.533751168755204288118041
 
 
-def super_fibonacci(n: int = M_DEFAULT) -> np.ndarray:
+def super_fibonacci(n: int) -> np.ndarray:
     """(n, 3, 3) rotation matrices spread near-uniformly over SO(3)."""
     if n < 1:
         raise ValueError(f"need at least one rotation, got {n}")
@@ -29,14 +30,8 @@ def super_fibonacci(n: int = M_DEFAULT) -> np.ndarray:
     return Rotation.from_quat(quaternions).as_matrix()
 
 
-def geodesic_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(len(a), len(b)) rotation angles between every pair of two sets of rotations, degrees."""
-    cos = (np.einsum("aij,bij->ab", a, b) - 1.0) / 2.0  # trace(a^T b) = sum of elementwise products
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-
-
 def spacing_deg(rotations: np.ndarray) -> float:
     """Mean angle from each rotation of a set to its nearest neighbour: the set's resolution."""
-    angles = geodesic_deg(rotations, rotations)
+    angles = rotation_angle_deg(rotations[:, None], rotations[None])
     np.fill_diagonal(angles, np.inf)
     return float(angles.min(1).mean())

@@ -1,10 +1,10 @@
 """Scoring rendered pose hypotheses against the observed crop (paper 3.1: the coarse model's job).
 
-`Scorer.score(view, renders)` gives one number per hypothesis, higher = closer to the truth; every
-hypothesis of a detection is scored in one call. The learned coarse model is `learned.py`; this is
-the weights-free scorer, a weighted mean of some of the cues a detection offers:
+A `stages.Scorer` gives one number per hypothesis, higher = closer to the truth; every hypothesis
+of a detection is scored in one call. The learned coarse model is `learned.py`; this is the
+weights-free scorer, a weighted mean of some of the cues a detection offers:
   mask    IoU of the rendered silhouette with the detection's mask (when the detection has one);
-  edges   agreement of rendered edges with observed edges of the same orientation (`refine/score.py`);
+  edges   agreement of rendered edges with observed edges of the same orientation (`features/alignment.py`);
   colour  agreement of the render's chroma with the photo's inside the silhouette: CAD colours are
           rarely exact, but hue survives lighting better than brightness does.
 """
@@ -12,33 +12,13 @@ the weights-free scorer, a weighted mean of some of the cues a detection offers:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
-
 import cv2
 import numpy as np
 
-from ..errors import InputError
-from ..refine.score import EdgeField
+from ..features.alignment import EdgeField
+from ..stages import CoarseView, Renders
 
 CHROMA_SIGMA = 12.0  # Lab a*b* units: the spread of a CAD colour against its photo
-
-
-@dataclass
-class CoarseView:
-    """What a detection shows, cut to the hypotheses' crop: RGB, and the mask when the detector gave one."""
-
-    rgb: np.ndarray  # (S, S, 3) uint8
-    mask: np.ndarray | None = None  # (S, S) bool
-
-
-@dataclass
-class Renders:
-    rgb: np.ndarray  # (H, S, S, 3) uint8
-    mask: np.ndarray  # (H, S, S) bool
-
-
-class Scorer(Protocol):
-    def score(self, view: CoarseView, renders: Renders) -> np.ndarray: ...
 
 
 def mask_iou(masks: np.ndarray, reference: np.ndarray) -> np.ndarray:
@@ -92,20 +72,3 @@ class ClassicalScorer:
         weights = self.masked if view.mask is not None else self.boxed
         terms = self.terms(view, renders)
         return sum(weights[k] * v for k, v in terms.items()) / sum(weights[k] for k in terms)
-
-
-SCORERS = ("classical", "learned")
-
-
-def make_scorer(kind: str, checkpoint=None, device="cpu") -> Scorer:
-    """The scorer for a name, as the CLI offers them; `checkpoint` for learned (default: the shipped
-    one), which runs on `device`."""
-    if kind not in SCORERS:
-        raise InputError(None, f"unknown scorer {kind!r}: use one of {', '.join(SCORERS)}")
-    if kind == "classical":
-        if checkpoint is not None:
-            raise InputError(checkpoint, "--coarse-checkpoint is for --scorer learned")
-        return ClassicalScorer()
-    from .learned import LearnedScorer
-
-    return LearnedScorer(checkpoint, device)

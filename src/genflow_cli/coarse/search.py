@@ -2,38 +2,26 @@
 the scorer's hill.
 
 The weights-free scorer's mask IoU is sharp: a rotation 10 degrees off already loses much of it, and
-the 2M samples of the paper's coarse stage rarely land on the peak. On lmo-dev the true pose outscored
-the best of the 2M for 87% of the detections (benchmarks/coarse_benchmark.py), so the search, not the
-score, was what fell short. Here the best `niches` rotations at least `separation_deg` apart (so that
+the 2M samples of the paper's coarse stage rarely land on the peak. On lmo-dev the true pose mostly
+outscored the best of the 2M (docs/benchmarks.md, section 5), so the search, not the score, was what
+fell short. Here the best `niches` rotations at least `separation_deg` apart (so that
 one peak does not take every niche) each draw their share of `samples` rotations per round, turned
 about random axes by N(0, sigma) from the niche's best so far, and keep the best; after each round
 only the best `narrow` share of the niches goes on, so that later rounds spend their renders on the
 peaks worth climbing, and sigma shrinks.
 The translation of every drawn rotation comes from the box, as for the 2M: the mask cannot tell the
-depth to a tenth of the diameter, the box can (for the true rotation it is within 0.1 d for 83% of
-lmo-dev's detections).
+depth to a tenth of the diameter, the box can (for the true rotation, mostly within 0.1 d on lmo-dev).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .rotations import geodesic_deg
-
-
-@dataclass(frozen=True)
-class SearchConfig:
-    rounds: int = 8  # 0: the paper's 2M hypotheses only
-    niches: int = 16
-    samples: int = 96  # rotations drawn per round, over all niches
-    sigma_deg: float = 15.0  # first round's turn, per axis
-    decay: float = 0.7  # sigma's factor per round
-    separation_deg: float = 30.0
-    narrow: float = 0.75  # share of the niches kept after each round (the best, at least 2): 16, 12, 9, 7, ...
+from ..config import SearchConfig
+from ..geometry.poses import rotation_angle_deg
 
 
 def distinct(rotations: np.ndarray, order: np.ndarray, count: int, separation_deg: float) -> list[int]:
@@ -41,7 +29,7 @@ def distinct(rotations: np.ndarray, order: np.ndarray, count: int, separation_de
     `separation_deg` from every one taken before it."""
     taken: list[int] = []
     for i in order:
-        if not taken or geodesic_deg(rotations[taken], rotations[i][None]).min() >= separation_deg:
+        if not taken or rotation_angle_deg(rotations[taken], rotations[i]).min() >= separation_deg:
             taken.append(int(i))
             if len(taken) == count:
                 break

@@ -18,7 +18,9 @@ from __future__ import annotations
 from typing import Callable, Iterator
 
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError, cKDTree
+from scipy.spatial import cKDTree
+
+from ..geometry.poses import extreme_points
 
 VSD_DELTA = 15.0  # mm, the visibility tolerance of BOP'19 for every dataset but ITODD
 VSD_TAUS = np.arange(0.05, 0.51, 0.05)  # misalignment tolerances, fractions of the diameter
@@ -36,15 +38,6 @@ def _chunks(n: int, per_item: int) -> Iterator[slice]:
     step = max(1, CHUNK_ELEMENTS // max(1, per_item))
     for start in range(0, n, step):
         yield slice(start, min(start + step, n))
-
-
-def extreme_points(pts: np.ndarray) -> np.ndarray:
-    """The vertices of the convex hull of `pts` (all of them if the set is flat or degenerate)."""
-    pts = np.asarray(pts, np.float64)
-    try:
-        return pts[ConvexHull(pts).vertices]
-    except (QhullError, ValueError):
-        return pts
 
 
 PointDistances = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .poses import pose_matrix
+
 DEGENERATE_RATIO = 1e-10  # second over first singular value of the cross-covariance: collinear below
 RANSAC_CHUNK = 16  # hypotheses scored at once (memory: chunk x scored pairs x 3 floats)
 RANSAC_SCORED = 4096  # hypotheses are scored on at most this many random pairs, then refit on all
@@ -34,12 +36,6 @@ def _kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray):
     return R, t, ok
 
 
-def _pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    pose = np.eye(4)
-    pose[:3, :3], pose[:3, 3] = R, t
-    return pose
-
-
 def weighted_kabsch(src, dst, weights=None) -> np.ndarray | None:
     """The 4x4 rigid motion T minimising sum_i w_i |T src_i - dst_i|^2 over (N, 3) point pairs,
     a proper rotation (det +1) even when the best orthogonal fit is a reflection.
@@ -49,7 +45,7 @@ def weighted_kabsch(src, dst, weights=None) -> np.ndarray | None:
     if (w > 0).sum() < 3:
         return None
     R, t, ok = _kabsch(src[None], dst[None], w[None])
-    return _pose(R[0], t[0]) if ok[0] else None
+    return pose_matrix(R[0], t[0]) if ok[0] else None
 
 
 def ransac_kabsch(src, dst, threshold_mm: float, iterations: int = 200, rng: np.random.Generator | None = None):
@@ -75,7 +71,7 @@ def ransac_kabsch(src, dst, threshold_mm: float, iterations: int = 200, rng: np.
         [_msac_cost(src[scored], dst[scored], R[i : i + RANSAC_CHUNK], t[i : i + RANSAC_CHUNK], threshold_sq) for i in range(0, len(R), RANSAC_CHUNK)]
     )
     best = int(np.argmin(costs))
-    pose = _pose(R[best], t[best])
+    pose = pose_matrix(R[best], t[best])
     inliers = _residual_sq(src, dst, pose) < threshold_sq
     refit = weighted_kabsch(src[inliers], dst[inliers])
     if refit is not None:

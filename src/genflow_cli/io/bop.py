@@ -28,6 +28,7 @@ from typing import Any, Callable, Mapping, Sequence, TypeVar
 import numpy as np
 
 from ..errors import InputError
+from ..geometry.poses import pose_matrix
 from .images import IMAGE_SUFFIXES, read_depth, read_mask, read_rgb
 from .jsonfile import read_json
 from .validate import box, int_keyed, integer, number, numbers, required, rotation_problem
@@ -61,13 +62,6 @@ class ArrayEq:
         return True
 
     __hash__ = None  # type: ignore[assignment]
-
-
-def pose_matrix(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """The 4x4 model-to-camera matrix of a rotation and a translation (mm)."""
-    pose = np.eye(4)
-    pose[:3, :3], pose[:3, 3] = R, t
-    return pose
 
 
 @dataclass(eq=False)

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import logging
 import re
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable, Generic, TypeVar
 
 import numpy as np
 import trimesh
@@ -29,6 +31,7 @@ BOP_NAME = re.compile(r"^obj_(\d+)$")
 N_SURFACE_POINTS = 2048
 PLAUSIBLE_DIAMETER_MM = (5.0, 5000.0)
 DEFAULT_GREY = (0.7, 0.7, 0.7)
+T = TypeVar("T")
 
 
 @dataclass
@@ -51,6 +54,29 @@ class ObjectModel:
     @property
     def is_textured(self) -> bool:
         return self.texture is not None and self.uv is not None
+
+
+class PerModel(Generic[T]):
+    """What a stage derives from a model (its GPU buffers, surface samples, render proxy), made once
+    per ObjectModel object: keyed by the object itself, not its obj_id (two libraries may hold the
+    same id in other units), and held only while the model lives; `release` frees what a dead
+    model's entry holds."""
+
+    def __init__(self, make: Callable[[ObjectModel], T], release: Callable[[T], None] | None = None):
+        self._make, self._release = make, release
+        self._entries: dict[int, tuple[weakref.ref, T]] = {}
+
+    def __call__(self, model: ObjectModel) -> T:
+        entry = self._entries.get(id(model))
+        if entry is not None and entry[0]() is model:
+            return entry[1]
+        for key in [k for k, (ref, _) in self._entries.items() if ref() is None]:
+            _, value = self._entries.pop(key)
+            if self._release is not None:
+                self._release(value)
+        value = self._make(model)
+        self._entries[id(model)] = (weakref.ref(model), value)
+        return value
 
 
 def _flatten(loaded: trimesh.Scene | trimesh.Trimesh, path: Path) -> trimesh.Trimesh:

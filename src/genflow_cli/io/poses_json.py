@@ -22,6 +22,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..errors import InputError
+from ..geometry.poses import pose_matrix
 from .results import PoseEstimate
 
 FORMATS = ("csv", "json")
@@ -33,8 +34,7 @@ FORMAT_HELP = ("Output format: csv (the BOP results CSV) or json (a list of reco
 def pose_fields(R: np.ndarray, t: np.ndarray) -> dict:
     """The pose's JSON fields: `matrix` (4x4, row-major, mm), `quaternion_wxyz` and `t` (mm)."""
     R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
-    matrix = np.eye(4)
-    matrix[:3, :3], matrix[:3, 3] = R, t
+    matrix = pose_matrix(R, t)
     x, y, z, w = Rotation.from_matrix(R).as_quat(canonical=True)  # scipy's order is scalar last
     return {"matrix": matrix.tolist(), "quaternion_wxyz": [float(w), float(x), float(y), float(z)], "t": t.tolist()}
 

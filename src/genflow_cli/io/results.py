@@ -22,7 +22,8 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from ..errors import InputError
-from .bop import ArrayEq, pose_matrix
+from ..geometry.poses import pose_matrix
+from .bop import ArrayEq
 from .jsonfile import read_text
 from .outputs import write_atomic
 from .validate import rotation_problem

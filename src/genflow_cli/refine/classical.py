@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import torch
 
-from .backend import CropBatch, FlowEstimate
+from ..stages import CropBatch, FlowEstimate
 
 FB_SIGMA_PX = 1.5
 SENSITIVITY_FLOOR = 0.1
@@ -36,7 +36,6 @@ def _sample(flow: np.ndarray, at: np.ndarray) -> np.ndarray:
 class ClassicalBackend:
     name = "classical"
     guarded = True
-    min_certainty = 0.0
 
     def __init__(self, preset: int = cv2.DISOPTICAL_FLOW_PRESET_MEDIUM):
         self.dis = cv2.DISOpticalFlow_create(preset)

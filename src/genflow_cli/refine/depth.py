@@ -12,14 +12,14 @@ depth-only alignment that needs no flow at all.
      line of sight onto each, and mean shift then centres it on the blob of observed points there;
    - trimmed point-to-plane ICP (`icp.py`) runs from all these starts at once (and from the current, the
      flow's and the Kabsch pose), coarse to fine: few points and large correspondence radii, then
-     the best start turned by START_ANGLE_DEG about 6 axes, then the best two with many points and
+     the best start turned by `start_angle_deg` about 6 axes, then the best two with many points and
      small radii;
    - starts are ranked without rendering: the depth agreement of the model's camera-facing points
      (soft, with a tolerance that grows with the sensor's noise), less priors against moving and
      turning far from the current pose, so that where the depth cannot tell (a symmetric shape, a
      heavily occluded object next to a background) the pose stays where it was.
-The depth pose is kept when it improves on the current pose and the flow's PnP pose is not clearly
-better (then the flow's pose goes to the loop's guards). A pose that a full search found is, the
+The depth pose is kept (`selection.prefer_depth_pose`) when it improves on the current pose and the
+flow's PnP pose is not clearly better (then the flow's pose goes to the loop's guards). A pose that a full search found is, the
 next iteration, only searched around in rotation: its depth was fixed already.
 """
 
@@ -30,42 +30,22 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from ..config import DepthConfig
 from ..geometry.kabsch import ransac_kabsch
-from ..io.meshes import ObjectModel
-from .backend import CropBatch, FlowEstimate
+from ..geometry.poses import along_line_of_sight, rotation_angle_deg
+from ..io.meshes import ObjectModel, PerModel
+from ..selection import prefer_depth_pose
+from ..stages import CropBatch, FlowEstimate
 from .icp import CLOUD_STRIDE, ObservedSurface, icp
 
-CERTAINTY_THRESHOLD = 0.5
-RANSAC_THRESHOLD = 0.05  # of the object's diameter
-RANSAC_ITERATIONS = 50  # minimal samples: all-inlier with probability 0.999 at 50% outliers
-KABSCH_MAX_PAIRS = 500
-FLOW_MARGIN = 0.02  # a depth pose is kept unless the flow's PnP pose scores this much better,
-CONVERGED_MARGIN = 0.005  # if it scores this much better than the current pose
-SAME_DEG, SAME_SIZE = 3.0, 0.05  # and moves more than this (degrees, share of the diameter): else converged
-DEPTH_MODES = 2  # depth fixes tried: the highest modes of the depth gaps
-MEAN_SHIFT_STEPS = 5
-START_ANGLE_DEG = 30.0
-START_AXES = 6
-COARSE_POINTS, COARSE_RADII = 200, np.geomspace(0.3, 0.05, 8)  # radii as shares of the diameter
-FINE_POINTS, FINE_RADII = 800, np.geomspace(0.08, 0.015, 6)
-FINE_STARTS = 2
-MIN_RADIUS_MM = 4.0  # about the sensor's noise: a smaller radius only drops good pairs
-REGION_DILATION = 0.1  # of the crop: the observed points considered are those near the render
-SCORE_POINTS = 1024  # model points that score a pose
-TOLERANCE_MM = 15.0  # a reading this close confirms a point fully at 0 mm, not at all at the tolerance,
-NOISE_MM_PER_M2 = 5.0  # which grows with the sensor's noise, as z^2 for stereo and structured light
-MOVE_PRIOR = 0.1  # score lost per squared tenth of the distance that the object's centre moves
-TURN_PRIOR = 0.05  # and per squared START_ANGLE_DEG that it turns
-
-
-def surface_sample(model: ObjectModel) -> tuple[np.ndarray, np.ndarray]:
-    """The model's surface samples, the first COARSE_POINTS in farthest-point order (spread evenly
+def surface_sample(model: ObjectModel, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """The model's surface samples, the first `count` in farthest-point order (spread evenly
     over the surface, so that the coarse ICP sees all of the shape, the same points every call),
     and their normals (of the nearest vertex), model frame."""
     points = model.points.astype(np.float64)
     order = [0]
     nearest = np.full(len(points), np.inf)
-    for _ in range(min(COARSE_POINTS, len(points)) - 1):
+    for _ in range(min(count, len(points)) - 1):
         nearest = np.minimum(nearest, ((points - points[order[-1]]) ** 2).sum(1))
         order.append(int(np.argmax(nearest)))
     order += sorted(set(range(len(points))) - set(order))
@@ -93,21 +73,14 @@ def depth_offsets(rendered: np.ndarray, observed: np.ndarray, diameter: float, r
     return out or [0.0]
 
 
-def slide(pose: np.ndarray, dz: float) -> np.ndarray:
-    """The pose moved along its line of sight until its centre is dz mm deeper (same projection)."""
-    out = pose.copy()
-    out[:3, 3] *= (pose[2, 3] + dz) / pose[2, 3]
-    return out
-
-
-def recentred(pose: np.ndarray, points: np.ndarray, cloud: np.ndarray, diameter: float) -> np.ndarray:
+def recentred(pose: np.ndarray, points: np.ndarray, cloud: np.ndarray, diameter: float, steps: int) -> np.ndarray:
     """The pose moved onto the blob of observed points nearest its surface: mean shift (a ball of
     the object's radius) from the centroid of the surface the camera sees (in front of the centre)."""
     centre = pose[:3, :3] @ points.mean(0) + pose[:3, 3]
     ray = centre / np.linalg.norm(centre)
     front = np.abs((points - points.mean(0)) @ pose[:3, :3].T @ ray).mean()
     seen = centre - front * ray
-    for _ in range(MEAN_SHIFT_STEPS):
+    for _ in range(steps):
         near = cloud[((cloud - seen) ** 2).sum(1) < (diameter / 2) ** 2]
         if len(near) < 10:
             return pose
@@ -130,8 +103,9 @@ def turned(pose: np.ndarray, centre: np.ndarray, angle_deg: float, count: int) -
     return out
 
 
-def point_agreement(poses: np.ndarray, points: np.ndarray, normals: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(H,) `score.depth_agreement` without a render, softened: over the camera-facing surface
+def point_agreement(poses: np.ndarray, points: np.ndarray, normals: np.ndarray, depth: np.ndarray, K: np.ndarray,
+                    config: DepthConfig) -> np.ndarray:
+    """(H,) `features.alignment.depth_agreement` without a render, softened: over the camera-facing surface
     points (each weighted by its projected area, the cosine of its normal to the line of sight), a
     reading within the tolerance confirms by 1 - (gap / tolerance)^2, one behind it contradicts
     (-1), one in front is an occluder and says nothing; a point with no reading confirms nothing."""
@@ -145,17 +119,17 @@ def point_agreement(poses: np.ndarray, points: np.ndarray, normals: np.ndarray, 
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
     observed = np.where(inside, depth[v.clip(0, h - 1), u.clip(0, w - 1)], 0)
     gap = observed - z
-    tolerance = np.maximum(TOLERANCE_MM, NOISE_MM_PER_M2 * (z / 1000) ** 2)
+    tolerance = np.maximum(config.tolerance_mm, config.noise_mm_per_m2 * (z / 1000) ** 2)
     vote = np.where(np.abs(gap) < tolerance, 1 - (gap / tolerance) ** 2, 0.0) - (gap >= tolerance)
     return (weight * (observed > 0) * vote).sum(1) / np.maximum(weight.sum(1), 1e-12)
 
 
-def flow_pairs(batch: CropBatch, estimate: FlowEstimate, b: int) -> tuple[np.ndarray, np.ndarray]:
+def flow_pairs(batch: CropBatch, estimate: FlowEstimate, b: int, threshold: float) -> tuple[np.ndarray, np.ndarray]:
     """(object points, observed camera points) of the certain rendered pixels of item b: where
     the flow carries each, the sensor's depth makes it a camera-frame point."""
     rendered, observed = batch.rendered_depth[b], batch.observed_depth[b]
     size = rendered.shape[0]
-    v, u = np.nonzero((rendered > 0) & (estimate.certainty[b].numpy() > CERTAINTY_THRESHOLD))
+    v, u = np.nonzero((rendered > 0) & (estimate.certainty[b].numpy() > threshold))
     flow = estimate.flow[b].numpy()[v, u].astype(np.float64)
     tu, tv = u + flow[:, 0], v + flow[:, 1]
     qu, qv = np.rint(tu).astype(np.int64), np.rint(tv).astype(np.int64)
@@ -171,15 +145,9 @@ def flow_pairs(batch: CropBatch, estimate: FlowEstimate, b: int) -> tuple[np.nda
     return surface, np.stack([(tu - K[0, 2]) / K[0, 0] * z, (tv - K[1, 2]) / K[1, 1] * z, z], -1)
 
 
-def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Rotation angles between the rotations of poses a (..., 4, 4) and b (4, 4), degrees."""
-    cos = (np.trace(a[..., :3, :3] @ b[:3, :3].T, axis1=-2, axis2=-1) - 1) / 2
-    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
-
-
-def _same(a: np.ndarray, b: np.ndarray, diameter: float) -> bool:
-    """Whether two poses differ by less than SAME_DEG and SAME_SIZE of the diameter."""
-    return bool(_angle_deg(a, b) < SAME_DEG and np.linalg.norm(a[:3, 3] - b[:3, 3]) < SAME_SIZE * diameter)
+def _same(a: np.ndarray, b: np.ndarray, diameter: float, config: DepthConfig) -> bool:
+    """Whether two poses differ by less than `same_deg` and `same_size` of the diameter."""
+    return bool(rotation_angle_deg(a, b) < config.same_deg and np.linalg.norm(a[:3, 3] - b[:3, 3]) < config.same_size * diameter)
 
 
 class DepthRefiner:
@@ -187,75 +155,71 @@ class DepthRefiner:
     generator seeded afresh, so that an image's poses never depend on the images refined before it
     in the same process: a resumed or distributed run gives the poses an uninterrupted serial one gives."""
 
-    def __init__(self, seed: int = 0):
-        self.seed = seed
-        self._surfaces: dict[int, tuple] = {}
+    def __init__(self, config: DepthConfig = DepthConfig()):
+        self.config = config
+        self._surface = PerModel(lambda model: surface_sample(model, config.coarse_points))
         self._searched: set[bytes] = set()  # the poses the last call's full searches returned
-
-    def _surface(self, model: ObjectModel) -> tuple[np.ndarray, np.ndarray]:
-        cached = self._surfaces.get(id(model))
-        if cached is None or cached[0] is not model:
-            cached = self._surfaces[id(model)] = (model, *surface_sample(model))
-        return cached[1], cached[2]
 
     def score(self, poses: np.ndarray, current: np.ndarray, model: ObjectModel, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
         """(H,) the render-free depth agreement of each pose, less the priors against moving its
-        centre (in tenths of its distance) and turning it (in START_ANGLE_DEG) from `current`."""
+        centre (in tenths of its distance) and turning it (in `start_angle_deg`) from `current`."""
         points, normals = self._surface(model)
         centres = poses[:, :3, :3] @ points.mean(0) + poses[:, :3, 3]
         start = current[:3, :3] @ points.mean(0) + current[:3, 3]
         move = np.linalg.norm(centres - start, axis=1) / (0.1 * start[2])
-        turn = _angle_deg(poses, current) / START_ANGLE_DEG
-        agreement = point_agreement(poses, points[:SCORE_POINTS], normals[:SCORE_POINTS], depth, K)
-        return agreement - MOVE_PRIOR * move**2 - TURN_PRIOR * turn**2
+        c = self.config
+        turn = rotation_angle_deg(poses, current) / c.start_angle_deg
+        agreement = point_agreement(poses, points[:c.score_points], normals[:c.score_points], depth, K, c)
+        return agreement - c.move_prior * move**2 - c.turn_prior * turn**2
 
     def align(self, batch: CropBatch, b: int, model: ObjectModel, extra: np.ndarray) -> np.ndarray:
         """The depth-only pose of item b, from its current pose and `extra` poses (the flow's)."""
         depth, K, pose, mask = batch.observed_depth[b], batch.K[b], batch.poses[b], batch.rendered_mask[b]
-        d = model.diameter
-        r = max(1, int(REGION_DILATION * mask.shape[0] / CLOUD_STRIDE))
+        c, d = self.config, model.diameter
+        r = max(1, int(c.region_dilation * mask.shape[0] / CLOUD_STRIDE))
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
         observed = ObservedSurface(depth, K, cv2.dilate(mask[::CLOUD_STRIDE, ::CLOUD_STRIDE].astype(np.uint8), kernel) > 0)
         if observed.count < 10:
             return pose
         points, normals = self._surface(model)
         score = lambda poses: self.score(poses, pose, model, depth, K)
-        coarse = (points[:COARSE_POINTS], normals[:COARSE_POINTS], observed, np.maximum(COARSE_RADII * d, MIN_RADIUS_MM))
+        coarse = (points[:c.coarse_points], normals[:c.coarse_points], observed, np.maximum(np.asarray(c.coarse_radii) * d, c.min_radius_mm))
         starts = [pose, *extra.reshape(-1, 4, 4)]
         if pose.tobytes() not in self._searched:  # else its depth was fixed last iteration
             reach = max(d, 0.3 * pose[2, 3])
-            slid = [slide(pose, dz) for dz in depth_offsets(batch.rendered_depth[b], depth, d, reach, DEPTH_MODES)]
-            starts += slid + [recentred(p, points, observed.cloud[::4], d) for p in slid]
+            slid = [along_line_of_sight(pose, dz) for dz in depth_offsets(batch.rendered_depth[b], depth, d, reach, c.depth_modes)]
+            starts += slid + [recentred(p, points, observed.cloud[::4], d, c.mean_shift_steps) for p in slid]
         poses = icp(np.stack(starts), *coarse)
         base = poses[int(np.argmax(score(poses)))]
         centre = base[:3, :3] @ points.mean(0) + base[:3, 3]
-        poses = np.concatenate([poses, icp(turned(base, centre, START_ANGLE_DEG, START_AXES), *coarse)])
-        best = np.argsort(-score(poses), kind="stable")[:FINE_STARTS]
-        fine = np.maximum(FINE_RADII * d, MIN_RADIUS_MM)
-        poses = icp(poses[best], points[:FINE_POINTS], normals[:FINE_POINTS], observed, fine, projective=True)
+        poses = np.concatenate([poses, icp(turned(base, centre, c.start_angle_deg, c.start_axes), *coarse)])
+        best = np.argsort(-score(poses), kind="stable")[:c.fine_starts]
+        fine = np.maximum(np.asarray(c.fine_radii) * d, c.min_radius_mm)
+        poses = icp(poses[best], points[:c.fine_points], normals[:c.fine_points], observed, fine, projective=True)
         return poses[int(np.argmax(score(poses)))]
 
     def refine(
         self, batch: CropBatch, estimate: FlowEstimate, candidates: np.ndarray, models: list[ObjectModel]
     ) -> tuple[np.ndarray, np.ndarray]:
         """Per item the pose to take, and whether the depth chose it (else it is the flow's PnP pose)."""
-        rng = np.random.default_rng(self.seed)
+        c = self.config
+        rng = np.random.default_rng(c.seed)
         out = candidates.copy()
         from_depth = np.zeros(len(models), bool)
         for b, model in enumerate(models):
             starts = [candidates[b]]
-            src, dst = flow_pairs(batch, estimate, b)
-            if len(src) > KABSCH_MAX_PAIRS:
-                pick = rng.choice(len(src), KABSCH_MAX_PAIRS, replace=False)
+            src, dst = flow_pairs(batch, estimate, b, c.certainty_threshold)
+            if len(src) > c.kabsch_max_pairs:
+                pick = rng.choice(len(src), c.kabsch_max_pairs, replace=False)
                 src, dst = src[pick], dst[pick]
             if len(src) >= 3:
-                pose, _ = ransac_kabsch(src, dst, RANSAC_THRESHOLD * model.diameter, RANSAC_ITERATIONS, rng)
+                pose, _ = ransac_kabsch(src, dst, c.ransac_threshold * model.diameter, c.ransac_iterations, rng)
                 if pose is not None:
                     starts.append(pose)
             pose = self.align(batch, b, model, np.stack(starts))
             current = batch.poses[b]
             flow, now, new = self.score(np.stack([candidates[b], current, pose]), current, model, batch.observed_depth[b], batch.K[b])
-            if new > now + CONVERGED_MARGIN and new >= flow - FLOW_MARGIN and not _same(pose, current, model.diameter):
+            if prefer_depth_pose(c, flow, now, new, _same(pose, current, model.diameter, c)):
                 out[b], from_depth[b] = pose, True
         self._searched = {p.tobytes() for p in out[from_depth]}
         return out, from_depth

@@ -4,10 +4,8 @@ Each outer iteration the network runs its N GenFlow updates on the crops; the lo
 update's flow, certainty and sensitivity and solves its own PnP with W = c * s (at full crop
 resolution, with more LM iterations than the network's inner PnP). Not guarded by the alignment
 score: the network's certainty already says which matches to trust, and when it trusts few of them
-(mean certainty over the render below MIN_CERTAINTY) the loop refuses the update. On lmo-dev (RGB,
-the paper's noise, 5 iterations) such updates were more often wrong than right: refusing them took
-the shipped checkpoint from AR_MSSD / AR_MSPD 0.440 / 0.713 to 0.456 / 0.724 (any threshold from
-0.45 to 0.6 did better than none; 0.7 and above stopped good updates too).
+(mean certainty over the render below the guards' `min_certainty`) the loop refuses the update: on
+real photos such updates were more often wrong than right (docs/benchmarks.md, section 3).
 """
 
 from __future__ import annotations
@@ -17,17 +15,16 @@ from pathlib import Path
 import torch
 
 from ..errors import InputError
-from .backend import CropBatch, FlowEstimate
-from .network import GenFlowNet, images_to_tensor, load_checkpoint
+from ..features.encoder import images_to_tensor
+from ..stages import CropBatch, FlowEstimate
+from .network import GenFlowNet, load_checkpoint
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "genflow.pt"
-MIN_CERTAINTY = 0.5
 
 
 class GenFlowBackend:
     name = "genflow"
     guarded = False
-    min_certainty = MIN_CERTAINTY
 
     def __init__(self, checkpoint: str | Path | GenFlowNet | None = None, device: str | torch.device = "cpu"):
         """`checkpoint`: a checkpoint file, a network in memory, or None for the one shipped with genflow."""

@@ -26,7 +26,7 @@ Choices the paper leaves open, made here:
     `encoder.py`).
   - the pose-induced flow that indexes a level's lookup is that of the mean lifted point of each
     feature pixel's block (its rendered pixels): one point per feature pixel, not 16 or 64.
-Images are (B, 3, S, S) float in [0, 1] (`images_to_tensor`), S a multiple of 8; lengths in mm.
+Images are (B, 3, S, S) float in [0, 1] (`features.encoder.images_to_tensor`), S a multiple of 8; lengths in mm.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ from ..geometry.flow import lift, pixel_grid, project_points
 from ..geometry.pnp import solve_pnp_differentiable
 from ..io import checkpoints
 from .correlation import CorrelationPyramid
-from .encoder import (
+from ..features.encoder import (
     IMAGENET_MEAN,
     IMAGENET_STD,
     PYRAMID_CHANNELS,
@@ -98,11 +98,6 @@ class GenFlowUpdate:
 class GenFlowOutput:
     updates: list[GenFlowUpdate]  # j = 1 .. N
     render_pose: torch.Tensor  # (B, 4, 4) float64, the pose the render shows (P^0)
-
-
-def images_to_tensor(images: np.ndarray | torch.Tensor, device=None) -> torch.Tensor:
-    """(B, S, S, 3) uint8 -> (B, 3, S, S) float32 in [0, 1], the network's image input."""
-    return torch.as_tensor(images, device=device).permute(0, 3, 1, 2).float().div(255)
 
 
 def masked_pool(x: torch.Tensor, mask: torch.Tensor, stride: int) -> torch.Tensor:

@@ -9,13 +9,12 @@ from __future__ import annotations
 import torch
 
 from ..geometry.flow import pose_induced_flow
-from .backend import CropBatch, FlowEstimate
+from ..stages import CropBatch, FlowEstimate
 
 
 class OracleBackend:
     name = "oracle"
     guarded = False
-    min_certainty = 0.0
 
     def estimate(self, batch: CropBatch) -> FlowEstimate:
         if batch.gt_poses is None:

@@ -3,60 +3,29 @@
 Batched over every object (or hypothesis) of one image. Each iteration crops around the current pose,
 renders there, asks the backend for flow and weights, lifts the rendered pixels to the object's
 surface and solves the weighted PnP for the pose that carries them where the flow says. With depth,
-`depth.py` may improve the result further. Guards keep the last good pose when an update is not
-finite, puts the object behind the camera, or jumps by more than the object's size; an update is
-also refused when the backend's mean certainty over the render is below its `min_certainty` (unless
-the sensor's depth chose the pose), and a `guarded` backend keeps one only when the alignment score
-of its render improves.
+`depth.py` may improve the result further. Whether the update is kept is `selection.accept_updates`:
+the last good pose stays when an update diverges, when learned flow is unsure of it, or, for a
+`guarded` backend, when it does not raise the alignment score of its render.
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from ..geometry.camera import blank_outside, crop_around_pose
 from ..geometry.flow import lift, pixel_grid, project_points
+from ..config import RefineConfig
+from ..features.alignment import EdgeField, alignment_score
 from ..geometry.pnp import solve_pnp
 from ..io.meshes import ObjectModel
+from ..selection import accept_updates, diverged, within_trust_region
+from ..stages import STATUS_DIVERGED, STATUS_OK, CropBatch, FlowBackend, FlowEstimate, RefineResult
 from ..timing import stage
-from .backend import CropBatch, FlowBackend, FlowEstimate
 from .rendering import render_crops
-from .score import EdgeField, alignment_score
-
-CROP_SIZE = 256
-ITERATIONS = 5
-MAX_CORRESPONDENCES = 4096  # per object and iteration; more add time, not accuracy
-PNP_ITERATIONS = 10
-ROBUST_ROUNDS = 2  # guarded backends: re-solve with weights of correspondences the pose explains
-INLIER_PX = 3.0
-MIN_CONSISTENCY = 0.6  # guarded backends: the pose must explain this share of the weighted flow
-SCORE_MARGIN = 0.05  # guarded backends: and raise the alignment score by at least this much
-TRUST_ROTATION_DEG = 5.0  # guarded backends: and move by no more than this per iteration
-TRUST_TRANSLATION = 0.05  # of the diameter
-MAX_JUMP_DEPTH = 0.2
-STATUS_OK, STATUS_DIVERGED = "ok", "diverged"
 
 
-@dataclass
-class RefineResult:
-    poses: np.ndarray  # (B, 4, 4)
-    scores: np.ndarray  # (B,) alignment score at the final pose, in [0, 1]
-    status: list[str]  # per object: "ok", or "diverged" (the last good pose was kept)
-    accepted: np.ndarray  # (B,) how many outer iterations changed the pose
-    certainty: np.ndarray  # (B,) the backend's mean certainty over the render in its last iteration
-    final_certainty: np.ndarray | None = None  # (B,) the same at the final pose, when asked for
-
-    def take(self, idx: np.ndarray) -> RefineResult:
-        """The results of the items `idx`, in that order."""
-        final = None if self.final_certainty is None else self.final_certainty[idx]
-        return RefineResult(self.poses[idx], self.scores[idx], [self.status[i] for i in idx], self.accepted[idx],
-                            self.certainty[idx], final)
-
-
-def correspondences(batch: CropBatch, estimate: FlowEstimate, max_points: int = MAX_CORRESPONDENCES, seed: int = 0):
+def correspondences(batch: CropBatch, estimate: FlowEstimate, max_points: int, seed: int = 0):
     """2D-3D correspondences for PnP: rendered pixels lifted to the object (eq. 3), their targets
     pixel + flow, and weights W, padded with zero weights to one length."""
     depth = torch.as_tensor(batch.rendered_depth, dtype=torch.float64)
@@ -85,21 +54,16 @@ def reprojection_error(points, targets, K, poses) -> torch.Tensor:
     return (project_points(points, K, poses) - targets).norm(dim=-1)
 
 
-def robust_pnp(points, targets, weights, K, poses) -> tuple[torch.Tensor, torch.Tensor]:
+def robust_pnp(points, targets, weights, K, poses, config: RefineConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """PnP re-solved with the correspondences within a shrinking pixel radius of the last pose
     (for flow with many gross errors), and the share of the weight that the final pose explains."""
-    pose = solve_pnp(points, targets, weights, K, poses, iterations=PNP_ITERATIONS)
-    for radius in np.geomspace(4 * INLIER_PX, INLIER_PX, ROBUST_ROUNDS):
+    inlier_px, iterations = config.guards.inlier_px, config.pnp_iterations
+    pose = solve_pnp(points, targets, weights, K, poses, iterations=iterations)
+    for radius in np.geomspace(4 * inlier_px, inlier_px, config.guards.robust_rounds):
         inliers = reprojection_error(points, targets, K, pose) < radius
-        pose = solve_pnp(points, targets, weights * inliers, K, pose, iterations=PNP_ITERATIONS)
-    explained = weights * (reprojection_error(points, targets, K, pose) < INLIER_PX)
+        pose = solve_pnp(points, targets, weights * inliers, K, pose, iterations=iterations)
+    explained = weights * (reprojection_error(points, targets, K, pose) < inlier_px)
     return pose, explained.sum(1) / weights.sum(1).clamp_min(1e-12)
-
-
-def within_trust_region(old: np.ndarray, new: np.ndarray, diameter: float) -> bool:
-    """A small step, for backends whose flow is often wrong: a wrong small step costs little."""
-    rotation = np.degrees(np.arccos(np.clip((np.trace(old[:3, :3].T @ new[:3, :3]) - 1) / 2, -1, 1)))
-    return rotation <= TRUST_ROTATION_DEG and np.linalg.norm(new[:3, 3] - old[:3, 3]) <= TRUST_TRANSLATION * diameter
 
 
 def mean_certainty(batch: CropBatch, estimate: FlowEstimate) -> np.ndarray:
@@ -108,24 +72,16 @@ def mean_certainty(batch: CropBatch, estimate: FlowEstimate) -> np.ndarray:
     return ((estimate.certainty * mask).sum((1, 2)) / mask.sum((1, 2)).clamp_min(1)).numpy()
 
 
-def diverged(old: np.ndarray, new: np.ndarray, diameter: float) -> bool:
-    """An update to drop: not finite, object centre behind the camera, or a jump beyond the object's
-    size or, for a small object, beyond the depth uncertainty of an initial pose (MAX_JUMP_DEPTH of
-    its distance: the paper's noise has 50 mm std along z, more than many objects' size)."""
-    return (
-        not np.isfinite(new).all()
-        or new[2, 3] <= 0.5 * diameter
-        or np.linalg.norm(new[:3, 3] - old[:3, 3]) > max(diameter, MAX_JUMP_DEPTH * old[2, 3])
-    )
-
-
 class Refiner:
-    """Runs `iterations` outer updates of a flow backend (plus depth refinement when given depth)."""
+    """Runs `config.iterations` outer updates of a flow backend (plus depth refinement when given
+    depth and a `depth_refiner`). The crop is the size the backend asks for (a network's training
+    crop), else the config's."""
 
-    def __init__(self, backend: FlowBackend, iterations: int = ITERATIONS, crop_size: int = CROP_SIZE, depth_refiner=None):
+    def __init__(self, backend: FlowBackend, config: RefineConfig = RefineConfig(), depth_refiner=None):
         self.backend = backend
-        self.iterations = iterations
-        self.crop_size = crop_size
+        self.config = config
+        self.iterations = config.iterations
+        self.crop_size = getattr(backend, "crop_size", config.crop_size)
         self.depth_refiner = depth_refiner
 
     def _batch(self, image, depth, K, models, poses, gt_poses, masks=None) -> CropBatch:
@@ -150,44 +106,44 @@ class Refiner:
         with stage("refine.score"):
             return np.array([alignment_score(f, r, d, o) for f, r, d, o in zip(fields, rgb, rdepth, observed_depth)])
 
-    def _improves(self, batch: CropBatch, models, candidates, consistency, from_depth) -> np.ndarray:
-        """For a guarded backend: does each candidate raise the alignment score (a flow update must
-        also be small and explain the flow rigidly; one the sensor's depth chose need not)?"""
+    def _score_change(self, batch: CropBatch, models, candidates) -> tuple[np.ndarray, np.ndarray]:
+        """For a guarded backend: the alignment scores at the current poses and at the candidates."""
         with stage("refine.score"):
             fields = [EdgeField(o) for o in batch.observed]
         before = self._scores(batch, fields, batch.rendered_rgb, batch.rendered_depth)
         with stage("refine.render"):
             rgb, rdepth = render_crops(models, candidates, batch.K, self.crop_size)
         after = self._scores(batch, fields, rgb, rdepth)
-        trusted = np.array([within_trust_region(p, c, m.diameter) for p, c, m in zip(batch.poses, candidates, models)])
-        flow_ok = (after > before + SCORE_MARGIN) & (consistency >= MIN_CONSISTENCY) & trusted
-        return np.where(from_depth, after > before, flow_ok)
+        return before, after
 
     def _update(self, batch: CropBatch, models: list[ObjectModel]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """One outer iteration: (candidate poses, which to keep, which diverged, mean certainty)."""
         with stage("refine.flow"):
             estimate = self.backend.estimate(batch)
         with stage("refine.pnp"):
-            points, targets, weights = correspondences(batch, estimate)
+            points, targets, weights = correspondences(batch, estimate, self.config.max_correspondences)
             Ks, current = torch.as_tensor(batch.K), torch.as_tensor(batch.poses)
             consistency = None
             if self.backend.guarded:
-                candidates, consistency = (x.numpy() for x in robust_pnp(points, targets, weights, Ks, current))
+                candidates, consistency = (x.numpy() for x in robust_pnp(points, targets, weights, Ks, current, self.config))
             else:
-                candidates = solve_pnp(points, targets, weights, Ks, current, iterations=PNP_ITERATIONS).numpy()
+                candidates = solve_pnp(points, targets, weights, Ks, current, iterations=self.config.pnp_iterations).numpy()
+        guards = self.config.guards
         from_depth = np.zeros(len(models), bool)
         if self.depth_refiner is not None and batch.observed_depth is not None:
             with stage("refine.depth"):
                 refined, from_depth = self.depth_refiner.refine(batch, estimate, candidates, models)
             for j, model in enumerate(models):  # a depth pose that jumps is dropped for the flow's
-                if from_depth[j] and diverged(batch.poses[j], refined[j], model.diameter):
+                if from_depth[j] and diverged(batch.poses[j], refined[j], model.diameter, guards):
                     refined[j], from_depth[j] = candidates[j], False
             candidates = refined
-        bad = np.array([diverged(p, c, m.diameter) for p, c, m in zip(batch.poses, candidates, models)])
+        bad = np.array([diverged(p, c, m.diameter, guards) for p, c, m in zip(batch.poses, candidates, models)])
         certainty = mean_certainty(batch, estimate)
-        keep = ~bad & ((certainty >= self.backend.min_certainty) | from_depth)
-        if self.backend.guarded:
-            keep &= self._improves(batch, models, candidates, consistency, from_depth)
+        if not self.backend.guarded:
+            return candidates, accept_updates(guards, False, bad, certainty, from_depth), bad, certainty
+        before, after = self._score_change(batch, models, candidates)
+        trusted = np.array([within_trust_region(p, c, m.diameter, guards) for p, c, m in zip(batch.poses, candidates, models)])
+        keep = accept_updates(guards, True, bad, certainty, from_depth, before, after, consistency, trusted)
         return candidates, keep, bad, certainty
 
     def refine(
@@ -235,35 +191,3 @@ class Refiner:
             with stage("refine.flow"):
                 rated = mean_certainty(final, self.backend.estimate(final))
         return RefineResult(poses, scores, status, accepted, certainty, rated)
-
-
-def make_refiner(backend: str, iterations: int = ITERATIONS, checkpoint=None, starts: int = 1, device="cpu"):
-    """The refiner for a backend name, as the CLI offers them; `checkpoint` for genflow (default: the
-    shipped one), whose network runs on `device`; `starts` > 1 refines each pose from that many
-    starts around it (`starts.py`). The crop is the size the backend asks for (a network's training
-    crop), else 256."""
-    from ..errors import InputError
-    from .classical import ClassicalBackend
-    from .depth import DepthRefiner
-    from .genflow_backend import GenFlowBackend
-    from .oracle import OracleBackend
-
-    backends = {"classical": ClassicalBackend, "oracle": OracleBackend, "genflow": GenFlowBackend}
-    if backend not in backends:
-        raise InputError(None, f"unknown backend {backend!r}: use one of {', '.join(backends)}")
-    if iterations < 1:
-        raise InputError(None, "--iterations must be at least 1")
-    if checkpoint is not None and backend != "genflow":
-        raise InputError(checkpoint, "--checkpoint is for --backend genflow")
-    flow = GenFlowBackend(checkpoint, device) if backend == "genflow" else backends[backend]()
-    return with_starts(Refiner(flow, iterations, getattr(flow, "crop_size", CROP_SIZE), depth_refiner=DepthRefiner()), starts)
-
-
-def with_starts(refiner: Refiner, starts: int):
-    """`refiner`, refining each pose from `starts` starts around it when more than one (`starts.py`)."""
-    from ..errors import InputError
-    from .starts import MultiStartRefiner
-
-    if starts < 1:
-        raise InputError(None, "--starts must be at least 1")
-    return refiner if starts == 1 else MultiStartRefiner(refiner, starts)

@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import os
 import threading
-import weakref
 from dataclasses import dataclass
 
 import moderngl
 import numpy as np
 
-from ..io.meshes import ObjectModel
+from ..io.meshes import ObjectModel, PerModel
 
 MAX_FBO_PIXELS = 1 << 23  # a batch is drawn into tiles of one framebuffer of at most this many pixels
 MAX_FBO_SIZES = 8  # framebuffers kept, one per image size, the least recently used released first
@@ -261,9 +260,8 @@ def locality_order(vertices: np.ndarray, faces: np.ndarray, bits: int = 8) -> tu
 
 @dataclass
 class _GpuMesh:
-    """A model's buffers on the GPU and its bounding sphere, tied to the model by a weak reference."""
+    """A model's buffers on the GPU and its bounding sphere."""
 
-    model: weakref.ref
     vaos: dict  # program's glo -> its VertexArray over the same buffers (one per shader program)
     buffers: tuple
     layout: list  # vertex_array content: [(vbo, format, *attribute names)]
@@ -329,7 +327,7 @@ class Renderer:
         self.program = self.ctx.program(vertex_shader=VERTEX_SHADER, fragment_shader=FRAGMENT_SHADER)
         self._photo: tuple[moderngl.Program, moderngl.Program, moderngl.Framebuffer] | None = None  # made on first use
         self.n_uploads = 0  # meshes uploaded so far: tests check that a model is uploaded once
-        self._meshes: dict[int, _GpuMesh] = {}
+        self._meshes = PerModel(self._upload, release=_GpuMesh.release)
         self._fbos: dict[tuple[int, int], tuple[moderngl.Framebuffer, int]] = {}
         self._lock = threading.Lock()
         self.ctx.disable(moderngl.CULL_FACE)
@@ -337,13 +335,8 @@ class Renderer:
 
     # -- resources -------------------------------------------------------------------------------
 
-    def _mesh(self, model: ObjectModel) -> _GpuMesh:
-        """The model's GPU buffers, uploaded on first use; entries of dead models are freed here."""
-        gpu = self._meshes.get(id(model))
-        if gpu is not None and gpu.model() is model:
-            return gpu
-        for key in [k for k, g in self._meshes.items() if g.model() is None]:
-            self._meshes.pop(key).release()
+    def _upload(self, model: ObjectModel) -> _GpuMesh:
+        """The model's GPU buffers (`_meshes` makes them on first use and frees those of dead models)."""
         attributes = [model.vertices, model.normals, model.colors]
         names = ["in_pos", "in_normal", "in_color"]
         texture = None
@@ -362,10 +355,8 @@ class Renderer:
         lo, hi = model.vertices.min(0), model.vertices.max(0)
         center = (lo + hi) / 2.0
         radius = float(np.linalg.norm(model.vertices - center, axis=1).max())
-        gpu = _GpuMesh(weakref.ref(model), {}, (vbo, ibo), [(vbo, layout, *names)], texture, center.astype(np.float64), radius)
-        self._meshes[id(model)] = gpu
         self.n_uploads += 1
-        return gpu
+        return _GpuMesh({}, (vbo, ibo), [(vbo, layout, *names)], texture, center.astype(np.float64), radius)
 
     def _fbo(self, width: int, height: int, tiles: int) -> moderngl.Framebuffer:
         """A framebuffer of at least `tiles` images of width x height stacked vertically, reused per size.
@@ -506,7 +497,7 @@ class Renderer:
         depth = np.empty((n, height, width), np.float32)
         tiles = self._tiles_per_fbo(width, height)
         with self._lock, self.ctx:
-            gpu = self._mesh(model)
+            gpu = self._meshes(model)
             near, far = self._depth_range(gpu, poses)
             visible = far > 0
             projs = opengl_projection(Ks, width, height, near, np.where(visible, far, 1.0))
@@ -553,7 +544,7 @@ class Renderer:
         rgb = np.empty((height, width, 3), np.uint8)
         z_id = np.empty((height, width, 2), np.float32)
         with self._lock, self.ctx:
-            gpus = [self._mesh(m) for m in models]
+            gpus = [self._meshes(m) for m in models]
             ranges = np.array([self._depth_range(g, p[None]) for g, p in zip(gpus, poses)]).reshape(-1, 2)
             visible = ranges[:, 1] > 0
             fbo = self._fbo(width, height, 1)

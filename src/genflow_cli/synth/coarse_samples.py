@@ -28,14 +28,14 @@ from dataclasses import dataclass, fields
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..coarse.network import CoarseNetConfig
 from ..coarse.translation import translations_from_box
-from ..eval.errors import extreme_points
 from ..geometry.camera import crop_around_box, crop_around_pose
+from ..geometry.poses import extreme_points
 from ..geometry.se3 import perturb_pose, rotation_error_deg
 from ..render import get_renderer
 from .samples import MAX_TRIES, SampleGenerator
 
-CROP_SIZE = 224  # the paper's coarse input
 HYPOTHESES = 4  # per sample
 POSITIVE_SHARE = 0.5
 BOX_TRANSLATION_SHARE = 0.5  # of positives and far negatives
@@ -84,7 +84,7 @@ def _random_rotations(n: int, rng: np.random.Generator) -> np.ndarray:
 class CoarseSampler:
     """Detections and labelled hypotheses from a `SampleGenerator`'s scenes."""
 
-    def __init__(self, generator: SampleGenerator, crop_size: int = CROP_SIZE, hypotheses: int = HYPOTHESES,
+    def __init__(self, generator: SampleGenerator, crop_size: int = CoarseNetConfig.input_size, hypotheses: int = HYPOTHESES,
                  box_jitter: float = BOX_JITTER):
         self.generator, self.crop_size, self.per_sample, self.box_jitter = generator, crop_size, hypotheses, box_jitter
         self._extremes: dict[int, np.ndarray] = {}

@@ -24,6 +24,7 @@ import numpy as np
 from ..geometry.camera import crop_around_pose
 from ..geometry.se3 import perturb_pose
 from ..io.meshes import ObjectModel, load_mesh
+from ..refine.network import GenFlowConfig
 from ..render import Light, get_renderer
 from .assets import asset_files
 from .capture import Capture, capture
@@ -33,7 +34,6 @@ from .sensor import SensorEffects, with_camera_effects
 from .textures import background_image
 from .world import World
 
-CROP_SIZE = 256
 DEFAULT_SENSOR = SensorEffects()
 N_FLOORS = 16
 N_PHOTO_FLOORS = 64  # floors from collected textures: more of them, since they differ more
@@ -91,7 +91,7 @@ class SampleGenerator:
     CLUTTER_OCCLUDERS distractors packed close instead of `occluders`."""
 
     def __init__(self, objects: list[ObjectModel] | None = None, n_procedural: int = 32, seed: int = 0,
-                 crop_size: int = CROP_SIZE, width: int = 640, height: int = 480, occluders: tuple[int, int] = (1, 4),
+                 crop_size: int = GenFlowConfig.crop_size, width: int = 640, height: int = 480, occluders: tuple[int, int] = (1, 4),
                  sensor: SensorEffects | None = DEFAULT_SENSOR, rot_std_deg: float = 15.0,
                  trans_std_mm=(10.0, 10.0, 50.0), min_visib_fract: float = 0.3, occlusion_prob: float = OCCLUSION_PROB,
                  world: World | None = None):

@@ -17,7 +17,7 @@ from rich.console import Console
 
 from ..coarse.network import ALL_BLOCKS, CoarseNet, CoarseNetConfig, read_checkpoint, save_checkpoint
 from ..errors import InputError
-from ..refine.network import images_to_tensor
+from ..features.encoder import images_to_tensor
 from ..synth.world import World
 from .coarse_data import CoarseDataConfig, CoarseValidationSet, coarse_loader
 from .coarse_validation import validate_coarse

@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..synth.coarse_samples import CROP_SIZE, HYPOTHESES, CoarseSampler, SyntheticDetection, stack_coarse
+from ..coarse.network import CoarseNetConfig
+from ..synth.coarse_samples import HYPOTHESES, CoarseSampler, SyntheticDetection, stack_coarse
 from ..synth.samples import SampleGenerator
 from ..synth.world import World
 from .data import VALIDATION_SEED_OFFSET, SampleStream, stream_loader, to_tensors
@@ -25,7 +26,7 @@ STREAM_COARSE_TRAIN, STREAM_COARSE_VALIDATION = 13, 14
 class CoarseDataConfig:
     batch: int = 8  # detections per step
     objects: int = 256
-    crop_size: int = CROP_SIZE
+    crop_size: int = CoarseNetConfig.input_size
     hypotheses: int = HYPOTHESES  # per detection, half of them positive
     seed: int = 0
     world: World = World()

@@ -20,12 +20,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..coarse.estimator import CoarseConfig, CoarseEstimator
+from ..coarse.estimator import CoarseEstimator
 from ..coarse.learned import LearnedScorer
 from ..coarse.network import CoarseNet
-from ..coarse.search import SearchConfig
+from ..config import CoarseConfig, SearchConfig
+from ..features.encoder import images_to_tensor
 from ..geometry.se3 import rotation_error_deg
-from ..refine.network import images_to_tensor
 from .coarse_data import CoarseValidationSet
 
 TOP_ROT_DEG = 15.0

@@ -20,7 +20,8 @@ import torch
 from rich.console import Console
 
 from ..errors import InputError
-from ..refine.network import PRESETS, GenFlowNet, images_to_tensor, read_checkpoint, save_checkpoint
+from ..features.encoder import images_to_tensor
+from ..refine.network import PRESETS, GenFlowNet, read_checkpoint, save_checkpoint
 from ..synth.world import World
 from .data import DataConfig, ValidationSet, sample_loader
 from .loop import Distributed, TrainingRun, learning_rate, train

@@ -16,7 +16,8 @@ import torch
 
 from ..eval.errors import mspd, mssd
 from ..geometry.se3 import rotation_error_deg
-from ..refine.network import GenFlowNet, images_to_tensor
+from ..features.encoder import images_to_tensor
+from ..refine.network import GenFlowNet
 from ..render import Light, get_renderer
 from .data import ValidationSet
 

@@ -17,6 +17,7 @@ convolution without its BatchNorm runs faster.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -32,6 +33,11 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 PYRAMID_BLOCKS = 5  # stages 1-3: block 2 ends at stride 4, block 4 at stride 8
 PYRAMID_CHANNELS = (24, 40)
+
+
+def images_to_tensor(images: np.ndarray | torch.Tensor, device=None) -> torch.Tensor:
+    """(B, S, S, 3) uint8 -> (B, 3, S, S) float32 in [0, 1], the encoders' image input."""
+    return torch.as_tensor(images, device=device).permute(0, 3, 1, 2).float().div(255)
 
 
 def conv_bn(c_in: int, c_out: int, kernel: int = 1, stride: int = 1, groups: int = 1, act: bool = True) -> nn.Sequential:

@@ -1,0 +1,71 @@
+"""The stages for a configuration (config.py): the one place that knows which class a name stands for.
+
+    PipelineConfig ─► make_scorer ─► CoarseEstimator ┐
+                   ─► make_backend ─► Refiner ───────┴► PoseEstimator   (`genflow estimate`)
+                                      └► with_starts ─► MultiStartRefiner (`genflow refine`)
+
+The CLI and the Python API build through here, so the two give the same poses for the same options.
+Every function takes a PipelineConfig, or the CLI's options as keywords (`PipelineConfig.from_options`).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .coarse.estimator import CoarseEstimator
+from .coarse.learned import LearnedScorer
+from .coarse.scorer import ClassicalScorer
+from .config import PipelineConfig, StartsConfig
+from .device import resolve_device
+from .errors import InputError
+from .estimate import PoseEstimator
+from .refine.classical import ClassicalBackend
+from .refine.depth import DepthRefiner
+from .refine.genflow_backend import GenFlowBackend
+from .refine.oracle import OracleBackend
+from .refine.refiner import Refiner
+from .refine.starts import MultiStartRefiner
+from .stages import FlowBackend, PoseRefiner, Scorer
+
+
+def _config(config: PipelineConfig | None, options: dict) -> PipelineConfig:
+    if config is not None and options:
+        raise TypeError("give a PipelineConfig or options, not both")
+    return config if config is not None else PipelineConfig.from_options(**options)
+
+
+def make_scorer(config: PipelineConfig, device: torch.device) -> Scorer:
+    """The coarse scorer: weights-free, or the learned coarse model (its checkpoint, else the shipped one)."""
+    return LearnedScorer(config.coarse_checkpoint, device) if config.scorer == "learned" else ClassicalScorer()
+
+
+def make_backend(config: PipelineConfig, device: torch.device) -> FlowBackend:
+    """The refiner's flow backend: GenFlow (its checkpoint, else the shipped one), classical or oracle."""
+    if config.backend == "genflow":
+        return GenFlowBackend(config.checkpoint, device)
+    return ClassicalBackend() if config.backend == "classical" else OracleBackend()
+
+
+def with_starts(refiner: Refiner, starts: StartsConfig) -> PoseRefiner:
+    """`refiner`, refining each pose from `starts.count` starts around it when more than one."""
+    return refiner if starts.count == 1 else MultiStartRefiner(refiner, starts)
+
+
+def _loop(config: PipelineConfig, device: torch.device) -> Refiner:
+    return Refiner(make_backend(config, device), config.refine, DepthRefiner(config.refine.depth))
+
+
+def make_refiner(config: PipelineConfig | None = None, **options) -> PoseRefiner:
+    """The refiner of `genflow refine`: the loop with depth alignment, from the config's starts."""
+    config = _config(config, options)
+    return with_starts(_loop(config, resolve_device(config.device)), config.refine.starts)
+
+
+def build_pose_estimator(config: PipelineConfig | None = None, **options) -> PoseEstimator:
+    """The pipeline of `genflow estimate`: coarse hypotheses, refinement, the best kept."""
+    config = _config(config, options)
+    if config.backend == "oracle":
+        raise InputError(None, "the oracle backend is for `genflow refine --dataset` only")
+    device = resolve_device(config.device)
+    # one start per hypothesis: the n hypotheses are the estimate's starts
+    return PoseEstimator(CoarseEstimator(make_scorer(config, device), config.coarse), _loop(config, device), config.selection)

@@ -1,0 +1,169 @@
+"""The settings of every stage, each default defined here once (frozen dataclasses).
+
+    PipelineConfig
+    ├── scorer, backend, checkpoints, device        which stages (`build.py` makes them)
+    ├── coarse: CoarseConfig ── search: SearchConfig   hypotheses (coarse/)
+    ├── refine: RefineConfig                        the render-and-compare loop (refine/refiner.py)
+    │   ├── guards: GuardConfig                     when an update is kept (selection.py)
+    │   ├── depth: DepthConfig                      the RGB-D step (refine/depth.py)
+    │   └── starts: StartsConfig                    multi-start refinement (refine/starts.py)
+    └── selection: SelectionConfig                  which refined hypothesis a detection keeps
+
+`PipelineConfig.from_options` takes the CLI's options (and the Python API's keyword options, the
+same names): the CLI is options -> configuration -> build -> run. Lengths in mm, angles in degrees.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """The local search after the 2M hypotheses (coarse/search.py)."""
+
+    rounds: int = 8  # 0: the paper's 2M hypotheses only
+    niches: int = 16
+    samples: int = 96  # rotations drawn per round, over all niches
+    sigma_deg: float = 15.0  # first round's turn, per axis
+    decay: float = 0.7  # sigma's factor per round
+    separation_deg: float = 30.0
+    narrow: float = 0.75  # share of the niches kept after each round (the best, at least 2): 16, 12, 9, 7, ...
+
+
+@dataclass(frozen=True)
+class CoarseConfig:
+    """Coarse hypotheses of one detection (coarse/estimator.py)."""
+
+    rotations: int = 104  # M, super-Fibonacci
+    top_k: int = 16  # k, the GMM's centres
+    hypotheses: int = 10  # n, the paper's: refined per detection, the best kept (1: winner takes all)
+    sigma_fraction: float = 0.5  # GMM std per Euler angle, as a share of the grid's spacing
+    gmm: bool = True  # False: score the M grid rotations only (the paper's naive sampling)
+    crop_size: int = 128  # scoring resolution (a learned scorer's own where it has one)
+    search: SearchConfig = SearchConfig()
+    distinct_deg: float = 30.0  # the n hypotheses for the refiner are this far apart
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class GuardConfig:
+    """When the loop keeps an update (selection.accept_updates)."""
+
+    min_certainty: float = 0.5  # learned flow: refuse an update whose mean certainty over the render is lower
+    max_jump_depth: float = 0.2  # an update may move the centre by the diameter or this share of its distance
+    robust_rounds: int = 2  # guarded backends: re-solve with weights of correspondences the pose explains
+    inlier_px: float = 3.0
+    min_consistency: float = 0.6  # guarded backends: the pose must explain this share of the weighted flow
+    score_margin: float = 0.05  # guarded backends: and raise the alignment score by at least this much
+    trust_rotation_deg: float = 5.0  # guarded backends: and move by no more than this per iteration
+    trust_translation: float = 0.05  # of the diameter
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    """The RGB-D step of each iteration (refine/depth.py)."""
+
+    certainty_threshold: float = 0.5  # flow pixels trusted for RANSAC-Kabsch
+    ransac_threshold: float = 0.05  # of the object's diameter
+    ransac_iterations: int = 50  # minimal samples: all-inlier with probability 0.999 at 50% outliers
+    kabsch_max_pairs: int = 500
+    flow_margin: float = 0.02  # a depth pose is kept unless the flow's PnP pose scores this much better,
+    converged_margin: float = 0.005  # if it scores this much better than the current pose
+    same_deg: float = 3.0  # and moves more than this or same_size of the diameter: else converged
+    same_size: float = 0.05
+    depth_modes: int = 2  # depth fixes tried: the highest modes of the depth gaps
+    mean_shift_steps: int = 5
+    start_angle_deg: float = 30.0  # the best ICP start is turned by this about start_axes axes
+    start_axes: int = 6
+    coarse_points: int = 200
+    coarse_radii: tuple[float, ...] = tuple(np.geomspace(0.3, 0.05, 8))  # ICP radii, shares of the diameter
+    fine_points: int = 800
+    fine_radii: tuple[float, ...] = tuple(np.geomspace(0.08, 0.015, 6))
+    fine_starts: int = 2
+    min_radius_mm: float = 4.0  # about the sensor's noise: a smaller radius only drops good pairs
+    region_dilation: float = 0.1  # of the crop: the observed points considered are those near the render
+    score_points: int = 1024  # model points that score a pose
+    tolerance_mm: float = 15.0  # a reading this close confirms a point fully at 0 mm, not at all at the tolerance,
+    noise_mm_per_m2: float = 5.0  # which grows with the sensor's noise, as z^2 for stereo and structured light
+    move_prior: float = 0.1  # score lost per squared tenth of the distance that the object's centre moves
+    turn_prior: float = 0.05  # and per squared start_angle_deg that it turns
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class StartsConfig:
+    """Multi-start refinement (refine/starts.py)."""
+
+    count: int = 9  # the given pose, turns of +-angle_deg about x, y, z, shifts of +-depth_mm
+    angle_deg: float = 15.0  # a turn about one camera axis: the std of the paper's noise per axis
+    depth_mm: float = 40.0  # a shift along the line of sight (the noise's 50 mm std in depth)
+    move_prior: float = 0.15  # fit lost per squared diameter that a result's centre lies from the given pose's
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """The render-and-compare loop (refine/refiner.py)."""
+
+    iterations: int = 5
+    crop_size: int = 256  # a network's training crop where the backend has one
+    max_correspondences: int = 4096  # per object and iteration; more add time, not accuracy
+    pnp_iterations: int = 10
+    guards: GuardConfig = GuardConfig()
+    depth: DepthConfig = DepthConfig()
+    starts: StartsConfig = StartsConfig()
+
+
+@dataclass(frozen=True)
+class SelectionConfig:
+    """Which refined hypothesis a detection keeps (estimate.py, selection.py)."""
+
+    screen_iterations: int = 3  # all n hypotheses get these iterations; each detection's best the rest
+    refine_in_mask: bool = True  # a detection's mask, when it has one, blanks the clutter the refiner sees
+
+
+SCORERS = ("classical", "learned")
+BACKENDS = ("genflow", "classical", "oracle")
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Everything `genflow estimate` and `genflow refine` run with."""
+
+    scorer: str = "classical"  # coarse/scorer.py (weights-free) or coarse/learned.py
+    backend: str = "genflow"  # refine/genflow_backend.py; classical (weights-free); oracle (ground truth)
+    checkpoint: Path | None = None  # GenFlow weights (None: the shipped ones)
+    coarse_checkpoint: Path | None = None  # coarse-model weights for the learned scorer
+    device: str = "auto"
+    coarse: CoarseConfig = CoarseConfig()
+    refine: RefineConfig = RefineConfig()
+    selection: SelectionConfig = SelectionConfig()
+
+    @classmethod
+    def from_options(cls, *, backend: str = backend, checkpoint=None, iterations: int = RefineConfig.iterations,
+                     hypotheses: int = CoarseConfig.hypotheses, scorer: str = scorer, coarse_checkpoint=None,
+                     coarse_search: int = SearchConfig.rounds, refine_in_mask: bool = SelectionConfig.refine_in_mask,
+                     starts: int = StartsConfig.count, device: str = device) -> PipelineConfig:
+        """The configuration for the CLI's options (one-line errors for values out of range)."""
+        if scorer not in SCORERS:
+            raise InputError(None, f"unknown scorer {scorer!r}: use one of {', '.join(SCORERS)}")
+        if backend not in BACKENDS:
+            raise InputError(None, f"unknown backend {backend!r}: use one of {', '.join(BACKENDS)}")
+        if checkpoint is not None and backend != "genflow":
+            raise InputError(checkpoint, "--checkpoint is for --backend genflow")
+        if coarse_checkpoint is not None and scorer != "learned":
+            raise InputError(coarse_checkpoint, "--coarse-checkpoint is for --scorer learned")
+        for name, value, least in (("--hypotheses", hypotheses, 1), ("--iterations", iterations, 1),
+                                   ("--starts", starts, 1), ("--coarse-search", coarse_search, 0)):
+            if value < least:
+                raise InputError(None, f"{name} must be {'at least 1' if least else '0 or more'}")
+        base = cls()
+        return cls(scorer=scorer, backend=backend, checkpoint=checkpoint, coarse_checkpoint=coarse_checkpoint, device=device,
+                   coarse=replace(base.coarse, hypotheses=hypotheses, search=replace(base.coarse.search, rounds=coarse_search)),
+                   refine=replace(base.refine, iterations=iterations, starts=replace(base.refine.starts, count=starts)),
+                   selection=replace(base.selection, refine_in_mask=refine_in_mask))

@@ -1,0 +1,1 @@
+"""What both stages compute from images: the Lite0 image encoder and the edge/depth alignment of a render."""
