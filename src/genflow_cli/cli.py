@@ -1,4 +1,6 @@
 """The `genflow` command: one thin Typer function per subcommand, the work lives in the modules.
+The pose commands turn their options into a `config.PipelineConfig`, build the stages from it
+(`build.py`) and run them over the images (`pipeline.py`).
 
 `main()` is the console script. It turns every `InputError` into one line on stderr and exit code 2,
 so that bad input never shows a traceback, and Ctrl-C into one line and exit code 130. Exit code 1:
@@ -134,9 +136,10 @@ def estimate(
     from .pipeline import run_estimate
 
     check_format(fmt)
-    estimator = build_pose_estimator(backend=backend, iterations=iterations, checkpoint=checkpoint, hypotheses=hypotheses, scorer=scorer,
-                                     coarse_checkpoint=coarse_checkpoint, refine_in_mask=refine_in_mask, coarse_search=coarse_search,
-                                     device=device)
+    config = PipelineConfig.from_options(backend=backend, iterations=iterations, checkpoint=checkpoint, hypotheses=hypotheses, scorer=scorer,
+                                         coarse_checkpoint=coarse_checkpoint, refine_in_mask=refine_in_mask, coarse_search=coarse_search,
+                                         device=device)
+    estimator = build_pose_estimator(config)
     library = MeshLibrary(meshes, mesh_units)
     jobs = prepare_jobs(images, camera, detections, library, depth)
     written = run_estimate([j for j in jobs if j.detections], library, estimator, out, viz, fmt=fmt)
@@ -176,7 +179,7 @@ def refine(
     if (images is None) == (dataset is None):
         raise InputError(None, "give either IMAGES (with --meshes and --camera) or --dataset")
     check_format(fmt)
-    refiner = make_refiner(backend=backend, iterations=iterations, checkpoint=checkpoint, starts=starts, device=device)
+    refiner = make_refiner(PipelineConfig.from_options(backend=backend, iterations=iterations, checkpoint=checkpoint, starts=starts, device=device))
     if dataset is not None:
         bop = BopDataset(dataset, split)
         library = MeshLibrary(meshes or bop.models_dir(), mesh_units)
@@ -232,13 +235,14 @@ def bop_csv(
     name = Path(results_filename(method, str(dataset_name or Path(dataset_dir).resolve().name), split)).with_suffix(f".{fmt}")
     options = dict(backend=backend, iterations=iterations, checkpoint=checkpoint, hypotheses=hypotheses, scorer=scorer,
                    coarse_checkpoint=coarse_checkpoint, refine_in_mask=refine_in_mask, coarse_search=coarse_search, device=device)
+    config = PipelineConfig.from_options(**options)  # bad options: one line here, before any worker starts
     library = MeshLibrary(bop.models_dir())
     if ray:
         from .cluster import estimate_on_ray
 
-        results = estimate_on_ray(bop.models_dir(), "mm", options, ray_workers, ray_cpus, ray_gpus)
+        results = estimate_on_ray(bop.models_dir(), "mm", options, ray_workers, ray_cpus, ray_gpus)  # each worker builds its own
     else:
-        results = in_process(estimate_work(build_pose_estimator(**options), library))
+        results = in_process(estimate_work(build_pose_estimator(config), library))
     jobs = prepare_bop_jobs(bop, detections, library, targets, bop24, use_depth=depth)
     out = out_dir / name
     written = run_jobs(jobs, library, "estimate", results, out, resume=True, fmt=fmt)
@@ -391,9 +395,10 @@ def track(
     if detections is not None:
         for det in load_detections(detections):  # a frame's: those naming its file, else its number
             by_image.setdefault(det.image if det.image is not None else det.im_id, []).append(det)
-    estimator = (build_pose_estimator(backend=backend, checkpoint=checkpoint, hypotheses=hypotheses, coarse_search=coarse_search, device=device)
+    estimator = (build_pose_estimator(PipelineConfig.from_options(backend=backend, checkpoint=checkpoint, hypotheses=hypotheses,
+                                                                  coarse_search=coarse_search, device=device))
                  if detections is not None else None)
-    refiner = make_refiner(backend=backend, iterations=iterations, checkpoint=checkpoint, starts=1, device=device)
+    refiner = make_refiner(PipelineConfig.from_options(backend=backend, iterations=iterations, checkpoint=checkpoint, starts=1, device=device))
     tracker = Tracker(refiner, library, TrackConfig(iterations, lost_certainty), estimator)
     overlays = Overlays(viz, video, {"an input": [*inputs, init, detections]})
     rows, names, started, objects, lost = [], [], time.perf_counter(), 0, 0

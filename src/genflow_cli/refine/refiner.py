@@ -19,10 +19,10 @@ from ..config import RefineConfig
 from ..features.alignment import EdgeField, alignment_score
 from ..geometry.pnp import solve_pnp
 from ..io.meshes import ObjectModel
+from ..render import get_renderer
 from ..selection import accept_updates, diverged, within_trust_region
 from ..stages import STATUS_DIVERGED, STATUS_OK, CropBatch, FlowBackend, FlowEstimate, RefineResult
 from ..timing import stage
-from .rendering import render_crops
 
 
 def correspondences(batch: CropBatch, estimate: FlowEstimate, max_points: int, seed: int = 0):
@@ -88,13 +88,13 @@ class Refiner:
         crops = [crop_around_pose(m.points, p, K, self.crop_size) for m, p in zip(models, poses)]
         Ks = np.stack([c.K(K) for c in crops])
         with stage("refine.render"):
-            rgb, rdepth = render_crops(models, poses, Ks, self.crop_size)
+            rendered = get_renderer().render_each(models, poses, Ks, self.crop_size)
         masks = [None] * len(crops) if masks is None else masks
         return CropBatch(
             observed=np.stack([c.apply(image) if m is None else blank_outside(c.apply(image), c.apply(m, nearest=True))
                                for c, m in zip(crops, masks)]),
-            rendered_rgb=rgb,
-            rendered_depth=rdepth,
+            rendered_rgb=rendered.rgb,
+            rendered_depth=rendered.depth,
             K=Ks,
             poses=poses,
             observed_depth=None if depth is None else np.stack([c.apply(depth, nearest=True) for c in crops]),
@@ -112,8 +112,8 @@ class Refiner:
             fields = [EdgeField(o) for o in batch.observed]
         before = self._scores(batch, fields, batch.rendered_rgb, batch.rendered_depth)
         with stage("refine.render"):
-            rgb, rdepth = render_crops(models, candidates, batch.K, self.crop_size)
-        after = self._scores(batch, fields, rgb, rdepth)
+            rendered = get_renderer().render_each(models, candidates, batch.K, self.crop_size)
+        after = self._scores(batch, fields, rendered.rgb, rendered.depth)
         return before, after
 
     def _update(self, batch: CropBatch, models: list[ObjectModel]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -200,7 +200,7 @@ class Light:
 
 @dataclass
 class RenderOutput:
-    """One model under B poses; mask is depth > 0."""
+    """B renders (of one model, or one each: `render_each`); mask is depth > 0."""
 
     rgb: np.ndarray  # (B, H, W, 3) uint8
     depth: np.ndarray  # (B, H, W) float32, mm along the optical axis, 0 where empty
@@ -515,6 +515,19 @@ class Renderer:
                 fbo.read_into(rgb[start:stop], viewport, components=3, attachment=0, alignment=1)
                 fbo.read_into(depth[start:stop], viewport, components=1, attachment=1, dtype="f4")
         return RenderOutput(rgb, depth, depth > 0)
+
+    def render_each(self, models: list[ObjectModel], poses: np.ndarray, Ks: np.ndarray, size: int) -> RenderOutput:
+        """Each model at its own pose (B, 4, 4) and K (B, 3, 3), S x S: several objects or hypotheses of
+        one image, one `render` call per distinct model."""
+        out = RenderOutput(np.zeros((len(models), size, size, 3), np.uint8), np.zeros((len(models), size, size), np.float32),
+                           np.zeros((len(models), size, size), bool))
+        groups: dict[int, list[int]] = {}
+        for i, model in enumerate(models):
+            groups.setdefault(id(model), []).append(i)
+        for members in groups.values():
+            part = self.render(models[members[0]], poses[members], Ks[members], size, size)
+            out.rgb[members], out.depth[members], out.mask[members] = part.rgb, part.depth, part.mask
+        return out
 
     def render_scene(
         self,
