@@ -88,3 +88,7 @@ def test_a_whole_configuration_is_the_same_as_its_options():
         genflow.Estimator(meshes=EX / "models", hypotheses=0)
     with pytest.raises(TypeError):
         genflow.Estimator(meshes=EX / "models", hypothesis=3)  # a misspelt option is not ignored
+    with pytest.raises(TypeError):
+        genflow.Estimator(meshes=EX / "models", config=config, hypotheses=3)  # nor one beside a config
+    with pytest.raises(InputError, match="unknown backend 'GenFlow'"):
+        genflow.PipelineConfig(backend="GenFlow")  # a config made directly is checked as the CLI's options are

@@ -69,6 +69,9 @@ def test_there_are_no_import_circles():
     ("refine", ("coarse", "eval", "train", "synth")),
     ("features", ("coarse", "refine", "eval", "train", "synth")),
     ("geometry", ("coarse", "refine", "eval", "train", "synth", "features")),
+    ("stages", ("coarse", "refine", "eval", "train", "synth")),  # where the two stages meet
+    ("config", ("coarse", "refine", "eval", "train", "synth")),
+    ("selection", ("coarse", "refine", "eval", "train", "synth")),
 ])
 def test_a_stage_imports_the_shared_layers_not_the_other_stages(stage, others):
     above = {"pipeline", "cli", "api", "build", "estimate", "cluster", "track", "viz"}

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from cli_helpers import assert_one_line_error, genflow, genflow_here, synth_with_detections
+from genflow_cli.config import PipelineConfig
 from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.meshes import MeshLibrary
 from genflow_cli.io.results import read_results
@@ -21,7 +22,7 @@ from genflow_cli.io.results import read_results
 ray = pytest.importorskip("ray")
 
 FAST = ["--hypotheses", "1", "--iterations", "1", "--coarse-search", "0"]
-FAST_OPTIONS = dict(hypotheses=1, iterations=1, coarse_search=0, device="cpu")
+FAST_CONFIG = PipelineConfig.from_options(hypotheses=1, iterations=1, coarse_search=0, device="cpu")  # the same, for the API
 CSV = "genflow_synthset-test.csv"
 
 
@@ -63,12 +64,12 @@ def test_ray_run_writes_the_serial_runs_rows_and_poses(dataset, serial, tmp_path
     assert poses(rows) == poses(serial)
 
 
-def _dying(marker: Path, models: Path, options: dict):
+def _dying(marker: Path, models: Path, config: PipelineConfig):
     """The estimate work, except that the first worker to get image 1 dies under it (a hard exit,
     as a crash or the OOM killer ends a process)."""
     from genflow_cli.cluster import build_estimate_work
 
-    work = build_estimate_work(models, "mm", options)
+    work = build_estimate_work(models, "mm", config)
 
     def work_or_die(job, image, depth):
         if job.im_id == 1 and not marker.exists():
@@ -95,7 +96,7 @@ def test_a_worker_that_dies_has_its_image_retried_on_another(dataset, serial, tm
     cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this test module
     library, jobs = _jobs(dataset)
     marker = tmp_path / "died"
-    results = on_ray(partial(_dying, marker, (dataset / "models").resolve(), FAST_OPTIONS), workers=2)
+    results = on_ray(partial(_dying, marker, (dataset / "models").resolve(), FAST_CONFIG), workers=2)
     with caplog.at_level(logging.WARNING, logger="genflow"):
         written = run_jobs(jobs, library, "estimate", results, tmp_path / CSV, resume=True)
     assert marker.exists()  # a worker did die
@@ -111,7 +112,7 @@ def test_a_ray_run_resumes_where_it_stopped(dataset, serial, tmp_path, local_ray
     from genflow_cli.pipeline import run_jobs
 
     library, jobs = _jobs(dataset)
-    source = estimate_on_ray(dataset / "models", "mm", FAST_OPTIONS, workers=2)
+    source = estimate_on_ray(dataset / "models", "mm", FAST_CONFIG, workers=2)
 
     def stopped_after_one(todo):
         for done in source(todo):

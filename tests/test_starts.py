@@ -72,7 +72,7 @@ def test_each_pose_keeps_the_start_that_fits_best():
     # the first object's truth is its initial pose's 4th start (a turn about y), the second's its
     # 9th (a shift away from the camera)
     initial = truth.copy()
-    initial[0, :3, :3] = Rotation.from_rotvec(start_offsets(9, NINE)[3][0]).as_matrix().T @ truth[0, :3, :3]
+    initial[0, :3, :3] = Rotation.from_rotvec(start_offsets(NINE)[3][0]).as_matrix().T @ truth[0, :3, :3]
     z = truth[1, 2, 3]
     initial[1, :3, 3] = truth[1, :3, 3] * (z + START_DEPTH_MM) / z
     np.testing.assert_allclose(start_poses(initial[0], NINE)[3], truth[0], atol=1e-9)
@@ -87,22 +87,20 @@ def test_each_pose_keeps_the_start_that_fits_best():
 
 
 class FixedFits:
-    """An inner refiner that leaves every start where it is (or where `ends` puts start i) and rates
-    them as told (alignment scores `fits`, final certainty 0): the pick among the starts is then down
-    to their fits and the prior against moving far, and for a guarded backend to its guard."""
+    """An inner refiner that leaves every start where it is and rates them as told (alignment scores
+    `fits`, final certainty 0): the pick among the starts is then down to their fits and the prior
+    against moving far."""
 
-    config, iterations = RefineConfig(), 1
+    iterations = 1
 
-    def __init__(self, fits, guarded: bool = False, ends: dict | None = None):
+    def __init__(self, fits, guarded: bool = False):
         self.fits = np.asarray(fits, np.float64)
         self.backend = SimpleNamespace(guarded=guarded)
-        self.ends = ends or {}
+        self.calls = []
 
     def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False):
-        fits = np.tile(self.fits, len(poses) // len(self.fits))
-        poses = np.array(poses)
-        for i, end in self.ends.items():
-            poses[i] = end
+        self.calls.append(len(poses))
+        fits = np.resize(self.fits, len(poses))
         return RefineResult(poses, fits, ["ok"] * len(poses), np.zeros(len(poses)), fits, np.zeros(len(poses)))
 
 
@@ -121,22 +119,18 @@ def test_a_start_that_moved_far_must_fit_better_by_the_move_prior():
         np.testing.assert_allclose(result.poses[0], start_poses(pose, NINE)[kept])
 
 
-def test_a_guarded_backend_takes_another_start_only_past_its_guard():
-    """Classical flow is guarded: an update must be a small step that raises the alignment score by
-    the margin, and so must another start's result against the given pose, however the fit ranks it
-    (the pose's own refinement is guarded step by step): more starts never undo the guard."""
-    margin = RefineConfig().guards.score_margin
+def test_a_guarded_backend_refines_the_given_pose_alone():
+    """Classical flow is guarded (an update must be a small step that raises the alignment score):
+    another start's result would have to pass that guard against the given pose, so the given pose
+    is refined alone, however well another start would fit."""
     pose = a_pose()
-    near = pose.copy()  # where start 4 (a 15-degree turn about y) may end: 2 degrees from the pose
-    near[:3, :3] = Rotation.from_rotvec([0, 0, np.radians(2.0)]).as_matrix() @ pose[:3, :3]
-    for gain, guarded, end, kept in ((margin / 2, False, None, 4), (margin / 2, True, near, 0), (2 * margin, True, near, 4),
-                                     (2 * margin, True, None, 0)):  # no end: it stays 15 degrees away
-        fits = [0.5] * 9
-        fits[4] += gain  # a turn: no move, so the prior does not decide
-        refiner = MultiStartRefiner(FixedFits(fits, guarded, None if end is None else {4: end}), NINE)
-        result = refiner.refine(None, None, [Round(100.0)], pose[None])
-        expected = start_poses(pose, NINE)[kept] if kept == 0 or end is None else end
-        np.testing.assert_allclose(result.poses[0], expected)
+    fits = [0.5] * 9
+    fits[4] = 0.9  # a turn: no move, so the prior does not decide
+    for guarded, kept in ((False, 4), (True, 0)):
+        inner = FixedFits(fits, guarded)
+        result = MultiStartRefiner(inner, NINE).refine(None, None, [Round(100.0)], pose[None])
+        np.testing.assert_allclose(result.poses[0], start_poses(pose, NINE)[kept])
+        assert inner.calls == ([9] if not guarded else [1])  # a guarded backend's starts are not refined at all
 
 
 def test_starts_below_one_are_an_input_error(tmp_path):

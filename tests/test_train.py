@@ -71,8 +71,11 @@ def test_train_command_writes_a_loadable_checkpoint_and_resumes(tmp_path):
     steps = [json.loads(line)["step"] for line in (tmp_path / "g.log.jsonl").read_text().splitlines()]
     assert steps[-1] == 3
 
+    (tmp_path / "h.log.jsonl").write_text('{"step": 99}\n')  # an earlier run's log at the new run's name
     result = genflow("train", "refiner", "--out", tmp_path / "h.pt", "--from", out, *TINY[2:], "--steps", "1")
     assert result.returncode == 0, result.stderr
+    logged = [json.loads(line)["step"] for line in (tmp_path / "h.log.jsonl").read_text().splitlines()]
+    assert 99 not in logged and logged[-1] == 1  # a new run starts its own log
     started = read_checkpoint(tmp_path / "h.pt")
     assert started["step"] == 1 and started["steps_before"] == 3  # the network's training, all of it, is on record
     gap = max((second["state_dict"][k].float() - started["state_dict"][k].float()).abs().max() for k in second["state_dict"])

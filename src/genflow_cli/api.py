@@ -19,12 +19,12 @@ from pathlib import Path
 import numpy as np
 
 from .build import build_pose_estimator, with_starts
-from .config import PipelineConfig
+from .config import DEFAULT_DEVICE, PipelineConfig
 from .errors import InputError
 from .io.bop import read_camera
 from .io.detections import Detection, load_detections, usable_detections
 from .io.images import read_rgb as read_image
-from .io.meshes import MeshLibrary
+from .io.meshes import DEFAULT_UNITS, MeshLibrary
 from .stages import Pose
 
 __all__ = ["Estimator", "Pose", "PipelineConfig", "load_detections", "read_camera", "read_image"]
@@ -46,8 +46,10 @@ class Estimator:
     defaults: `backend`, `checkpoint`, `hypotheses`, `iterations`, `scorer`, `coarse_checkpoint`,
     `coarse_search`, `refine_in_mask` (estimate) and `starts` (refine); or a whole `config`."""
 
-    def __init__(self, meshes: str | Path | MeshLibrary, device: str = "auto", *, mesh_units: str = "mm",
+    def __init__(self, meshes: str | Path | MeshLibrary, device: str = DEFAULT_DEVICE, *, mesh_units: str = DEFAULT_UNITS,
                  config: PipelineConfig | None = None, **options):
+        if config is not None and (options or device != DEFAULT_DEVICE):
+            raise TypeError("give a config or options (device included), not both")
         self.meshes = meshes if isinstance(meshes, MeshLibrary) else MeshLibrary(meshes, mesh_units)
         self.config = config if config is not None else PipelineConfig.from_options(device=device, **options)
         self.pipeline = build_pose_estimator(self.config)

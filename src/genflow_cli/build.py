@@ -5,10 +5,13 @@
                                       └► with_starts ─► MultiStartRefiner (`genflow refine`)
 
 The CLI and the Python API build through here, so the two give the same poses for the same options.
-Every function takes a PipelineConfig, or the CLI's options as keywords (`PipelineConfig.from_options`).
+`make_refiner` and `build_pose_estimator` take a PipelineConfig, or the CLI's options as keywords
+(`PipelineConfig.from_options`).
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import torch
 
@@ -52,7 +55,10 @@ def with_starts(refiner: Refiner, starts: StartsConfig) -> PoseRefiner:
 
 
 def _loop(config: PipelineConfig, device: torch.device) -> Refiner:
-    return Refiner(make_backend(config, device), config.refine, DepthRefiner(config.refine.depth))
+    """The loop at the crop its backend asks for (a network's training crop), else the config's."""
+    backend = make_backend(config, device)
+    refine = replace(config.refine, crop_size=getattr(backend, "crop_size", config.refine.crop_size))
+    return Refiner(backend, refine, DepthRefiner(config.refine.depth))
 
 
 def make_refiner(config: PipelineConfig | None = None, **options) -> PoseRefiner:

@@ -21,11 +21,11 @@ from rich.logging import RichHandler
 
 from . import __version__
 from .build import build_pose_estimator, make_refiner
-from .config import CoarseConfig, PipelineConfig, RefineConfig, SearchConfig, SelectionConfig, StartsConfig
+from .config import DEFAULT_DEVICE, CoarseConfig, PipelineConfig, RefineConfig, SearchConfig, SelectionConfig, StartsConfig
 from .device import DEVICE_HELP
 from .errors import InputError, Interrupted
 from .io.bop import BopDataset
-from .io.meshes import MeshLibrary
+from .io.meshes import DEFAULT_UNITS, MeshLibrary
 from .io.poses_json import FORMAT, FORMAT_HELP, check_format
 from .pipeline import prepare_jobs
 from .terminal import note, set_quiet, stderr
@@ -92,7 +92,7 @@ def _main(
 ImagesArg = typer.Argument(..., help="An image file, or a folder of images (png, jpg, tif).")
 MeshesOpt = typer.Option(..., "--meshes", help="Folder of meshes: BOP names obj_NNNNNN.ply or an objects.json mapping.")
 CameraOpt = typer.Option(..., "--camera", help="camera.json (one K for all images) or a BOP scene_camera.json.")
-UnitsOpt = typer.Option("mm", "--mesh-units", help="Unit of the mesh files: mm (BOP), cm or m.")
+UnitsOpt = typer.Option(DEFAULT_UNITS, "--mesh-units", help="Unit of the mesh files: mm (BOP), cm or m.")
 
 
 BackendOpt = typer.Option(PipelineConfig.backend, "--backend", help="Flow backend: genflow (the learned network; the default, it measures better on lmo-dev) or classical (weights-free).")
@@ -103,7 +103,7 @@ IterationsOpt = typer.Option(RefineConfig.iterations, "--iterations", help="Oute
 ScorerOpt = typer.Option(PipelineConfig.scorer, "--scorer", help="Coarse scorer of the hypotheses (and of the refined ones): classical (mask, edges, colour; weights-free) or learned (the coarse model, at its checkpoint's crop size; one ships).")
 CoarseCheckpointOpt = typer.Option(None, "--coarse-checkpoint", help="Coarse-model checkpoint for --scorer learned (default: the shipped one).")
 CoarseSearchOpt = typer.Option(SearchConfig.rounds, "--coarse-search", help="Rounds of local search around the best distinct coarse hypotheses, 96 renders each (0: the paper's 2M = 208 only).")
-DeviceOpt = typer.Option(PipelineConfig.device, "--device", help=DEVICE_HELP)
+DeviceOpt = typer.Option(DEFAULT_DEVICE, "--device", help=DEVICE_HELP)
 FormatOpt = typer.Option(FORMAT, "--format", help=FORMAT_HELP)
 RefineInMaskOpt = flag(SelectionConfig.refine_in_mask, "--refine-in-mask/--refine-whole-crop", help="Where a detection has a mask, the refiner sees the image blanked outside it (default) or the whole crop.")
 
@@ -172,7 +172,7 @@ def refine(
     """Refine given initial poses with the render-and-compare loop (flow, weighted PnP; RGB-D adds depth alignment).
 
     Examples: genflow refine examples/lmo/rgb --meshes examples/lmo/models --camera examples/lmo/camera.json --init initial.csv --out refined.csv ;
-    genflow refine --dataset ../shared/data/lmo-dev --init initial.csv --out refined.csv
+    genflow refine --dataset lmo --init initial.csv --out refined.csv
     """
     from .pipeline import prepare_refine_dataset, prepare_refine_folder, run_refine
 
@@ -240,7 +240,7 @@ def bop_csv(
     if ray:
         from .cluster import estimate_on_ray
 
-        results = estimate_on_ray(bop.models_dir(), "mm", options, ray_workers, ray_cpus, ray_gpus)  # each worker builds its own
+        results = estimate_on_ray(bop.models_dir(), DEFAULT_UNITS, config, ray_workers, ray_cpus, ray_gpus)  # each worker builds its own
     else:
         results = in_process(estimate_work(build_pose_estimator(config), library))
     jobs = prepare_bop_jobs(bop, detections, library, targets, bop24, use_depth=depth)
@@ -451,7 +451,7 @@ def train_refiner_command(
     preset: str = typer.Option(TrainConfig.preset, "--preset", help="Network size: small (128 px crops, for CPUs) or default (256 px)."),
     resume: bool = flag(False, "--resume", help="Go on from NAME.train.pt."),
     start_from: Optional[Path] = typer.Option(None, "--from", help="Start from this network checkpoint (e.g. the shipped one) instead of ImageNet."),
-    device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
+    device: str = typer.Option(DEFAULT_DEVICE, "--device", help="cpu, cuda, cuda:N or auto."),
     workers: int = typer.Option(TrainConfig.workers, "--workers", help="Processes making samples."),
     objects: int = typer.Option(TrainConfig.objects, "--objects", help="Procedural training objects."),
     without: str = typer.Option(TrainConfig.without, "--without", help="World features to leave out of the training samples, comma-separated: photos, meshes, lighting, camera, clutter, grey-cad (photos and meshes need `make assets`)."),
@@ -492,7 +492,7 @@ def train_coarse_command(
     input_size: Optional[int] = typer.Option(CoarseTrainConfig.input_size, "--input-size", help="Crop and render side in pixels (default 224, the paper's; with --from, the checkpoint's)."),
     resume: bool = flag(False, "--resume", help="Go on from NAME.train.pt."),
     start_from: Optional[Path] = typer.Option(None, "--from", help="Start from this coarse checkpoint instead of ImageNet."),
-    device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
+    device: str = typer.Option(DEFAULT_DEVICE, "--device", help="cpu, cuda, cuda:N or auto."),
     workers: int = typer.Option(CoarseTrainConfig.workers, "--workers", help="Processes making samples."),
     objects: int = typer.Option(CoarseTrainConfig.objects, "--objects", help="Procedural training objects."),
     without: str = typer.Option(CoarseTrainConfig.without, "--without", help="World features to leave out of the training samples, comma-separated: photos, meshes, lighting, camera, clutter, grey-cad (photos and meshes need `make assets`)."),

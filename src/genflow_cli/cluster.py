@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import logging
 from collections import deque
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 
+from .config import DEFAULT_DEVICE, PipelineConfig
 from .errors import InputError
 
 log = logging.getLogger("genflow")
@@ -74,22 +76,22 @@ class PoseWorker:
             return str(exc)
 
 
-def build_estimate_work(models: Path, mesh_units: str, options: dict):
-    """`bop-csv`'s work, made on the worker: the pipeline for `options` (the CLI's, as
-    `build.build_pose_estimator` takes them) over the meshes in `models`."""
+def build_estimate_work(models: Path, mesh_units: str, config: PipelineConfig):
+    """`bop-csv`'s work, made on the worker: the pipeline for `config` over the meshes in `models`."""
     from .build import build_pose_estimator
     from .io.meshes import MeshLibrary
     from .pipeline import estimate_work
 
-    return estimate_work(build_pose_estimator(**options), MeshLibrary(models, mesh_units))
+    return estimate_work(build_pose_estimator(config), MeshLibrary(models, mesh_units))
 
 
-def estimate_on_ray(models: Path, mesh_units: str, options: dict, workers: int | None = None, cpus: float = 1.0,
+def estimate_on_ray(models: Path, mesh_units: str, config: PipelineConfig, workers: int | None = None, cpus: float = 1.0,
                     gpus: float | None = None):
-    """The results source (for `pipeline.run_jobs`) of `bop-csv --ray` with these estimator options."""
-    options = {k: Path(v).resolve() if isinstance(v, Path) else v for k, v in options.items()}  # the workers' folder may differ
-    return on_ray(partial(build_estimate_work, Path(models).resolve(), mesh_units, options), workers, cpus, gpus,
-                  options.get("device", "auto"))
+    """The results source (for `pipeline.run_jobs`) of `bop-csv --ray` with this pipeline."""
+    resolved = {name: Path(path).resolve() for name in ("checkpoint", "coarse_checkpoint")  # the workers' folder may differ
+                if (path := getattr(config, name)) is not None}
+    return on_ray(partial(build_estimate_work, Path(models).resolve(), mesh_units, replace(config, **resolved)), workers, cpus,
+                  gpus, config.device)
 
 
 def _worker_count(ray, workers: int | None, cpus: float, gpus: float, jobs: int) -> int:
@@ -111,7 +113,7 @@ def _gpus_per_worker(ray, gpus: float | None, device: str) -> float:
     return 1.0 if device != "cpu" and ray.cluster_resources().get("GPU", 0) >= 1 else 0.0
 
 
-def on_ray(build, workers: int | None = None, cpus: float = 1.0, gpus: float | None = None, device: str = "auto"):
+def on_ray(build, workers: int | None = None, cpus: float = 1.0, gpus: float | None = None, device: str = DEFAULT_DEVICE):
     """A results source for `pipeline.run_jobs`: the jobs processed by Ray actors, each of `cpus`
     CPUs (torch threads) and `gpus` GPUs, each running the work function that `build()` makes."""
     if cpus <= 0:

@@ -15,7 +15,7 @@ same names): the CLI is options -> configuration -> build -> run. Lengths in mm,
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -55,7 +55,7 @@ class CoarseConfig:
 class GuardConfig:
     """When the loop keeps an update (selection.accept_updates)."""
 
-    min_certainty: float = 0.5  # learned flow: refuse an update whose mean certainty over the render is lower
+    min_certainty: float = 0.5  # unguarded backends (learned flow; the oracle's is 1 on the render): refuse an update whose mean certainty over the render is lower
     max_jump_depth: float = 0.2  # an update may move the centre by the diameter or this share of its distance
     robust_rounds: int = 2  # guarded backends: re-solve with weights of correspondences the pose explains
     inlier_px: float = 3.0
@@ -121,12 +121,13 @@ class RefineConfig:
 
 @dataclass(frozen=True)
 class SelectionConfig:
-    """Which refined hypothesis a detection keeps (estimate.py, selection.py)."""
+    """How the estimate pipeline refines a detection's hypotheses and keeps one (estimate.py)."""
 
     screen_iterations: int = 3  # all n hypotheses get these iterations; each detection's best the rest
     refine_in_mask: bool = True  # a detection's mask, when it has one, blanks the clutter the refiner sees
 
 
+DEFAULT_DEVICE = "auto"  # `--device` of every command: CUDA where torch sees it (device.resolve_device)
 SCORERS = ("classical", "learned")
 BACKENDS = ("genflow", "classical", "oracle")
 
@@ -139,29 +140,32 @@ class PipelineConfig:
     backend: str = "genflow"  # refine/genflow_backend.py; classical (weights-free); oracle (ground truth)
     checkpoint: Path | None = None  # GenFlow weights (None: the shipped ones)
     coarse_checkpoint: Path | None = None  # coarse-model weights for the learned scorer
-    device: str = "auto"
+    device: str = DEFAULT_DEVICE
     coarse: CoarseConfig = CoarseConfig()
     refine: RefineConfig = RefineConfig()
     selection: SelectionConfig = SelectionConfig()
+
+    def __post_init__(self):
+        """One-line errors, in the CLI's terms, for settings no stage can run with."""
+        if self.scorer not in SCORERS:
+            raise InputError(None, f"unknown scorer {self.scorer!r}: use one of {', '.join(SCORERS)}")
+        if self.backend not in BACKENDS:
+            raise InputError(None, f"unknown backend {self.backend!r}: use one of {', '.join(BACKENDS)}")
+        if self.checkpoint is not None and self.backend != "genflow":
+            raise InputError(self.checkpoint, "--checkpoint is for --backend genflow")
+        if self.coarse_checkpoint is not None and self.scorer != "learned":
+            raise InputError(self.coarse_checkpoint, "--coarse-checkpoint is for --scorer learned")
+        for name, value, least in (("--hypotheses", self.coarse.hypotheses, 1), ("--iterations", self.refine.iterations, 1),
+                                   ("--starts", self.refine.starts.count, 1), ("--coarse-search", self.coarse.search.rounds, 0)):
+            if value < least:
+                raise InputError(None, f"{name} must be {'at least 1' if least else '0 or more'}")
 
     @classmethod
     def from_options(cls, *, backend: str = backend, checkpoint=None, iterations: int = RefineConfig.iterations,
                      hypotheses: int = CoarseConfig.hypotheses, scorer: str = scorer, coarse_checkpoint=None,
                      coarse_search: int = SearchConfig.rounds, refine_in_mask: bool = SelectionConfig.refine_in_mask,
                      starts: int = StartsConfig.count, device: str = device) -> PipelineConfig:
-        """The configuration for the CLI's options (one-line errors for values out of range)."""
-        if scorer not in SCORERS:
-            raise InputError(None, f"unknown scorer {scorer!r}: use one of {', '.join(SCORERS)}")
-        if backend not in BACKENDS:
-            raise InputError(None, f"unknown backend {backend!r}: use one of {', '.join(BACKENDS)}")
-        if checkpoint is not None and backend != "genflow":
-            raise InputError(checkpoint, "--checkpoint is for --backend genflow")
-        if coarse_checkpoint is not None and scorer != "learned":
-            raise InputError(coarse_checkpoint, "--coarse-checkpoint is for --scorer learned")
-        for name, value, least in (("--hypotheses", hypotheses, 1), ("--iterations", iterations, 1),
-                                   ("--starts", starts, 1), ("--coarse-search", coarse_search, 0)):
-            if value < least:
-                raise InputError(None, f"{name} must be {'at least 1' if least else '0 or more'}")
+        """The configuration for the CLI's options (the other settings at their defaults)."""
         base = cls()
         return cls(scorer=scorer, backend=backend, checkpoint=checkpoint, coarse_checkpoint=coarse_checkpoint, device=device,
                    coarse=replace(base.coarse, hypotheses=hypotheses, search=replace(base.coarse.search, rounds=coarse_search)),

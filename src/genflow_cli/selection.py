@@ -15,10 +15,10 @@ the depth uncertainty of an initial pose (`max_jump_depth` of its distance: the 
 
 Picking among refined poses (`fit`, `best_in_groups`): the fit is the mean of the caller's cues (each
 about [0, 1]: the backend's certainty, the alignment score, the coarse scorer's score), less a prior
-against ending far from where the pose started. For a guarded backend the pick obeys its update
-rule too (`eligible_starts`): a start other than the given pose is taken only when it ends within the
-trust region of the given pose and its alignment score beats the given pose's own refinement by
-`score_margin`, so that more starts never undo the guard.
+against ending far from where the pose started. A guarded backend's poses are not picked from
+several starts (refine/starts.py): a start's result would replace the given pose, so it would have
+to pass the update's guard against it, a small step that raises the score; starts 15 degrees or
+40 mm away never did (docs/benchmarks.md, section 15), and a pick by fit alone made poses worse.
 """
 
 from __future__ import annotations
@@ -74,20 +74,3 @@ def best_in_groups(fits: np.ndarray, groups: np.ndarray, count: int) -> tuple[np
     """Per group 0 .. count-1, the index of its best fit (the first on ties) and that fit."""
     best = np.array([np.flatnonzero(groups == g)[int(np.argmax(fits[groups == g]))] for g in range(count)], np.int64)
     return best, fits[best]
-
-
-def eligible_starts(given: np.ndarray, results: np.ndarray, scores: np.ndarray, diameters: np.ndarray,
-                    guards: GuardConfig) -> np.ndarray:
-    """(P * n,) for a guarded backend, which of the n refined starts of each given pose (P, 4, 4)
-    may be picked: a start's result replaces the given pose, so it is held to the update's guard.
-    Start 0 (the pose's own refinement, guarded step by step) always; another start only when its
-    result lies within the trust region of the given pose and beats start 0's alignment score by
-    the margin."""
-    n = len(results) // len(given)
-    per_pose = scores.reshape(-1, n)
-    better = per_pose > per_pose[:, :1] + guards.score_margin
-    near = np.array([within_trust_region(g, r, d, guards)
-                     for g, r, d in zip(np.repeat(given, n, 0), results, diameters)]).reshape(-1, n)
-    eligible = better & near
-    eligible[:, 0] = True
-    return eligible.ravel()

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..config import CoarseConfig
 from ..geometry.camera import crop_around_box
-from ..geometry.poses import extreme_points
+from ..geometry.poses import extreme_points, pose_matrix
 from ..io.meshes import ObjectModel, PerModel
 from ..render import get_renderer
 from ..stages import CoarseView, Hypotheses, Renders, Scorer
@@ -29,6 +29,7 @@ from .rotations import spacing_deg, super_fibonacci
 from .scorer import ClassicalScorer
 from .search import distinct, local_search
 from .translation import translations_from_box
+
 
 @dataclass
 class CoarseEstimator:
@@ -74,10 +75,7 @@ class CoarseEstimator:
         return self._score(view, model, poses, K_crop)
 
     def _poses(self, model: ObjectModel, rotations: np.ndarray, bbox, K) -> np.ndarray:
-        poses = np.tile(np.eye(4), (len(rotations), 1, 1))
-        poses[:, :3, :3] = rotations
-        poses[:, :3, 3] = translations_from_box(self._prepared(model)[0], rotations, bbox, K, model.diameter)
-        return poses
+        return pose_matrix(rotations, translations_from_box(self._prepared(model)[0], rotations, bbox, K, model.diameter))
 
     def _score(self, view: CoarseView, model: ObjectModel, poses: np.ndarray, K_crop) -> np.ndarray:
         S = self.crop_size

@@ -16,6 +16,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..errors import InputError
+from ..geometry.poses import pose_matrix
 from ..io.bop import BopDataset, GtInstance, ModelInfo, Target, targets_from_gt
 from ..io.images import image_size
 from ..io.meshes import MeshLibrary
@@ -163,12 +164,6 @@ class _PairErrors:
         return {"mssd": v[..., 0], "mspd": v[..., 1]}
 
 
-def _poses(Rs, ts) -> np.ndarray:
-    P = np.tile(np.eye(4), (len(Rs), 1, 1))
-    P[:, :3, :3], P[:, :3, 3] = Rs, ts
-    return P
-
-
 def _vsd_errors(
     renderer,
     dataset: BopDataset,
@@ -193,10 +188,10 @@ def _vsd_errors(
             depth_key, depth = (image.scene_id, image.im_id), dataset.load_depth(image.scene_id, image.im_id)
         h, w = depth.shape
         model, info = meshes.get(obj_id), infos[obj_id]
-        gt_poses = _poses([image.gts[g].R for g in gt_ids], [image.gts[g].t for g in gt_ids])
+        gt_poses = pose_matrix([image.gts[g].R for g in gt_ids], [image.gts[g].t for g in gt_ids])
         K_bop = image.K + np.array([[0, 0, BOP_RENDER_SHIFT], [0, 0, BOP_RENDER_SHIFT], [0, 0, 0]])
         gt_depth = renderer.render(model, gt_poses, K_bop, w, h).depth
-        est_poses = _poses([results[i].R for i in ests], [results[i].t for i in ests])
+        est_poses = pose_matrix([results[i].R for i in ests], [results[i].t for i in ests])
         est_depth = renderer.render(model, est_poses, K_bop, w, h).depth
         for n, i in enumerate(ests):
             errors = np.ones((len(gt_ids), len(VSD_TAUS)))

@@ -26,6 +26,7 @@ log = logging.getLogger("genflow")
 
 MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf", ".stl", ".off")
 UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+DEFAULT_UNITS = "mm"  # BOP's
 MAPPING_FILE = "objects.json"
 BOP_NAME = re.compile(r"^obj_(\d+)$")
 N_SURFACE_POINTS = 2048
@@ -130,7 +131,7 @@ def diameter_of(vertices: np.ndarray) -> float:
     return float(pdist(pts).max()) if len(pts) > 1 else 0.0
 
 
-def load_mesh(path: str | Path, obj_id: int = 0, units: str = "mm",
+def load_mesh(path: str | Path, obj_id: int = 0, units: str = DEFAULT_UNITS,
               symmetries: tuple[np.ndarray, list[dict]] | None = None) -> ObjectModel:
     """Load one mesh file into an `ObjectModel` in millimetres, with its symmetries (discrete
     (S, 4, 4) transforms in mm and continuous axes, as `read_symmetries` gives them) if known."""
@@ -189,7 +190,7 @@ def load_mesh(path: str | Path, obj_id: int = 0, units: str = "mm",
 class MeshLibrary:
     """The meshes of one folder, indexed by obj_id and loaded on first use."""
 
-    def __init__(self, folder: str | Path, units: str = "mm"):
+    def __init__(self, folder: str | Path, units: str = DEFAULT_UNITS):
         self.folder = Path(folder)
         if units not in UNIT_TO_MM:
             raise InputError(None, f"unknown mesh unit {units!r}: use one of {', '.join(UNIT_TO_MM)}")

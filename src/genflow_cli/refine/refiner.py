@@ -13,10 +13,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..geometry.camera import blank_outside, crop_around_pose
-from ..geometry.flow import lift, pixel_grid, project_points
 from ..config import RefineConfig
 from ..features.alignment import EdgeField, alignment_score
+from ..geometry.camera import blank_outside, crop_around_pose
+from ..geometry.flow import lift, pixel_grid, project_points
 from ..geometry.pnp import solve_pnp
 from ..io.meshes import ObjectModel
 from ..render import get_renderer
@@ -74,14 +74,13 @@ def mean_certainty(batch: CropBatch, estimate: FlowEstimate) -> np.ndarray:
 
 class Refiner:
     """Runs `config.iterations` outer updates of a flow backend (plus depth refinement when given
-    depth and a `depth_refiner`). The crop is the size the backend asks for (a network's training
-    crop), else the config's."""
+    depth and a `depth_refiner`), at the config's crop size."""
 
     def __init__(self, backend: FlowBackend, config: RefineConfig = RefineConfig(), depth_refiner=None):
         self.backend = backend
         self.config = config
         self.iterations = config.iterations
-        self.crop_size = getattr(backend, "crop_size", config.crop_size)
+        self.crop_size = config.crop_size
         self.depth_refiner = depth_refiner
 
     def _batch(self, image, depth, K, models, poses, gt_poses, masks=None) -> CropBatch:

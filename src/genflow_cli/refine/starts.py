@@ -7,7 +7,8 @@ of it about the camera's axes and shifts along its line of sight, all in one bat
 keeps the refined start whose render the network matches best (its mean certainty at the final pose)
 and whose edges (and, with depth, whose depth) the image confirms best (the alignment score), less a
 prior against ending far from the given pose (a start that ran off rarely found the object): the
-rule of `selection.py`, which for a guarded backend also holds every other start to its guard.
+rule of `selection.py`. A guarded backend (classical) refines the given pose alone: no other start
+would pass its guard (see `selection.py`).
 Nine starts cost nine refinements and gain on real photos; the prior, the turn's size and both cues
 together each measured better than without (docs/benchmarks.md, section 3).
 """
@@ -19,29 +20,29 @@ from scipy.spatial.transform import Rotation
 
 from ..config import StartsConfig
 from ..geometry.poses import along_line_of_sight
-from ..selection import eligible_starts, fit
+from ..selection import fit
 from ..stages import RefineResult
 from .refiner import Refiner
 
 
-def start_offsets(n: int, config: StartsConfig) -> list[tuple[np.ndarray, float]]:
-    """The first `n` (rotation vector in the camera frame, depth shift in mm) of: none, +-x, +-y,
-    +-z turns, +-depth shifts, then the same at twice the size, and so on."""
+def start_offsets(config: StartsConfig) -> list[tuple[np.ndarray, float]]:
+    """The first `config.count` (rotation vector in the camera frame, depth shift in mm) of: none,
+    +-x, +-y, +-z turns, +-depth shifts, then the same at twice the size, and so on."""
     offsets = [(np.zeros(3), 0.0)]
     scale = 1
-    while len(offsets) < n:
+    while len(offsets) < config.count:
         for axis in np.eye(3):
             offsets += [(sign * scale * np.radians(config.angle_deg) * axis, 0.0) for sign in (1, -1)]
         offsets += [(np.zeros(3), sign * scale * config.depth_mm) for sign in (1, -1)]
         scale += 1
-    return offsets[:n]
+    return offsets[: config.count]
 
 
 def start_poses(pose: np.ndarray, config: StartsConfig) -> np.ndarray:
     """(config.count, 4, 4) starts around `pose` (4, 4): turned about the object's origin, or slid
     along the line of sight through it (so that its projection stays where it was)."""
     out = []
-    for rotvec, shift in start_offsets(config.count, config):
+    for rotvec, shift in start_offsets(config):
         p = along_line_of_sight(pose, shift)
         p[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix() @ pose[:3, :3]
         out.append(p)
@@ -60,6 +61,8 @@ class MultiStartRefiner:
     def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None) -> RefineResult:
         """As `Refiner.refine`; the result of each pose is that of its best start."""
         poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
+        if self.backend.guarded:
+            return self.refiner.refine(image, K, models, poses, depth, gt_poses, iterations, masks)
         n = self.config.count
         starts = np.concatenate([start_poses(p, self.config) for p in poses])
 
@@ -70,10 +73,6 @@ class MultiStartRefiner:
         truth = None if gt_poses is None else np.repeat(gt_poses, n, 0)
         result = self.refiner.refine(image, K, models, starts, depth, truth, iterations, each(masks), final_certainty=True)
         moved = np.linalg.norm(result.poses[:, :3, 3] - np.repeat(poses[:, :3, 3], n, 0), axis=1)
-        diameters = np.array([m.diameter for m in models])
-        fits = fit([result.final_certainty, result.scores], moved / diameters, self.config.move_prior)
-        if self.backend.guarded:
-            eligible = eligible_starts(poses, result.poses, result.scores, diameters, self.refiner.config.guards)
-            fits = np.where(eligible, fits, -np.inf)
+        fits = fit([result.final_certainty, result.scores], moved / np.array([m.diameter for m in models]), self.config.move_prior)
         best = fits.reshape(-1, n).argmax(1) + n * np.arange(len(poses))
         return result.take(best)

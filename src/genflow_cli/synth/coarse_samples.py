@@ -33,6 +33,7 @@ from ..coarse.translation import translations_from_box
 from ..geometry.camera import crop_around_box, crop_around_pose
 from ..geometry.poses import extreme_points
 from ..geometry.se3 import perturb_pose, rotation_error_deg
+from ..io.meshes import PerModel
 from ..render import get_renderer
 from .samples import MAX_TRIES, SampleGenerator
 
@@ -87,7 +88,7 @@ class CoarseSampler:
     def __init__(self, generator: SampleGenerator, crop_size: int = CoarseNetConfig.input_size, hypotheses: int = HYPOTHESES,
                  box_jitter: float = BOX_JITTER):
         self.generator, self.crop_size, self.per_sample, self.box_jitter = generator, crop_size, hypotheses, box_jitter
-        self._extremes: dict[int, np.ndarray] = {}
+        self._extremes = PerModel(lambda model: extreme_points(model.vertices))
 
     def detection(self, rng: np.random.Generator) -> SyntheticDetection:
         """A detection of a target at least min_visib_fract visible (scenes drawn until one is)."""
@@ -119,9 +120,7 @@ class CoarseSampler:
     def box_translations(self, detection: SyntheticDetection, rotations: np.ndarray) -> np.ndarray:
         """(N, 3) what the coarse stage gives each rotation: the translation that fits the box."""
         model = self.generator.objects[detection.obj_index]
-        if detection.obj_index not in self._extremes:
-            self._extremes[detection.obj_index] = extreme_points(model.vertices)
-        return translations_from_box(self._extremes[detection.obj_index], rotations, detection.bbox, detection.K, model.diameter)
+        return translations_from_box(self._extremes(model), rotations, detection.bbox, detection.K, model.diameter)
 
     def hypotheses(self, detection: SyntheticDetection, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
         """(n, 4, 4) hypotheses and their (n,) labels: round(n POSITIVE_SHARE) positives first."""

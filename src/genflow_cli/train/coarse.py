@@ -16,8 +16,10 @@ import torch.nn.functional as F
 from rich.console import Console
 
 from ..coarse.network import ALL_BLOCKS, CoarseNet, CoarseNetConfig, read_checkpoint, save_checkpoint
+from ..config import DEFAULT_DEVICE
 from ..errors import InputError
 from ..features.encoder import images_to_tensor
+from ..synth.coarse_samples import HYPOTHESES
 from ..synth.world import World
 from .coarse_data import CoarseDataConfig, CoarseValidationSet, coarse_loader
 from .coarse_validation import validate_coarse
@@ -28,7 +30,7 @@ from .loop import Distributed, TrainingRun, learning_rate, train
 class CoarseTrainConfig:
     steps: int = 20000
     batch: int = 8  # detections per step and process
-    hypotheses: int = 4  # per detection, half positive
+    hypotheses: int = HYPOTHESES  # per detection, half positive
     lr: float = 3e-4
     weight_decay: float = 1e-4
     warmup: int = 200
@@ -46,7 +48,7 @@ class CoarseTrainConfig:
     max_minutes: float = 0.0  # stop, checkpointed, after this much wall time (0: none)
 
 
-def train_coarse(out: Path, config: CoarseTrainConfig, resume: bool = False, device: str = "auto",
+def train_coarse(out: Path, config: CoarseTrainConfig, resume: bool = False, device: str = DEFAULT_DEVICE,
                  console: Console | None = None, start_from: Path | None = None) -> dict:
     """Train (or resume) and return the last validation scores. `start_from`: a coarse checkpoint to
     start from instead of ImageNet, with a fresh optimizer and step 0."""

@@ -129,6 +129,8 @@ class TrainingRun:
             self.steps_before = int(state.get("steps_before", 0))
         if begin is not None:
             self.steps_before = int(begin.get("step", 0)) + int(begin.get("steps_before", 0))
+        if state is None and place.main:
+            self.log_path.unlink(missing_ok=True)  # a new run's log is its own, not appended to an earlier run's
         self.model = net
         if place.world > 1:
             self.model = torch.nn.parallel.DistributedDataParallel(

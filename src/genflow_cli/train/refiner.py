@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 from rich.console import Console
 
+from ..config import DEFAULT_DEVICE
 from ..errors import InputError
 from ..features.encoder import images_to_tensor
 from ..refine.network import PRESETS, GenFlowNet, read_checkpoint, save_checkpoint
@@ -56,7 +57,7 @@ def pose_weight(c: TrainConfig, step: int) -> float:
     return c.pose_weight * min(1.0, max(0.0, (step - c.pose_start) / max(1, c.pose_start)))
 
 
-def train_refiner(out: Path, config: TrainConfig, resume: bool = False, device: str = "auto",
+def train_refiner(out: Path, config: TrainConfig, resume: bool = False, device: str = DEFAULT_DEVICE,
                   console: Console | None = None, start_from: Path | None = None) -> dict:
     """Train (or resume) and return the last validation scores. `start_from`: a network checkpoint
     (e.g. the shipped one) to start from instead of ImageNet, with a fresh optimizer and step 0."""
