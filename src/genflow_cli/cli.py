@@ -164,7 +164,7 @@ def refine(
     backend: str = RefineBackendOpt,
     iterations: int = IterationsOpt,
     checkpoint: Optional[Path] = CheckpointOpt,
-    starts: int = typer.Option(StartsConfig.count, "--starts", help="Refine each pose from this many starts around it (the pose, 15-degree turns about the camera axes, 40 mm shifts in depth) and keep the best fitting (1 = the pose alone; each start costs a refinement)."),
+    starts: int = typer.Option(StartsConfig.count, "--starts", help="Refine each pose from this many starts around it (the pose, 15-degree turns about the camera axes, 40 mm shifts in depth) and keep the best fitting (1 = the pose alone; each start costs a refinement; --backend classical refines the pose alone)."),
     viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for a picture per image (each object: before filled, after outlined) and, for several, an index.html."),
     mesh_units: str = UnitsOpt,
     device: str = DeviceOpt,
