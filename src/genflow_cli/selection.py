@@ -6,8 +6,9 @@ Keeping an update (`accept_updates`). Any update is dropped when it `diverged`: 
 object's centre behind the camera, or a jump beyond the object's size or, for a small object, beyond
 the depth uncertainty of an initial pose (`max_jump_depth` of its distance: the paper's noise has
 50 mm std along z, more than many objects' size). Then, by the backend:
-  - learned flow rates its own matches: an update is refused when the mean certainty over the
-    render is below `min_certainty` (unless the sensor's depth chose the pose);
+  - an unguarded backend rates its own matches (learned flow; the oracle's certainty is 1 on the
+    render): an update is refused when the mean certainty over the render is below `min_certainty`
+    (unless the sensor's depth chose the pose);
   - a `guarded` backend's flow is often wrong (classical): an update is kept only when it raises the
     alignment score of its render by `score_margin`, is a small step (`within_trust_region`) and the
     pose explains the flow rigidly (`min_consistency`); a pose the depth chose must raise the score.
