@@ -233,9 +233,9 @@ def bop_csv(
     bop = BopDataset(dataset_dir.resolve() if ray else dataset_dir, split)  # the workers may not share our folder
     check_format(fmt)
     name = Path(results_filename(method, str(dataset_name or Path(dataset_dir).resolve().name), split)).with_suffix(f".{fmt}")
-    options = dict(backend=backend, iterations=iterations, checkpoint=checkpoint, hypotheses=hypotheses, scorer=scorer,
-                   coarse_checkpoint=coarse_checkpoint, refine_in_mask=refine_in_mask, coarse_search=coarse_search, device=device)
-    config = PipelineConfig.from_options(**options)  # bad options: one line here, before any worker starts
+    config = PipelineConfig.from_options(backend=backend, iterations=iterations, checkpoint=checkpoint, hypotheses=hypotheses,
+                                         scorer=scorer, coarse_checkpoint=coarse_checkpoint, refine_in_mask=refine_in_mask,
+                                         coarse_search=coarse_search, device=device)  # bad options: one line, before any worker starts
     library = MeshLibrary(bop.models_dir())
     if ray:
         from .cluster import estimate_on_ray

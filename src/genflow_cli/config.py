@@ -55,7 +55,9 @@ class CoarseConfig:
 class GuardConfig:
     """When the loop keeps an update (selection.accept_updates)."""
 
-    min_certainty: float = 0.5  # unguarded backends (learned flow; the oracle's is 1 on the render): refuse an update whose mean certainty over the render is lower
+    # unguarded backends (learned flow; the oracle's certainty is 1 on the render): refuse an update
+    # whose mean certainty over the render is lower
+    min_certainty: float = 0.5
     max_jump_depth: float = 0.2  # an update may move the centre by the diameter or this share of its distance
     robust_rounds: int = 2  # guarded backends: re-solve with weights of correspondences the pose explains
     inlier_px: float = 3.0

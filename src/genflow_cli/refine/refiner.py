@@ -79,9 +79,15 @@ class Refiner:
     def __init__(self, backend: FlowBackend, config: RefineConfig = RefineConfig(), depth_refiner=None):
         self.backend = backend
         self.config = config
-        self.iterations = config.iterations
-        self.crop_size = config.crop_size
         self.depth_refiner = depth_refiner
+
+    @property
+    def iterations(self) -> int:
+        return self.config.iterations
+
+    @property
+    def crop_size(self) -> int:
+        return self.config.crop_size
 
     def _batch(self, image, depth, K, models, poses, gt_poses, masks=None) -> CropBatch:
         crops = [crop_around_pose(m.points, p, K, self.crop_size) for m, p in zip(models, poses)]

@@ -55,8 +55,14 @@ class MultiStartRefiner:
     def __init__(self, refiner: Refiner, config: StartsConfig = StartsConfig()):
         self.refiner = refiner
         self.config = config
-        self.backend = refiner.backend
-        self.iterations = refiner.iterations
+
+    @property
+    def backend(self):
+        return self.refiner.backend
+
+    @property
+    def iterations(self) -> int:
+        return self.refiner.iterations
 
     def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None) -> RefineResult:
         """As `Refiner.refine`; the result of each pose is that of its best start."""
