@@ -24,6 +24,7 @@ from genflow_cli.geometry.se3 import perturb_pose, rotation_error_deg
 from genflow_cli.io.detections import Detection
 from genflow_cli.refine.refiner import Refiner
 from genflow_cli.render import get_renderer
+from genflow_cli.selection import best_in_groups
 from genflow_cli.stages import CoarseView, FlowEstimate, Renders
 from genflow_cli.synth.objects import procedural_object
 from genflow_cli.synth.textures import background_image
@@ -153,13 +154,15 @@ def test_estimate_from_a_detection_to_the_pose_with_depth(scene):
     assert 0 < result.score <= 0.5  # the detection's score times the pose's
 
 
-def test_multi_hypothesis_screens_all_then_refines_the_best(scene):
-    """All n hypotheses get the first S outer iterations, only the best goes on: n S + (K - S) object
-    iterations for a detection instead of n K; the one that goes on is a screened pose, and the pose
-    kept is where it ended."""
-    SCREEN_ITERATIONS = SelectionConfig.screen_iterations
+def test_multi_hypothesis_screens_all_then_culls_then_refines_the_best(scene):
+    """All n hypotheses get the first A outer iterations, each detection's best C the rest of the S
+    screening ones, only the best the rest: n A + C (S - A) + (K - S) object iterations for a
+    detection instead of n K. Each round goes on from poses the round before ended at, and the pose
+    kept is where the last ended."""
+    selection = SelectionConfig()
+    A, C, S = selection.cull_after, selection.cull_to, selection.screen_iterations
     model, pose, rgb, depth, mask = scene
-    iterations = SCREEN_ITERATIONS + 2
+    iterations = S + 2
     refiner = make_refiner(backend="classical", iterations=iterations, starts=1)
     calls, starts, results = [], [], []
     refine = refiner.refine
@@ -173,9 +176,21 @@ def test_multi_hypothesis_screens_all_then_refines_the_best(scene):
     refiner.refine = counting
     found = PoseEstimator(CoarseEstimator(config=CoarseConfig(hypotheses=6)), refiner).estimate(
         rgb, K, [Detection.from_mask(mask, 1)], _Library(model), depth)
-    assert calls == [(6, SCREEN_ITERATIONS), (1, iterations - SCREEN_ITERATIONS)]
-    assert any(np.array_equal(starts[1][0], screened) for screened in results[0].poses)
-    np.testing.assert_array_equal(found[0].pose, results[1].poses[0])
+    expected = [(6, A), (min(C, 6), S - A), (1, iterations - S)] if A < S else [(6, S), (1, iterations - S)]
+    assert calls == expected
+    for k in range(1, len(calls)):
+        assert all(any(np.array_equal(start, ended) for ended in results[k - 1].poses) for start in starts[k])
+    np.testing.assert_array_equal(found[0].pose, results[-1].poses[0])
+
+
+def test_culling_keeps_each_detections_best_fits():
+    fits = np.array([0.2, 0.9, 0.5, 0.1, 0.7, 0.7, 0.3])
+    groups = np.array([0, 0, 0, 1, 1, 1, 1])
+    best, kept = best_in_groups(fits, groups, 2, keep=2)
+    np.testing.assert_array_equal(best, [1, 2, 4, 5])  # best first; the first of a tie first
+    np.testing.assert_array_equal(kept, fits[best])
+    np.testing.assert_array_equal(best_in_groups(fits, groups, 2)[0], [1, 4])
+    np.testing.assert_array_equal(best_in_groups(fits[:2], groups[:2], 1, keep=5)[0], [1, 0])  # fewer where fewer
 
 
 class _FlatScorer:

@@ -46,6 +46,7 @@ class CoarseConfig:
     sigma_fraction: float = 0.5  # GMM std per Euler angle, as a share of the grid's spacing
     gmm: bool = True  # False: score the M grid rotations only (the paper's naive sampling)
     crop_size: int = 128  # scoring resolution (a learned scorer's own where it has one)
+    proxy_faces: int = 4000  # triangles of the stand-in the hypotheses are rendered with (coarse/proxy.py)
     search: SearchConfig = SearchConfig()
     distinct_deg: float = 30.0  # the n hypotheses for the refiner are this far apart
     seed: int = 0
@@ -125,7 +126,9 @@ class RefineConfig:
 class SelectionConfig:
     """How the estimate pipeline refines a detection's hypotheses and keeps one (estimate.py)."""
 
-    screen_iterations: int = 3  # all n hypotheses get these iterations; each detection's best the rest
+    screen_iterations: int = 3  # the hypotheses get these iterations; each detection's best the rest
+    cull_after: int = 1  # all n hypotheses get this many of the screening iterations,
+    cull_to: int = 3  # then only each detection's best `cull_to` the others (docs/benchmarks.md, section 8)
     refine_in_mask: bool = True  # a detection's mask, when it has one, blanks the clutter the refiner sees
 
 

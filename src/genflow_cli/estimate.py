@@ -1,8 +1,9 @@
 """From detections to poses, the tool's main job (paper 3.1): for every detection of an image the
 coarse stage's top n hypotheses, refined together in one batch, the best refined pose kept (n = 1:
-winner takes all). To spend the refiner's time where it counts, all n get the first
-`screen_iterations` outer iterations, and only each detection's best goes on for the rest: a few
-screening iterations already tell the good hypotheses from the bad (docs/benchmarks.md, section 2).
+winner takes all). To spend the refiner's time where it counts, refinement runs in rounds: all n
+get the first `cull_after` outer iterations, each detection's best `cull_to` the rest of the
+`screen_iterations`, and only its best goes on for the rest. A few iterations already tell the good
+hypotheses from the bad, and one tells the hopeless ones (docs/benchmarks.md, sections 2 and 8).
 
 "Best" (the fit of `selection.py`) is the mean of the coarse scorer's score in the detection's crop
 (which sees the detection's mask) and the refiner backend's mean certainty over the render in its
@@ -55,22 +56,29 @@ class PoseEstimator:
             return []
         initial = np.concatenate(starts)
         owners = np.array(owners)
-        iterations = self.refiner.iterations
-        screen = min(self.config.screen_iterations, iterations) if self.coarse.config.hypotheses > 1 else iterations
         within = masks if self.config.refine_in_mask else [None] * len(detections)
-        result = self.refiner.refine(image, K, models, initial, depth, iterations=screen, masks=[within[o] for o in owners])
-        best, _ = self._pick(image, K, detections, masks, models, owners, result, depth)
-        kept = [models[b] for b in best]
-        result = result.take(best)
-        if screen < iterations:
-            result = self.refiner.refine(image, K, kept, result.poses, depth, iterations=iterations - screen, masks=within)
-        _, scores = self._pick(image, K, detections, masks, kept, np.arange(len(best)), result, depth)
-        return [DetectionPose(det, result.poses[i], float(det.score * scores[i]), initial[b])
-                for i, (det, b) in enumerate(zip(detections, best))]
+        items = np.arange(len(models))  # the hypotheses still refined, as indices into `initial`
+        poses = initial
+        for iterations, keep in self._rounds():
+            result = self.refiner.refine(image, K, [models[i] for i in items], poses, depth, iterations=iterations,
+                                         masks=[within[owners[i]] for i in items])
+            chosen, fits = self._pick(image, K, detections, masks, [models[i] for i in items], owners[items], result, depth, keep)
+            items, poses = items[chosen], result.poses[chosen]
+        return [DetectionPose(det, poses[i], float(det.score * fits[i]), initial[items[i]]) for i, det in enumerate(detections)]
 
-    def _pick(self, image, K, detections, masks, models, owners, result, depth) -> tuple[np.ndarray, np.ndarray]:
-        """Per detection, the index of its best refined pose (among those `owners` gives it) and that
-        pose's fit."""
+    def _rounds(self) -> list[tuple[int, int]]:
+        """(iterations, hypotheses each detection keeps after them) per round of refinement: all n
+        hypotheses for `cull_after` iterations, each detection's best `cull_to` for the rest of the
+        screening, its best one for the rest of the iterations."""
+        total = self.refiner.iterations
+        screen = min(self.config.screen_iterations, total) if self.coarse.config.hypotheses > 1 else total
+        cull = min(self.config.cull_after, screen)
+        rounds = [(cull, self.config.cull_to if cull < screen else 1), (screen - cull, 1), (total - screen, 1)]
+        return [r for r in rounds if r[0] > 0]
+
+    def _pick(self, image, K, detections, masks, models, owners, result, depth, keep: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """Per detection, the indices of its `keep` best refined poses (among those `owners` gives it),
+        detections in order, and those poses' fits."""
         fits = np.empty(len(owners))
         for i, det in enumerate(detections):
             mine = np.flatnonzero(owners == i)
@@ -78,4 +86,4 @@ class PoseEstimator:
             if depth is not None:
                 cues.append(np.clip(result.scores[mine], 0, 1))
             fits[mine] = fit(cues)
-        return best_in_groups(fits, owners, len(detections))
+        return best_in_groups(fits, owners, len(detections), keep)

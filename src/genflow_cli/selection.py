@@ -71,7 +71,9 @@ def fit(cues: list[np.ndarray], moved: np.ndarray | None = None, move_prior: flo
     return out if moved is None else out - move_prior * moved**2
 
 
-def best_in_groups(fits: np.ndarray, groups: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per group 0 .. count-1, the index of its best fit (the first on ties) and that fit."""
-    best = np.array([np.flatnonzero(groups == g)[int(np.argmax(fits[groups == g]))] for g in range(count)], np.int64)
+def best_in_groups(fits: np.ndarray, groups: np.ndarray, count: int, keep: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Per group 0 .. count-1, the indices of its `keep` best fits (best first, the first on ties;
+    fewer where the group has fewer), groups in order, and those fits."""
+    best = np.concatenate([np.flatnonzero(groups == g)[np.argsort(-fits[groups == g], kind="stable")[:keep]]
+                           for g in range(count)]).astype(np.int64)
     return best, fits[best]

@@ -40,7 +40,7 @@ class CoarseEstimator:
         self.crop_size = getattr(self.scorer, "crop_size", self.config.crop_size)  # a network's: what it was trained at
         self.grid = super_fibonacci(self.config.rotations)
         self.sigma_deg = self.config.sigma_fraction * spacing_deg(self.grid)
-        self._prepared = PerModel(lambda model: (extreme_points(model.vertices), coarse_proxy(model)))  # and the render proxy
+        self._prepared = PerModel(lambda model: (extreme_points(model.vertices), coarse_proxy(model, self.config.proxy_faces)))  # and the render proxy
 
     def _view(self, image: np.ndarray, K: np.ndarray, bbox_xywh, mask: np.ndarray | None):
         crop = crop_around_box(bbox_xywh, self.crop_size)

@@ -18,10 +18,7 @@ from scipy.spatial import cKDTree
 
 from ..io.meshes import ObjectModel
 
-PROXY_FACES = 4000
-
-
-def coarse_proxy(model: ObjectModel, max_faces: int = PROXY_FACES) -> ObjectModel:
+def coarse_proxy(model: ObjectModel, max_faces: int) -> ObjectModel:
     """The model with at most `max_faces` triangles (itself when it has no more, or is textured)."""
     if len(model.faces) <= max_faces or model.is_textured:
         return model
