@@ -154,16 +154,8 @@ def test_estimate_from_a_detection_to_the_pose_with_depth(scene):
     assert 0 < result.score <= 0.5  # the detection's score times the pose's
 
 
-def test_multi_hypothesis_screens_all_then_culls_then_refines_the_best(scene):
-    """All n hypotheses get the first A outer iterations, each detection's best C the rest of the S
-    screening ones, only the best the rest: n A + C (S - A) + (K - S) object iterations for a
-    detection instead of n K. Each round goes on from poses the round before ended at, and the pose
-    kept is where the last ended."""
-    selection = SelectionConfig()
-    A, C, S = selection.cull_after, selection.cull_to, selection.screen_iterations
-    model, pose, rgb, depth, mask = scene
-    iterations = S + 2
-    refiner = make_refiner(backend="classical", iterations=iterations, starts=1)
+def _counted(refiner):
+    """`refiner`, its refine calls recorded: (items, iterations), the poses given, the results."""
     calls, starts, results = [], [], []
     refine = refiner.refine
 
@@ -174,6 +166,19 @@ def test_multi_hypothesis_screens_all_then_culls_then_refines_the_best(scene):
         return results[-1]
 
     refiner.refine = counting
+    return refiner, calls, starts, results
+
+
+def test_multi_hypothesis_screens_all_then_culls_then_refines_the_best(scene):
+    """All n hypotheses get the first A outer iterations, each detection's best C the rest of the S
+    screening ones, only the best the rest: n A + C (S - A) + (K - S) object iterations for a
+    detection instead of n K. Each round goes on from poses the round before ended at, and the pose
+    kept is where the last ended."""
+    selection = SelectionConfig()
+    A, C, S = selection.cull_after, selection.cull_to, selection.screen_iterations
+    model, pose, rgb, depth, mask = scene
+    iterations = S + 2
+    refiner, calls, starts, results = _counted(make_refiner(backend="classical", iterations=iterations, starts=1))
     found = PoseEstimator(CoarseEstimator(config=CoarseConfig(hypotheses=6)), refiner).estimate(
         rgb, K, [Detection.from_mask(mask, 1)], _Library(model), depth)
     expected = [(6, A), (min(C, 6), S - A), (1, iterations - S)] if A < S else [(6, S), (1, iterations - S)]
@@ -181,6 +186,13 @@ def test_multi_hypothesis_screens_all_then_culls_then_refines_the_best(scene):
     for k in range(1, len(calls)):
         assert all(any(np.array_equal(start, ended) for ended in results[k - 1].poses) for start in starts[k])
     np.testing.assert_array_equal(found[0].pose, results[-1].poses[0])
+
+
+def test_one_hypothesis_is_refined_in_one_go(scene):
+    model, pose, rgb, depth, mask = scene
+    refiner, calls, _, _ = _counted(make_refiner(backend="classical", iterations=4, starts=1))
+    PoseEstimator(CoarseEstimator(config=CoarseConfig(hypotheses=1)), refiner).estimate(rgb, K, [Detection.from_mask(mask, 1)], _Library(model))
+    assert calls == [(1, 4)]
 
 
 def test_culling_keeps_each_detections_best_fits():

@@ -71,7 +71,9 @@ class PoseEstimator:
         hypotheses for `cull_after` iterations, each detection's best `cull_to` for the rest of the
         screening, its best one for the rest of the iterations."""
         total = self.refiner.iterations
-        screen = min(self.config.screen_iterations, total) if self.coarse.config.hypotheses > 1 else total
+        if self.coarse.config.hypotheses == 1:
+            return [(total, 1)]
+        screen = min(self.config.screen_iterations, total)
         cull = min(self.config.cull_after, screen)
         rounds = [(cull, self.config.cull_to if cull < screen else 1), (screen - cull, 1), (total - screen, 1)]
         return [r for r in rounds if r[0] > 0]

@@ -1,0 +1,92 @@
+"""How much faster, and as accurate? `genflow bop-csv` with its defaults, run by a git revision (checked
+out into a temporary worktree) and by the working tree, one after the other in one run, on the same
+detections (each BOP'19 target's visible box and mask from the ground truth, as estimate_benchmark.py
+--masks makes them): per dataset and version the seconds per image (the pipeline's own, from the CSV)
+and mean(AR_MSSD, AR_MSPD), and the tree's speed-up over the revision.
+
+    .venv/bin/python benchmarks/speedup.py --base f5efb4f
+    .venv/bin/python benchmarks/speedup.py --base f5efb4f --datasets ../shared/data/lmo-dev out/heldout202 --images 5
+
+Pause other work on the machine first: two processes on two cores slow each other several times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from compare_refiners import HELDOUT, make_heldout
+from estimate_benchmark import ROOT, target_images, write_gt_detections
+from genflow_cli.eval import evaluate
+from genflow_cli.io.bop import BopDataset
+from genflow_cli.io.results import read_results
+from machine import cpu_model
+from refine_benchmark import LMO_DEV
+
+
+def bop_csv(src: Path, cwd: Path, dataset: Path, detections: Path, out: Path, extra: list[str]) -> Path:
+    """Run the version at `src` on the detections; the CSV it wrote."""
+    csv = out / "genflow_speedup-test.csv"
+    csv.unlink(missing_ok=True)
+    env = {**os.environ, "PYTHONPATH": str(src)}
+    subprocess.run([sys.executable, "-m", "genflow_cli", "-q", "bop-csv", str(dataset), "--detections", str(detections),
+                    "--out-dir", str(out), "--dataset-name", "speedup", *extra], cwd=cwd, env=env, check=True)
+    return csv
+
+
+def figures(csv: Path, dataset: BopDataset, images: int | None) -> tuple[float, float, float]:
+    """(AR_MSSD, AR_MSPD, seconds per image)."""
+    rows = read_results(csv)
+    keep = target_images(dataset, images)
+    report = evaluate(rows, dataset, [t for t in dataset.targets() if (t.scene_id, t.im_id) in keep], vsd=False)
+    per_image = {(r.scene_id, r.im_id): r.time for r in rows}
+    return report.ar_mssd, report.ar_mspd, sum(per_image.values()) / len(per_image)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--base", required=True, help="git revision to compare the working tree with")
+    parser.add_argument("--datasets", type=Path, nargs="+", default=[LMO_DEV, HELDOUT])
+    parser.add_argument("--images", type=int, default=None, help="only the first N target images of each dataset")
+    parser.add_argument("--out", type=Path, default=ROOT / "out" / "speedup")
+    parser.add_argument("bop_csv", nargs=argparse.REMAINDER, help="options for both versions' bop-csv, after --")
+    args = parser.parse_args()
+    extra = [a for a in args.bop_csv if a != "--"]
+    if HELDOUT in args.datasets and not HELDOUT.exists():
+        make_heldout(HELDOUT)
+    table = Table(title=f"genflow bop-csv {' '.join(extra)}: {args.base} against the working tree, GT boxes and masks "
+                        f"({cpu_model()}, {datetime.date.today()})")
+    for col in ("dataset", "version", "images", "AR_MSSD", "AR_MSPD", "mean", "s/image", "speed-up"):
+        table.add_column(col, justify="right")
+    with tempfile.TemporaryDirectory() as tmp:
+        base = Path(tmp) / "base"
+        subprocess.run(["git", "worktree", "add", "--detach", "-q", str(base), args.base], cwd=ROOT, check=True)
+        try:
+            for path in args.datasets:
+                dataset = BopDataset(path)
+                out = args.out / path.name
+                out.mkdir(parents=True, exist_ok=True)
+                detections = out / "gt_detections.json"
+                write_gt_detections(dataset, detections, with_masks=True, images=args.images)
+                n = len(target_images(dataset, args.images))
+                rows = []
+                for label, src, cwd in ((args.base, base / "src", base), ("working tree", ROOT / "src", ROOT)):
+                    rows.append((label, *figures(bop_csv(src, cwd, path, detections, out / label.replace(" ", "_"), extra), dataset, args.images)))
+                for label, mssd, mspd, seconds in rows:
+                    table.add_row(path.name, label, str(n), f"{mssd:.3f}", f"{mspd:.3f}", f"{(mssd + mspd) / 2:.3f}", f"{seconds:.1f}",
+                                  f"{rows[0][3] / seconds:.2f}x")
+        finally:
+            subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=ROOT, check=False)
+    Console(width=150).print(table)
+
+
+if __name__ == "__main__":
+    main()
