@@ -65,7 +65,6 @@ VARIANTS = {  # (config, scorer weights with a mask, scorer weights with a box o
     "search12-decay0.8": (CoarseConfig(search=SearchConfig(rounds=12, decay=0.8)), None),
     "proxy2000": (CoarseConfig(proxy_faces=2000), None),
     "proxy1000": (CoarseConfig(proxy_faces=1000), None),
-    "proxy1000-crop96": (CoarseConfig(proxy_faces=1000, crop_size=96), None),
     "samples64": (CoarseConfig(search=SearchConfig(samples=64)), None),
     "mask": (CoarseConfig(), {"mask": 1.0}),
     "mask+edges": (CoarseConfig(), {"mask": 1.0, "edges": 1.0}),
