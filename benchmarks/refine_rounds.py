@@ -68,6 +68,8 @@ def main() -> None:
     jobs = prepare_bop_jobs(dataset, detections, library)
     base = build_pose_estimator(PipelineConfig())
     coarse = CachedCoarse(base.coarse)
+    images = {(j.scene_id, j.im_id) for j in jobs}
+    targets = [t for t in dataset.targets() if (t.scene_id, t.im_id) in images]
     table = Table(title=f"refinement rounds, genflow bop-csv defaults otherwise, {args.dataset.name}: {len(jobs)} images, "
                         f"GT boxes and masks ({cpu_model()}, {datetime.date.today()})")
     for col in ("all n for", "then the best", "AR_MSSD", "AR_MSPD", "mean", "refine s/image"):
@@ -80,7 +82,7 @@ def main() -> None:
         stage.reset()
         run_jobs(jobs, library, "estimate", in_process(estimate_work(estimator, library)), csv)
         refine = sum(seconds for name, seconds in stage.seconds.items() if name.startswith("refine")) / len(jobs)
-        report = evaluate(read_results(csv), dataset, [t for t in dataset.targets() if (t.scene_id, t.im_id) in {(j.scene_id, j.im_id) for j in jobs}], vsd=False)
+        report = evaluate(read_results(csv), dataset, targets, vsd=False)
         table.add_row(str(cull_after), str(cull_to), f"{report.ar_mssd:.3f}", f"{report.ar_mspd:.3f}",
                       f"{(report.ar_mssd + report.ar_mspd) / 2:.3f}", f"{refine:.2f}")
         Console(width=140).print(table)

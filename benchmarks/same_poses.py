@@ -27,6 +27,7 @@ sys.path.insert(0, str(SRC))
 
 from genflow_cli.geometry.se3 import rotation_error_deg  # noqa: E402
 from genflow_cli.io.results import read_results  # noqa: E402
+from revision import checked_out  # noqa: E402
 
 EX = "examples/lmo"
 INPUTS = [f"{EX}/rgb", "--meshes", f"{EX}/models", "--camera", f"{EX}/camera.json"]
@@ -70,23 +71,18 @@ def main() -> None:
     parser.add_argument("--base", required=True, help="git revision to compare the working tree with")
     parser.add_argument("--commands", nargs="+", default=list(COMMANDS), choices=list(COMMANDS), metavar="NAME")
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
+    with checked_out(args.base) as base, tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        base = tmp / "base"
-        subprocess.run(["git", "worktree", "add", "--detach", "-q", str(base), args.base], cwd=ROOT, check=True)
-        try:
-            table = Table(title=f"Same poses? working tree against {args.base} (examples/lmo)")
-            for col in ("command", "max |difference|", "base: median deg / mm", "tree: median deg / mm"):
-                table.add_column(col, justify="right")
-            for name in args.commands:
-                outs = [tmp / f"{label}-{i}.csv" for i, label in enumerate(("base", "tree"))]
-                run(base / "src", base, COMMANDS[name], outs[0])
-                run(SRC, ROOT, COMMANDS[name], outs[1])
-                cells = [f"{d:.1f} / {t:.1f}" for d, t in map(errors, outs)]
-                table.add_row(name, f"{difference(*outs):.3g}", *cells)
-            Console(width=140).print(table)
-        finally:
-            subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=ROOT, check=False)
+        table = Table(title=f"Same poses? working tree against {args.base} (examples/lmo)")
+        for col in ("command", "max |difference|", "base: median deg / mm", "tree: median deg / mm"):
+            table.add_column(col, justify="right")
+        for name in args.commands:
+            outs = [tmp / f"{label}-{i}.csv" for i, label in enumerate(("base", "tree"))]
+            run(base / "src", base, COMMANDS[name], outs[0])
+            run(SRC, ROOT, COMMANDS[name], outs[1])
+            cells = [f"{d:.1f} / {t:.1f}" for d, t in map(errors, outs)]
+            table.add_row(name, f"{difference(*outs):.3g}", *cells)
+        Console(width=140).print(table)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,6 @@ import datetime
 import os
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 from rich.console import Console
@@ -30,6 +29,7 @@ from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.results import read_results
 from machine import cpu_model
 from refine_benchmark import LMO_DEV
+from revision import checked_out
 
 
 def bop_csv(src: Path, cwd: Path, dataset: Path, detections: Path, out: Path, extra: list[str]) -> Path:
@@ -66,25 +66,20 @@ def main() -> None:
                         f"({cpu_model()}, {datetime.date.today()})")
     for col in ("dataset", "version", "images", "AR_MSSD", "AR_MSPD", "mean", "s/image", "speed-up"):
         table.add_column(col, justify="right")
-    with tempfile.TemporaryDirectory() as tmp:
-        base = Path(tmp) / "base"
-        subprocess.run(["git", "worktree", "add", "--detach", "-q", str(base), args.base], cwd=ROOT, check=True)
-        try:
-            for path in args.datasets:
-                dataset = BopDataset(path)
-                out = args.out / path.name
-                out.mkdir(parents=True, exist_ok=True)
-                detections = out / "gt_detections.json"
-                write_gt_detections(dataset, detections, with_masks=True, images=args.images)
-                n = len(target_images(dataset, args.images))
-                rows = []
-                for label, src, cwd in ((args.base, base / "src", base), ("working tree", ROOT / "src", ROOT)):
-                    rows.append((label, *figures(bop_csv(src, cwd, path, detections, out / label.replace(" ", "_"), extra), dataset, args.images)))
-                for label, mssd, mspd, seconds in rows:
-                    table.add_row(path.name, label, str(n), f"{mssd:.3f}", f"{mspd:.3f}", f"{(mssd + mspd) / 2:.3f}", f"{seconds:.1f}",
-                                  f"{rows[0][3] / seconds:.2f}x")
-        finally:
-            subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=ROOT, check=False)
+    with checked_out(args.base) as base:
+        for path in args.datasets:
+            dataset = BopDataset(path)
+            out = args.out / path.name
+            out.mkdir(parents=True, exist_ok=True)
+            detections = out / "gt_detections.json"
+            write_gt_detections(dataset, detections, with_masks=True, images=args.images)
+            n = len(target_images(dataset, args.images))
+            rows = []
+            for label, src, cwd in ((args.base, base / "src", base), ("working tree", ROOT / "src", ROOT)):
+                rows.append((label, *figures(bop_csv(src, cwd, path, detections, out / label.replace(" ", "_"), extra), dataset, args.images)))
+            for label, mssd, mspd, seconds in rows:
+                table.add_row(path.name, label, str(n), f"{mssd:.3f}", f"{mspd:.3f}", f"{(mssd + mspd) / 2:.3f}", f"{seconds:.1f}",
+                              f"{rows[0][3] / seconds:.2f}x")
     Console(width=150).print(table)
 
 

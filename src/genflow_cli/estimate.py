@@ -60,9 +60,9 @@ class PoseEstimator:
         items = np.arange(len(models))  # the hypotheses still refined, as indices into `initial`
         poses = initial
         for iterations, keep in self._rounds():
-            result = self.refiner.refine(image, K, [models[i] for i in items], poses, depth, iterations=iterations,
-                                         masks=[within[owners[i]] for i in items])
-            chosen, fits = self._pick(image, K, detections, masks, [models[i] for i in items], owners[items], result, depth, keep)
+            refined = [models[i] for i in items]
+            result = self.refiner.refine(image, K, refined, poses, depth, iterations=iterations, masks=[within[owners[i]] for i in items])
+            chosen, fits = self._pick(image, K, detections, masks, refined, owners[items], result, depth, keep)
             items, poses = items[chosen], result.poses[chosen]
         return [DetectionPose(det, poses[i], float(det.score * fits[i]), initial[items[i]]) for i, det in enumerate(detections)]
 
