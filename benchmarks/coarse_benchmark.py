@@ -36,7 +36,7 @@ from rich.table import Table
 from genflow_cli.coarse.estimator import CoarseEstimator, top_distinct
 from genflow_cli.coarse.learned import LearnedScorer
 from genflow_cli.coarse.scorer import ClassicalScorer, mask_iou
-from genflow_cli.config import CoarseConfig, SearchConfig
+from genflow_cli.config import CoarseConfig, SearchConfig, TemplateConfig
 from genflow_cli.eval import evaluate
 from genflow_cli.eval.symmetries import symmetry_transformations
 from genflow_cli.geometry.se3 import rotation_error_deg
@@ -66,6 +66,14 @@ VARIANTS = {  # (config, scorer weights with a mask, scorer weights with a box o
     "proxy2000": (CoarseConfig(proxy_faces=2000), None),
     "proxy1000": (CoarseConfig(proxy_faces=1000), None),
     "samples64": (CoarseConfig(search=SearchConfig(samples=64)), None),
+    "templates": (CoarseConfig(templates=TemplateConfig(views=300)), None),
+    "templates-search4": (CoarseConfig(templates=TemplateConfig(views=300), search=SearchConfig(rounds=4, sigma_deg=8.0)), None),
+    "templates-search2": (CoarseConfig(templates=TemplateConfig(views=300), search=SearchConfig(rounds=2, sigma_deg=6.0)), None),
+    "templates-nosearch": (CoarseConfig(templates=TemplateConfig(views=300), search=PAPER), None),
+    "templates-search4-sigma15": (CoarseConfig(templates=TemplateConfig(views=300), search=SearchConfig(rounds=4, decay=0.5)), None),
+    "templates-search6": (CoarseConfig(templates=TemplateConfig(views=300), search=SearchConfig(rounds=6, sigma_deg=12.0)), None),
+    "templates-samples64": (CoarseConfig(templates=TemplateConfig(views=300), search=SearchConfig(samples=64)), None),
+    "templates-candidates48": (CoarseConfig(templates=TemplateConfig(views=300, candidates=48)), None),
     "mask": (CoarseConfig(), {"mask": 1.0}),
     "mask+edges": (CoarseConfig(), {"mask": 1.0, "edges": 1.0}),
     "mask+edges0.25": (CoarseConfig(), {"mask": 1.0, "edges": 0.25}),

@@ -292,3 +292,22 @@ def test_scene_z_buffers_objects_against_each_other(renderer, sphere):
     assert np.abs(scene.depth[agree] - depths.min(0)[agree]).max() < 0.5
     assert (scene.depth[scene.instance < 0] == 0).all() and (scene.rgb[scene.instance < 0] == 17).all()
     assert (scene.rgb[scene.instance == 1] == (255, 0, 0)).all()
+
+
+@pytest.mark.parametrize("mesh, culls", [
+    (trimesh.creation.icosphere(subdivisions=3, radius=50.0), True),  # closed, wound outward
+    (trimesh.creation.box((80.0, 50.0, 30.0)), True),
+    (trimesh.Trimesh(trimesh.creation.box((80.0, 50.0, 30.0)).vertices, trimesh.creation.box((80.0, 50.0, 30.0)).faces[:, ::-1]), False),  # inside out
+    (trimesh.Trimesh(trimesh.creation.box((80.0, 50.0, 30.0)).vertices, trimesh.creation.box((80.0, 50.0, 30.0)).faces[2:]), False),  # one side open
+    (quad(80.0), False),  # single-sided
+])
+def test_back_faces_are_skipped_only_where_nothing_changes(renderer, mesh, culls):
+    model = model_of(mesh, color=(0.3, 0.5, 0.7))
+    poses = np.stack([pose_of(rotvec, t=(20.0, -10.0, 400.0)) for rotvec in Rotation.random(12, random_state=1).as_rotvec()])
+    out = renderer.render(model, poses, K, W, H)
+    gpu = renderer._meshes(model)
+    assert gpu.cull is culls
+    with renderer.ctx:
+        rgb, depth = renderer._draw_batch(gpu, poses, np.broadcast_to(K, (12, 3, 3)), W, H, cull=False)
+    differ = (rgb != out.rgb).any(-1) | (depth != out.depth)
+    assert differ.sum() <= 0.005 * out.mask.sum()  # culled or not, what is drawn is what the whole mesh shows

@@ -2,7 +2,9 @@
 
     PipelineConfig
     ├── scorer, backend, checkpoints, device        which stages (`build.py` makes them)
-    ├── coarse: CoarseConfig ── search: SearchConfig   hypotheses (coarse/)
+    ├── coarse: CoarseConfig                        hypotheses (coarse/)
+    │   ├── templates: TemplateConfig               onboarding templates for masked detections
+    │   └── search: SearchConfig                    the local search
     ├── refine: RefineConfig                        the render-and-compare loop (refine/refiner.py)
     │   ├── guards: GuardConfig                     when an update is kept (selection.py)
     │   ├── depth: DepthConfig                      the RGB-D step (refine/depth.py)
@@ -37,6 +39,17 @@ class SearchConfig:
 
 
 @dataclass(frozen=True)
+class TemplateConfig:
+    """Onboarding templates that rank a masked detection's hypotheses without rendering (coarse/templates.py)."""
+
+    views: int = 0  # directions over the sphere (0: no templates, the paper's 2M rendered hypotheses)
+    inplane: int = 36  # turns about the optical axis per direction
+    size: int = 48  # template side, pixels; the box is sampled on as many points a side
+    candidates: int = 104  # the best templates, at least `separation_deg` apart, rendered and scored
+    separation_deg: float = 10.0
+
+
+@dataclass(frozen=True)
 class CoarseConfig:
     """Coarse hypotheses of one detection (coarse/estimator.py)."""
 
@@ -47,6 +60,7 @@ class CoarseConfig:
     gmm: bool = True  # False: score the M grid rotations only (the paper's naive sampling)
     crop_size: int = 128  # scoring resolution (a learned scorer's own where it has one)
     proxy_faces: int = 4000  # triangles of the stand-in the hypotheses are rendered with (coarse/proxy.py)
+    templates: TemplateConfig = TemplateConfig()
     search: SearchConfig = SearchConfig()
     distinct_deg: float = 30.0  # the n hypotheses for the refiner are this far apart
     seed: int = 0

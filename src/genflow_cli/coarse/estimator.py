@@ -5,6 +5,10 @@
     best distinct rotations ─► local search (search.py; beyond the paper) ─► all by score ─► the top n
     go to the refiner
 
+A detection with a mask, when the config has templates (templates.py; beyond the paper), skips the
+2M: the object's onboarding templates, matched to the mask, name the candidates that are rendered
+and scored, and the local search climbs from those.
+
 Each step's hypotheses (the M, the GMM's M, each round of the search) are rendered in one batch, in
 one crop around the detection's box, and scored in one call. The crop is the scorer's `crop_size`
 where it has one (the size the learned model was trained at), else the config's.
@@ -28,6 +32,7 @@ from .proxy import coarse_proxy
 from .rotations import spacing_deg, super_fibonacci
 from .scorer import ClassicalScorer
 from .search import distinct, local_search
+from .templates import Templates, line_of_sight
 from .translation import translations_from_box
 
 
@@ -41,6 +46,7 @@ class CoarseEstimator:
         self.grid = super_fibonacci(self.config.rotations)
         self.sigma_deg = self.config.sigma_fraction * spacing_deg(self.grid)
         self._prepared = PerModel(lambda model: (extreme_points(model.vertices), coarse_proxy(model, self.config.proxy_faces)))  # and the render proxy
+        self._templates = PerModel(lambda model: Templates.render(self._prepared(model)[1], self.config.templates))
 
     def _view(self, image: np.ndarray, K: np.ndarray, bbox_xywh, mask: np.ndarray | None):
         crop = crop_around_box(bbox_xywh, self.crop_size)
@@ -53,9 +59,12 @@ class CoarseEstimator:
         c = self.config
         rng = np.random.default_rng(c.seed)
         view, K_crop = self._view(image, K, bbox_xywh, mask)
-        poses = self._poses(model, self.grid, bbox_xywh, K)
+        if c.templates.views and mask is not None:
+            poses = self._poses(model, self._candidates(model, mask, bbox_xywh, K), bbox_xywh, K)
+        else:
+            poses = self._poses(model, self.grid, bbox_xywh, K)
         scores = self._score(view, model, poses, K_crop)
-        if c.gmm:
+        if c.gmm and not (c.templates.views and mask is not None):
             best = np.argsort(-scores, kind="stable")[: c.top_k]
             sampled = gmm_rotations(poses[best, :3, :3], c.rotations, self.sigma_deg, rng)
             more = self._poses(model, sampled, bbox_xywh, K)
@@ -73,6 +82,15 @@ class CoarseEstimator:
         """(P,) the scorer's scores of given poses (refined hypotheses) in the detection's crop."""
         view, K_crop = self._view(image, K, bbox_xywh, mask)
         return self._score(view, model, poses, K_crop)
+
+    def _candidates(self, model: ObjectModel, mask: np.ndarray, bbox_xywh, K) -> np.ndarray:
+        """(C, 3, 3) camera-frame rotations of the templates that match the mask best, distinct."""
+        c = self.config.templates
+        templates = self._templates(model)
+        with stage("coarse.templates"):
+            iou = templates.match(mask, bbox_xywh, c.size)
+            keep = distinct(templates.rotations, np.argsort(-iou, kind="stable"), c.candidates, c.separation_deg)
+        return line_of_sight(K, bbox_xywh) @ templates.rotations[keep]
 
     def _poses(self, model: ObjectModel, rotations: np.ndarray, bbox, K) -> np.ndarray:
         return pose_matrix(rotations, translations_from_box(self._prepared(model)[0], rotations, bbox, K, model.diameter))

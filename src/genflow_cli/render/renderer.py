@@ -23,6 +23,8 @@ MAX_FBO_PIXELS = 1 << 23  # a batch is drawn into tiles of one framebuffer of at
 MAX_FBO_SIZES = 8  # framebuffers kept, one per image size, the least recently used released first
 NEAR_FRACTION = 1e-3  # near plane no closer than this fraction of the far plane (depth buffer precision)
 SPHERE_MARGIN = 1.01  # bounding sphere grown by 1% so that rounding never clips the object
+CULL_PROBE_SIZE = 64  # the probe renders that decide whether a model may be drawn without its back faces
+CULL_PROBE_TOLERANCE = 0.005  # share of the silhouettes' pixels the culled probe renders may differ in (edge-on triangles)
 
 VERTEX_SHADER = """
 #version 330
@@ -268,6 +270,7 @@ class _GpuMesh:
     texture: moderngl.Texture | None
     center: np.ndarray  # (3,) mm, model frame
     radius: float
+    cull: bool | None = None  # back faces may be skipped (closed, outward-wound); None: not probed yet
 
     def vao(self, ctx: moderngl.Context, program: moderngl.Program) -> moderngl.VertexArray:
         if program.glo not in self.vaos:  # attributes a program does not use are skipped
@@ -493,15 +496,28 @@ class Renderer:
             raise ValueError(f"{len(poses)} poses but {len(Ks)} camera matrices")
         n = max(len(poses), len(Ks))
         poses, Ks = np.broadcast_to(poses, (n, 4, 4)), np.broadcast_to(Ks, (n, 3, 3))
+        with self._lock, self.ctx:
+            gpu = self._meshes(model)
+            if gpu.cull is None:
+                gpu.cull = self._culls_alike(gpu)
+            self._set_light(light)
+            rgb, depth = self._draw_batch(gpu, poses, Ks, width, height, gpu.cull)
+        return RenderOutput(rgb, depth, depth > 0)
+
+    def _draw_batch(self, gpu: _GpuMesh, poses: np.ndarray, Ks: np.ndarray, width: int, height: int,
+                    cull: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(rgb, depth) of one model under each pose and K (the context held, the light set)."""
+        n = len(poses)
         rgb = np.empty((n, height, width, 3), np.uint8)
         depth = np.empty((n, height, width), np.float32)
         tiles = self._tiles_per_fbo(width, height)
-        with self._lock, self.ctx:
-            gpu = self._meshes(model)
-            near, far = self._depth_range(gpu, poses)
-            visible = far > 0
-            projs = opengl_projection(Ks, width, height, near, np.where(visible, far, 1.0))
-            self._set_light(light)
+        near, far = self._depth_range(gpu, poses)
+        visible = far > 0
+        projs = opengl_projection(Ks, width, height, near, np.where(visible, far, 1.0))
+        # a camera inside the model's bounding sphere may look at a closed mesh from within
+        outside = np.linalg.norm(poses[:, :3, :3] @ gpu.center + poses[:, :3, 3], axis=1) > SPHERE_MARGIN * gpu.radius
+        self.ctx.cull_face = "front"  # the image's y runs down, which mirrors the winding: an outward face turns clockwise
+        try:
             for start in range(0, n, tiles):
                 stop = min(start + tiles, n)
                 fbo = self._fbo(width, height, stop - start)
@@ -510,11 +526,38 @@ class Renderer:
                 fbo.clear(viewport=viewport)
                 for i in range(start, stop):
                     if visible[i]:
+                        (self.ctx.enable if cull and outside[i] else self.ctx.disable)(moderngl.CULL_FACE)
                         self.ctx.viewport = (0, height * (i - start), width, height)
                         self._draw(gpu, poses[i], projs[i])
                 fbo.read_into(rgb[start:stop], viewport, components=3, attachment=0, alignment=1)
                 fbo.read_into(depth[start:stop], viewport, components=1, attachment=1, dtype="f4")
-        return RenderOutput(rgb, depth, depth > 0)
+        finally:
+            self.ctx.disable(moderngl.CULL_FACE)
+        return rgb, depth
+
+    def _culls_alike(self, gpu: _GpuMesh) -> bool:
+        """Whether the model looks the same without its back faces, from 14 directions around it: true
+        for a closed, outward-wound mesh, and a third to two fifths faster to draw on a CPU. An open
+        mesh, one wound inside out or one with single-sided parts shows a back face from some side."""
+        directions = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]]
+                              + [[x, y, 1] for x in (-1, 1) for y in (-1, 1)] + [[x, y, -1] for x in (-1, 1) for y in (-1, 1)], float)
+        poses = []
+        for d in directions / np.linalg.norm(directions, axis=1, keepdims=True):
+            up = np.array([0.0, 1.0, 0.0]) if abs(d[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+            x = np.cross(up, d)
+            x /= np.linalg.norm(x)
+            pose = np.eye(4)
+            pose[:3, :3] = np.stack([x, np.cross(d, x), d])
+            pose[:3, 3] = [0.0, 0.0, 3.0 * gpu.radius] - pose[:3, :3] @ gpu.center
+            poses.append(pose)
+        size = CULL_PROBE_SIZE
+        K = np.array([[1.2 * size, 0.0, (size - 1) / 2], [0.0, 1.2 * size, (size - 1) / 2], [0.0, 0.0, 1.0]])
+        poses, Ks = np.stack(poses), np.broadcast_to(K, (len(poses), 3, 3))
+        self._set_light(None)
+        rgb, depth = self._draw_batch(gpu, poses, Ks, size, size, cull=False)
+        culled_rgb, culled_depth = self._draw_batch(gpu, poses, Ks, size, size, cull=True)
+        differ = (rgb != culled_rgb).any(-1) | ((depth > 0) != (culled_depth > 0))
+        return bool(differ.sum() <= CULL_PROBE_TOLERANCE * max((depth > 0).sum(), 1))
 
     def render_each(self, models: list[ObjectModel], poses: np.ndarray, Ks: np.ndarray, size: int) -> RenderOutput:
         """Each model at its own pose (B, 4, 4) and K (B, 3, 3), S x S: several objects or hypotheses of
