@@ -159,10 +159,10 @@ def _counted(refiner):
     calls, starts, results = [], [], []
     refine = refiner.refine
 
-    def counting(image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None):
+    def counting(image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_scores=True):
         calls.append((len(models), iterations))
         starts.append(np.array(poses))
-        results.append(refine(image, K, models, poses, depth, gt_poses, iterations, masks))
+        results.append(refine(image, K, models, poses, depth, gt_poses, iterations, masks, final_scores=final_scores))
         return results[-1]
 
     refiner.refine = counting
@@ -186,6 +186,17 @@ def test_multi_hypothesis_screens_all_then_culls_then_refines_the_best(scene):
     for k in range(1, len(calls)):
         assert all(any(np.array_equal(start, ended) for ended in results[k - 1].poses) for start in starts[k])
     np.testing.assert_array_equal(found[0].pose, results[-1].poses[0])
+
+
+def test_without_depth_the_refined_poses_are_not_rendered_again_for_a_score(scene):
+    model, _, rgb, _, mask = scene
+    refiner, _, _, results = _counted(make_refiner(backend="classical", iterations=2, starts=1))
+    found = PoseEstimator(CoarseEstimator(config=CoarseConfig(hypotheses=2)), refiner).estimate(
+        rgb, K, [Detection.from_mask(mask, 1)], _Library(model))
+    assert len(found) == 1 and all(r.scores is None for r in results)  # the alignment score is a cue with depth only
+    scored = refiner.refine(rgb, K, [model], results[-1].poses[:1], iterations=1)
+    unscored = refiner.refine(rgb, K, [model], results[-1].poses[:1], iterations=1, final_scores=False)
+    assert np.allclose(scored.poses, unscored.poses) and scored.scores.shape == (1,)
 
 
 def test_one_hypothesis_is_refined_in_one_go(scene):

@@ -61,7 +61,8 @@ class PoseEstimator:
         poses = initial
         for iterations, keep in self._rounds():
             refined = [models[i] for i in items]
-            result = self.refiner.refine(image, K, refined, poses, depth, iterations=iterations, masks=[within[owners[i]] for i in items])
+            result = self.refiner.refine(image, K, refined, poses, depth, iterations=iterations, masks=[within[owners[i]] for i in items],
+                                         final_scores=depth is not None)  # the alignment score is a cue with depth only
             chosen, fits = self._pick(image, K, detections, masks, refined, owners[items], result, depth, keep)
             items, poses = items[chosen], result.poses[chosen]
         return [DetectionPose(det, poses[i], float(det.score * fits[i]), initial[items[i]]) for i, det in enumerate(detections)]

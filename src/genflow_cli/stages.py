@@ -109,7 +109,7 @@ STATUS_OK, STATUS_DIVERGED = "ok", "diverged"
 @dataclass
 class RefineResult:
     poses: np.ndarray  # (B, 4, 4)
-    scores: np.ndarray  # (B,) alignment score at the final pose, in [0, 1]
+    scores: np.ndarray | None  # (B,) alignment score at the final pose, in [0, 1] (None: not asked for)
     status: list[str]  # per object: STATUS_OK, or STATUS_DIVERGED (an update was dropped; the last good pose was kept)
     accepted: np.ndarray  # (B,) how many outer iterations changed the pose
     certainty: np.ndarray  # (B,) the backend's mean certainty over the render in its last iteration
@@ -118,7 +118,8 @@ class RefineResult:
     def take(self, idx: np.ndarray) -> RefineResult:
         """The results of the items `idx`, in that order."""
         final = None if self.final_certainty is None else self.final_certainty[idx]
-        return RefineResult(self.poses[idx], self.scores[idx], [self.status[i] for i in idx], self.accepted[idx],
+        scores = None if self.scores is None else self.scores[idx]
+        return RefineResult(self.poses[idx], scores, [self.status[i] for i in idx], self.accepted[idx],
                             self.certainty[idx], final)
 
 
@@ -131,7 +132,7 @@ class PoseRefiner(Protocol):
 
     def refine(self, image: np.ndarray, K: np.ndarray, models: list[ObjectModel], poses: np.ndarray,
                depth: np.ndarray | None = None, gt_poses: np.ndarray | None = None, iterations: int | None = None,
-               masks: list[np.ndarray | None] | None = None) -> RefineResult: ...
+               masks: list[np.ndarray | None] | None = None, final_scores: bool = True) -> RefineResult: ...
 
 
 # --- the pipeline's outputs ------------------------------------------------------------------------------

@@ -162,12 +162,14 @@ class Refiner:
         iterations: int | None = None,
         masks: list[np.ndarray | None] | None = None,
         final_certainty: bool = False,
+        final_scores: bool = True,
     ) -> RefineResult:
         """Refine the poses (B, 4, 4) of `models` in one image (RGB, optional depth in mm), for
         `iterations` outer updates (default: the refiner's own). `masks`: per item, None or the
         detection's (H, W) mask; the refiner then sees the image blanked outside it. With
         `final_certainty`, the backend also rates the final poses (one more pass, on the crops that
-        the alignment score is computed on)."""
+        the alignment score is computed on). Without `final_scores` (and `final_certainty`) the final
+        poses are not rendered again: the result's scores are None."""
         poses = np.array(poses, np.float64).reshape(-1, 4, 4)
         B = len(poses)
         status = [STATUS_OK] * B
@@ -187,6 +189,8 @@ class Refiner:
             active[idx[~keep]] = False
             poses[idx[keep]] = candidates[keep]
             accepted[idx[keep]] += 1
+        if not (final_scores or final_certainty):
+            return RefineResult(poses, None, status, accepted, certainty)
         final = self._batch(image, depth, K, models, poses, gt_poses, masks)
         with stage("refine.score"):
             fields = [EdgeField(o) for o in final.observed]

@@ -64,11 +64,13 @@ class MultiStartRefiner:
     def iterations(self) -> int:
         return self.refiner.iterations
 
-    def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None) -> RefineResult:
-        """As `Refiner.refine`; the result of each pose is that of its best start."""
+    def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None,
+               final_scores: bool = True) -> RefineResult:
+        """As `Refiner.refine`; the result of each pose is that of its best start (the starts are always
+        scored: the scores pick the best)."""
         poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
         if self.backend.guarded:
-            return self.refiner.refine(image, K, models, poses, depth, gt_poses, iterations, masks)
+            return self.refiner.refine(image, K, models, poses, depth, gt_poses, iterations, masks, final_scores=final_scores)
         n = self.config.count
         starts = np.concatenate([start_poses(p, self.config) for p in poses])
 
