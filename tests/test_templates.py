@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from genflow_cli.coarse.estimator import CoarseEstimator
 from genflow_cli.coarse.scorer import mask_iou
-from genflow_cli.coarse.templates import Templates, line_of_sight, view_rotations
+from genflow_cli.coarse.templates import TEMPLATES_ENV, Templates, line_of_sight, onboard, view_rotations
 from genflow_cli.config import CoarseConfig, SearchConfig, TemplateConfig
 from genflow_cli.geometry.camera import crop_around_box
 from genflow_cli.geometry.poses import rotation_angle_deg
@@ -97,3 +97,27 @@ def test_coarse_hypotheses_from_templates_start_near_the_truth_with_fewer_render
     assert rotation_angle_deg(hyps.poses[0], pose) < 10.0
     boxed = CoarseEstimator(config=config).hypotheses(rgb, K, model, box)  # no mask: the templates do not apply
     assert len(boxed.poses) == 2 * CoarseConfig.rotations + 2 * SearchConfig.samples
+
+
+def test_onboarding_is_cached_and_a_broken_cache_is_made_again(model, tmp_path, monkeypatch):
+    monkeypatch.setenv(TEMPLATES_ENV, str(tmp_path))
+    config = TemplateConfig(views=20, inplane=6, size=24)
+    made = onboard(model, config)
+    [cached] = list(tmp_path.glob("*.npz"))
+    loaded = onboard(model, config)
+    assert np.array_equal(loaded.masks, made.masks) and np.allclose(loaded.boxes, made.boxes)
+    assert np.allclose(loaded.rotations, made.rotations)
+    assert list(tmp_path.glob("*.npz")) == [cached]  # the same key: no second file
+    other = onboard(model, TemplateConfig(views=20, inplane=4, size=24))  # other settings, other file
+    assert len(other.masks) == 80 and len(list(tmp_path.glob("*.npz"))) == 2
+    cached.write_bytes(b"not a zip")  # a truncated or foreign file is replaced, not trusted
+    assert np.array_equal(onboard(model, config).masks, made.masks)
+    assert np.array_equal(np.unpackbits(np.load(cached)["masks"], axis=-1, count=26 * 26).reshape(-1, 26, 26), made.masks)
+
+
+def test_onboarding_works_where_the_cache_folder_cannot_be_written(model, tmp_path, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    monkeypatch.setenv(TEMPLATES_ENV, str(blocker / "templates"))  # a folder under a file: never made
+    templates = onboard(model, TemplateConfig(views=10, inplane=4, size=24))
+    assert templates.masks.shape == (40, 26, 26) and templates.masks.any()

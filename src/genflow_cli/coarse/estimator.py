@@ -32,7 +32,7 @@ from .proxy import coarse_proxy
 from .rotations import spacing_deg, super_fibonacci
 from .scorer import ClassicalScorer
 from .search import distinct, local_search
-from .templates import Templates, line_of_sight
+from .templates import line_of_sight, onboard
 from .translation import translations_from_box
 
 
@@ -46,7 +46,7 @@ class CoarseEstimator:
         self.grid = super_fibonacci(self.config.rotations)
         self.sigma_deg = self.config.sigma_fraction * spacing_deg(self.grid)
         self._prepared = PerModel(lambda model: (extreme_points(model.vertices), coarse_proxy(model, self.config.proxy_faces)))  # and the render proxy
-        self._templates = PerModel(lambda model: Templates.render(self._prepared(model)[1], self.config.templates))
+        self._templates = PerModel(lambda model: onboard(self._prepared(model)[1], self.config.templates))
 
     def _view(self, image: np.ndarray, K: np.ndarray, bbox_xywh, mask: np.ndarray | None):
         crop = crop_around_box(bbox_xywh, self.crop_size)

@@ -16,12 +16,18 @@ object stands in the image, up to scale and the turn of the line of sight:
   `grid` x `grid` sampling of the box, for all templates in a few array operations.
 
 The best templates, as poses, are then rendered and scored like any hypothesis (estimator.py), and
-the local search climbs from them.
+the local search climbs from them. `onboard` keeps each object's templates in a cache folder, keyed by
+the rendered mesh and the settings, so that a later run (or another worker) loads them.
 """
 
 from __future__ import annotations
 
+import hashlib
+import os
+import tempfile
+import zipfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -34,6 +40,8 @@ from ..render import get_renderer
 DISTANCE_DIAMETERS = 8.0  # the templates' camera distance: LM-O's objects stand 5-10 diameters away
 FILL = 0.8  # share of the template's side the object's diameter spans
 CHUNK = 2048  # templates matched per array operation (bounds the index arrays' memory)
+TEMPLATES_ENV = "GENFLOW_TEMPLATES"  # the cache folder, if not ~/.cache/genflow/templates
+FORMAT = 1  # of the cached files: a change to how templates are made must raise it
 
 
 def view_rotations(views: int, inplane: int) -> np.ndarray:
@@ -125,3 +133,40 @@ class Templates:
             inter[s:e] = (placed & observed.reshape(-1)).sum(1)
             area[s:e] = placed.sum(1)
         return inter / np.maximum(area + observed.sum() - inter, 1)
+
+
+def template_folder() -> Path:
+    configured = os.environ.get(TEMPLATES_ENV)
+    return Path(configured).expanduser() if configured else Path.home() / ".cache" / "genflow" / "templates"
+
+
+def _key(model: ObjectModel, config: TemplateConfig) -> str:
+    digest = hashlib.sha1(f"{FORMAT} {config.views} {config.inplane} {config.size}".encode())
+    for array in (model.vertices, model.faces):
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
+
+
+def onboard(model: ObjectModel, config: TemplateConfig) -> Templates:
+    """The model's templates: from the cache folder if they were made before, else rendered and saved
+    there (a folder that cannot be written only costs the next run the renders)."""
+    path = template_folder() / f"{_key(model, config)}.npz"
+    side = config.size + 2
+    try:
+        with np.load(path) as cached:
+            masks = np.unpackbits(cached["masks"], axis=-1, count=side * side).astype(bool)
+            return Templates(view_rotations(config.views, config.inplane), masks.reshape(-1, side, side), cached["boxes"])
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+        pass  # not made yet, or unreadable: made again
+    templates = Templates.render(model, config)
+    partial = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".npz", delete=False) as f:
+            partial = Path(f.name)
+            np.savez(f, masks=np.packbits(templates.masks.reshape(len(templates.masks), -1), axis=-1), boxes=templates.boxes)
+        os.replace(partial, path)  # whole or not at all, whoever else writes it
+    except OSError:
+        if partial is not None:
+            partial.unlink(missing_ok=True)
+    return templates
