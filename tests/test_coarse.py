@@ -16,7 +16,7 @@ from genflow_cli.coarse.rotations import spacing_deg, super_fibonacci
 from genflow_cli.coarse.scorer import ClassicalScorer
 from genflow_cli.coarse.search import distinct, local_search
 from genflow_cli.coarse.translation import translations_from_box
-from genflow_cli.config import CoarseConfig, RefineConfig, SearchConfig, SelectionConfig
+from genflow_cli.config import CoarseConfig, RefineConfig, SearchConfig, SelectionConfig, TemplateConfig
 from genflow_cli.estimate import PoseEstimator
 from genflow_cli.geometry.camera import crop_around_box
 from genflow_cli.geometry.poses import extreme_points, rotation_angle_deg
@@ -99,7 +99,8 @@ def test_scorer_ranks_the_true_pose_above_perturbed_ones(scene):
 def test_coarse_hypotheses_hold_a_close_one_among_the_top_n(scene):
     model, pose, rgb, _, mask = scene
     det = Detection.from_mask(mask, 1)
-    hyps = CoarseEstimator(config=CoarseConfig(search=SearchConfig(rounds=0))).hypotheses(rgb, K, model, det.bbox, mask)
+    paper = CoarseConfig(templates=TemplateConfig(views=0), search=SearchConfig(rounds=0))
+    hyps = CoarseEstimator(config=paper).hypotheses(rgb, K, model, det.bbox, mask)
     assert len(hyps.poses) == 208 and np.all(np.diff(hyps.scores) <= 0)  # the paper's 2M
     errors = rotation_error_deg(hyps.poses[:10, :3, :3], np.broadcast_to(pose[:3, :3], (10, 3, 3)))
     assert errors.min() < 25.0  # within the refiner's reach (the paper's training noise is ~25 deg)

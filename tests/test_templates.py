@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from genflow_cli.coarse.estimator import CoarseEstimator
 from genflow_cli.coarse.scorer import mask_iou
 from genflow_cli.coarse.templates import TEMPLATES_ENV, Templates, line_of_sight, onboard, view_rotations
-from genflow_cli.config import CoarseConfig, SearchConfig, TemplateConfig
+from genflow_cli.config import CoarseConfig, PipelineConfig, SearchConfig, TemplateConfig
 from genflow_cli.geometry.camera import crop_around_box
 from genflow_cli.geometry.poses import rotation_angle_deg
 from genflow_cli.io.detections import Detection
@@ -121,3 +121,9 @@ def test_onboarding_works_where_the_cache_folder_cannot_be_written(model, tmp_pa
     monkeypatch.setenv(TEMPLATES_ENV, str(blocker / "templates"))  # a folder under a file: never made
     templates = onboard(model, TemplateConfig(views=10, inplane=4, size=24))
     assert templates.masks.shape == (40, 26, 26) and templates.masks.any()
+
+
+def test_no_templates_is_the_papers_coarse_stage():
+    assert PipelineConfig.from_options().coarse.templates.views > 0
+    paper = PipelineConfig.from_options(templates=False).coarse
+    assert paper.templates.views == 0 and paper.templates.inplane == TemplateConfig.inplane

@@ -44,7 +44,7 @@ def _check_image(rgb: np.ndarray, K: np.ndarray, depth: np.ndarray | None) -> tu
 class Estimator:
     """Pose estimation and refinement for one set of meshes. Keyword options are the CLI's, with its
     defaults: `backend`, `checkpoint`, `hypotheses`, `iterations`, `scorer`, `coarse_checkpoint`,
-    `coarse_search`, `refine_in_mask` (estimate) and `starts` (refine); or a whole `config`."""
+    `coarse_search`, `templates`, `refine_in_mask` (estimate) and `starts` (refine); or a whole `config`."""
 
     def __init__(self, meshes: str | Path | MeshLibrary, device: str = DEFAULT_DEVICE, *, mesh_units: str = DEFAULT_UNITS,
                  config: PipelineConfig | None = None, **options):

@@ -21,7 +21,7 @@ from rich.logging import RichHandler
 
 from . import __version__
 from .build import build_pose_estimator, make_refiner
-from .config import DEFAULT_DEVICE, CoarseConfig, PipelineConfig, RefineConfig, SearchConfig, SelectionConfig, StartsConfig
+from .config import DEFAULT_DEVICE, CoarseConfig, PipelineConfig, RefineConfig, SearchConfig, SelectionConfig, StartsConfig, TemplateConfig
 from .device import DEVICE_HELP
 from .errors import InputError, Interrupted
 from .io.bop import BopDataset
@@ -102,7 +102,8 @@ HypothesesOpt = typer.Option(CoarseConfig.hypotheses, "--hypotheses", help="Coar
 IterationsOpt = typer.Option(RefineConfig.iterations, "--iterations", help="Outer refinement iterations.")
 ScorerOpt = typer.Option(PipelineConfig.scorer, "--scorer", help="Coarse scorer of the hypotheses (and of the refined ones): classical (mask, edges, colour; weights-free) or learned (the coarse model, at its checkpoint's crop size; one ships).")
 CoarseCheckpointOpt = typer.Option(None, "--coarse-checkpoint", help="Coarse-model checkpoint for --scorer learned (default: the shipped one).")
-CoarseSearchOpt = typer.Option(SearchConfig.rounds, "--coarse-search", help="Rounds of local search around the best distinct coarse hypotheses, 96 renders each (0: the paper's 2M = 208 only).")
+CoarseSearchOpt = typer.Option(SearchConfig.rounds, "--coarse-search", help="Rounds of local search around the best distinct coarse hypotheses, 96 renders each (0: none; the hypotheses are the templates' best, or with --no-templates the paper's 2M = 208).")
+TemplatesOpt = flag(TemplateConfig.views > 0, "--templates/--no-templates", help="Rank a masked detection's rotations against templates of the object (rendered once and cached) before rendering any; --no-templates: the paper's 2M.")
 DeviceOpt = typer.Option(DEFAULT_DEVICE, "--device", help=DEVICE_HELP)
 FormatOpt = typer.Option(FORMAT, "--format", help=FORMAT_HELP)
 RefineInMaskOpt = flag(SelectionConfig.refine_in_mask, "--refine-in-mask/--refine-whole-crop", help="Where a detection has a mask, the refiner sees the image blanked outside it (default) or the whole crop.")
@@ -125,6 +126,7 @@ def estimate(
     scorer: str = ScorerOpt,
     coarse_checkpoint: Optional[Path] = CoarseCheckpointOpt,
     coarse_search: int = CoarseSearchOpt,
+    templates: bool = TemplatesOpt,
     refine_in_mask: bool = RefineInMaskOpt,
     mesh_units: str = UnitsOpt,
     device: str = DeviceOpt,
@@ -138,7 +140,7 @@ def estimate(
     check_format(fmt)
     config = PipelineConfig.from_options(backend=backend, iterations=iterations, checkpoint=checkpoint, hypotheses=hypotheses, scorer=scorer,
                                          coarse_checkpoint=coarse_checkpoint, refine_in_mask=refine_in_mask, coarse_search=coarse_search,
-                                         device=device)
+                                         templates=templates, device=device)
     estimator = build_pose_estimator(config)
     library = MeshLibrary(meshes, mesh_units)
     jobs = prepare_jobs(images, camera, detections, library, depth)
@@ -216,6 +218,7 @@ def bop_csv(
     scorer: str = ScorerOpt,
     coarse_checkpoint: Optional[Path] = CoarseCheckpointOpt,
     coarse_search: int = CoarseSearchOpt,
+    templates: bool = TemplatesOpt,
     refine_in_mask: bool = RefineInMaskOpt,
     device: str = DeviceOpt,
     ray: bool = flag(False, "--ray", help="Process the images on a Ray cluster: RAY_ADDRESS's, else a local one for the run (pip install 'genflow-cli[ray]')."),
@@ -235,7 +238,7 @@ def bop_csv(
     name = Path(results_filename(method, str(dataset_name or Path(dataset_dir).resolve().name), split)).with_suffix(f".{fmt}")
     config = PipelineConfig.from_options(backend=backend, iterations=iterations, checkpoint=checkpoint, hypotheses=hypotheses,
                                          scorer=scorer, coarse_checkpoint=coarse_checkpoint, refine_in_mask=refine_in_mask,
-                                         coarse_search=coarse_search, device=device)  # bad options: one line, before any worker starts
+                                         coarse_search=coarse_search, templates=templates, device=device)  # bad options: one line, before any worker starts
     library = MeshLibrary(bop.models_dir())
     if ray:
         from .cluster import estimate_on_ray
@@ -343,6 +346,7 @@ def track(
     checkpoint: Optional[Path] = CheckpointOpt,
     hypotheses: int = HypothesesOpt,
     coarse_search: int = CoarseSearchOpt,
+    templates: bool = TemplatesOpt,
     viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for a picture of each frame's poses."),
     video: Optional[Path] = typer.Option(None, "--video", help="An .mp4 of the frames with their poses."),
     mesh_units: str = UnitsOpt,
@@ -396,7 +400,7 @@ def track(
         for det in load_detections(detections):  # a frame's: those naming its file, else its number
             by_image.setdefault(det.image if det.image is not None else det.im_id, []).append(det)
     estimator = (build_pose_estimator(PipelineConfig.from_options(backend=backend, checkpoint=checkpoint, hypotheses=hypotheses,
-                                                                  coarse_search=coarse_search, device=device))
+                                                                  coarse_search=coarse_search, templates=templates, device=device))
                  if detections is not None else None)
     refiner = make_refiner(PipelineConfig.from_options(backend=backend, iterations=iterations, checkpoint=checkpoint, starts=1, device=device))
     tracker = Tracker(refiner, library, TrackConfig(iterations, lost_certainty), estimator)

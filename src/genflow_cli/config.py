@@ -42,7 +42,7 @@ class SearchConfig:
 class TemplateConfig:
     """Onboarding templates that rank a masked detection's hypotheses without rendering (coarse/templates.py)."""
 
-    views: int = 0  # directions over the sphere (0: no templates, the paper's 2M rendered hypotheses)
+    views: int = 300  # directions over the sphere (0: no templates, the paper's 2M rendered hypotheses)
     inplane: int = 36  # turns about the optical axis per direction
     size: int = 48  # template side, pixels; the box is sampled on as many points a side
     candidates: int = 104  # the best templates, at least `separation_deg` apart, rendered and scored
@@ -183,10 +183,12 @@ class PipelineConfig:
     def from_options(cls, *, backend: str = backend, checkpoint=None, iterations: int = RefineConfig.iterations,
                      hypotheses: int = CoarseConfig.hypotheses, scorer: str = scorer, coarse_checkpoint=None,
                      coarse_search: int = SearchConfig.rounds, refine_in_mask: bool = SelectionConfig.refine_in_mask,
-                     starts: int = StartsConfig.count, device: str = device) -> PipelineConfig:
+                     starts: int = StartsConfig.count, templates: bool = TemplateConfig.views > 0,
+                     device: str = device) -> PipelineConfig:
         """The configuration for the CLI's options (the other settings at their defaults)."""
         base = cls()
         return cls(scorer=scorer, backend=backend, checkpoint=checkpoint, coarse_checkpoint=coarse_checkpoint, device=device,
-                   coarse=replace(base.coarse, hypotheses=hypotheses, search=replace(base.coarse.search, rounds=coarse_search)),
+                   coarse=replace(base.coarse, hypotheses=hypotheses, search=replace(base.coarse.search, rounds=coarse_search),
+                                  templates=base.coarse.templates if templates else replace(base.coarse.templates, views=0)),
                    refine=replace(base.refine, iterations=iterations, starts=replace(base.refine.starts, count=starts)),
                    selection=replace(base.selection, refine_in_mask=refine_in_mask))

@@ -54,17 +54,17 @@ class CoarseEstimator:
         return CoarseView(crop.apply(image), mask_crop), crop.K(K)
 
     def hypotheses(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None = None) -> Hypotheses:
-        """All hypotheses for a detection (box, optional full-image mask): 2M (M without the GMM) and
-        those of the local search."""
+        """All hypotheses for a detection (box, optional full-image mask): the templates' candidates
+        where there is a mask and the config has templates, else 2M (M without the GMM); and those
+        of the local search."""
         c = self.config
         rng = np.random.default_rng(c.seed)
         view, K_crop = self._view(image, K, bbox_xywh, mask)
-        if c.templates.views and mask is not None:
-            poses = self._poses(model, self._candidates(model, mask, bbox_xywh, K), bbox_xywh, K)
-        else:
-            poses = self._poses(model, self.grid, bbox_xywh, K)
+        templated = c.templates.views > 0 and mask is not None
+        rotations = self._candidates(model, mask, bbox_xywh, K) if templated else self.grid
+        poses = self._poses(model, rotations, bbox_xywh, K)
         scores = self._score(view, model, poses, K_crop)
-        if c.gmm and not (c.templates.views and mask is not None):
+        if c.gmm and not templated:
             best = np.argsort(-scores, kind="stable")[: c.top_k]
             sampled = gmm_rotations(poses[best, :3, :3], c.rotations, self.sigma_deg, rng)
             more = self._poses(model, sampled, bbox_xywh, K)

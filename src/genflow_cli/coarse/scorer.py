@@ -63,7 +63,7 @@ class ClassicalScorer:
             out["mask"] = mask_iou(renders.mask, view.mask)
         if weights.get("edges"):
             edges = EdgeField(view.rgb)
-            out["edges"] = np.array([edges.score(rgb, mask) for rgb, mask in zip(renders.rgb, renders.mask)])
+            out["edges"] = edges.scores(renders.rgb, renders.mask)
         if weights.get("colour"):
             out["colour"] = colour_agreement(view.rgb, renders)
         return out

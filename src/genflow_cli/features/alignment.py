@@ -45,19 +45,35 @@ class EdgeField:
             self.distance[b] = cv2.distanceTransform((~near).astype(np.uint8), cv2.DIST_L2, 3)
 
     def score(self, rendered_rgb: np.ndarray, rendered_mask: np.ndarray) -> float:
-        grey = cv2.cvtColor(rendered_rgb, cv2.COLOR_RGB2GRAY)
-        grey[~rendered_mask] = 0  # the silhouette is an edge too
-        blurred = cv2.GaussianBlur(grey, (3, 3), 0)
+        return float(self.scores(rendered_rgb[None], rendered_mask[None])[0])
+
+    def scores(self, rendered_rgb: np.ndarray, rendered_mask: np.ndarray) -> np.ndarray:
+        """(B,) scores of renders (B, S, S, 3) with their masks (B, S, S). The coarse stage scores some
+        1000 renders per detection: they are filtered as one tall image, each below a zero row that
+        keeps its neighbours' pixels out of its 3 x 3 filters."""
+        n, h, w = rendered_mask.shape
+        grey = np.zeros((n * (h + 1) + 1, w), np.uint8)  # and a zero row below the last
+        tiles = grey[:-1].reshape(n, h + 1, w)[:, 1:]
+        tiles[:] = cv2.cvtColor(rendered_rgb.reshape(n * h, w, 3), cv2.COLOR_RGB2GRAY).reshape(n, h, w)
+        tiles[~rendered_mask] = 0  # the silhouette is an edge too
+        blurred = cv2.GaussianBlur(grey, (3, 3), 0, borderType=cv2.BORDER_CONSTANT)
         ys, xs = np.nonzero(cv2.Canny(blurred, CANNY_LOW, CANNY_HIGH))
-        if len(xs) == 0:
-            return 0.0
-        # the gradient's orientation at the edge pixels alone (as _edges gives it everywhere): the
-        # coarse stage scores some 1000 renders per detection
-        gx = cv2.Sobel(blurred, cv2.CV_32F, 1, 0)[ys, xs]
-        gy = cv2.Sobel(blurred, cv2.CV_32F, 0, 1)[ys, xs]
+        item, row = np.divmod(ys, h + 1)
+        inside = (row > 0) & (item < n)
+        ys, xs, item, row = ys[inside], xs[inside], item[inside], row[inside] - 1
+        # the gradient's orientation (the Sobel filter's, as _edges gives it everywhere) at the edge pixels alone
+        flat = blurred.reshape(-1)
+
+        def at(dy: int, x: np.ndarray) -> np.ndarray:
+            return flat[(ys + dy) * w + x].astype(np.int32)
+
+        left, right = np.maximum(xs - 1, 0), np.minimum(xs + 1, w - 1)
+        gx = at(-1, right) + 2 * at(0, right) + at(1, right) - at(-1, left) - 2 * at(0, left) - at(1, left)
+        gy = at(1, left) + 2 * at(1, xs) + at(1, right) - at(-1, left) - 2 * at(-1, xs) - at(-1, right)
         bins = _orientation_bin(np.mod(np.arctan2(gy, gx), np.pi))
-        d = np.minimum(self.distance[bins, ys, xs], 10 * EDGE_SIGMA_PX)  # no edges: huge
-        return float(np.exp(-(d**2) / (2 * EDGE_SIGMA_PX**2)).mean())
+        d = np.minimum(self.distance[bins, row, xs], 10 * EDGE_SIGMA_PX)  # no edges: huge
+        total = np.bincount(item, np.exp(-(d**2) / (2 * EDGE_SIGMA_PX**2)), minlength=n)
+        return total / np.maximum(np.bincount(item, minlength=n), 1)  # no edge pixel: 0
 
 
 def depth_agreement(rendered_depth: np.ndarray, observed_depth: np.ndarray, tolerance: float = DEPTH_TOLERANCE_MM) -> float:
