@@ -112,7 +112,7 @@ def test_onboarding_is_cached_and_a_broken_cache_is_made_again(model, tmp_path, 
     assert len(other.masks) == 80 and len(list(tmp_path.glob("*.npz"))) == 2
     cached.write_bytes(b"not a zip")  # a truncated or foreign file is replaced, not trusted
     assert np.array_equal(onboard(model, config).masks, made.masks)
-    assert np.array_equal(np.unpackbits(np.load(cached)["masks"], axis=-1, count=26 * 26).reshape(-1, 26, 26), made.masks)
+    assert np.array_equal(np.load(cached)["packed"], made.packed)
 
 
 def test_onboarding_works_where_the_cache_folder_cannot_be_written(model, tmp_path, monkeypatch):

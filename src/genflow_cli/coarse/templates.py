@@ -37,11 +37,11 @@ from ..config import TemplateConfig
 from ..io.meshes import ObjectModel
 from ..render import get_renderer
 
-DISTANCE_DIAMETERS = 8.0  # the templates' camera distance: LM-O's objects stand 5-10 diameters away
+DISTANCE_DIAMETERS = 8.0  # the templates' camera distance, a tabletop one: their perspective is about a detection's
 FILL = 0.8  # share of the template's side the object's diameter spans
 CHUNK = 2048  # templates matched per array operation (bounds the index arrays' memory)
 TEMPLATES_ENV = "GENFLOW_TEMPLATES"  # the cache folder, if not ~/.cache/genflow/templates
-FORMAT = 1  # of the cached files: a change to how templates are made must raise it
+FORMAT = 2  # of the cached files: a change to how templates are made must raise it
 
 
 def view_rotations(views: int, inplane: int) -> np.ndarray:
@@ -73,13 +73,23 @@ def line_of_sight(K: np.ndarray, bbox_xywh) -> np.ndarray:
 
 @dataclass
 class Templates:
-    """One object's templates: rotations (N, 3, 3) as seen on the optical axis, silhouettes (N, S+2,
-    S+2) bool with a border of zeros, and the silhouettes' boxes (N, 4) as centre x, centre y,
-    extent x, extent y in those pixels (extents between pixel centres, as translation.py counts)."""
+    """One object's templates: rotations (N, 3, 3) as seen on the optical axis; silhouettes of side x
+    side pixels with a border of zeros, bit-packed (N, ceil(side^2 / 8)) uint8 (3.4 MB an object at the
+    defaults, 27 unpacked); the silhouettes' boxes (N, 4) as centre x, centre y, extent x, extent y in
+    those pixels (extents between pixel centres, as translation.py counts)."""
 
     rotations: np.ndarray
-    masks: np.ndarray
+    packed: np.ndarray
+    side: int
     boxes: np.ndarray
+
+    @property
+    def masks(self) -> np.ndarray:
+        """(N, side, side) bool."""
+        return self._unpack(slice(None)).reshape(-1, self.side, self.side)
+
+    def _unpack(self, rows: slice) -> np.ndarray:
+        return np.unpackbits(self.packed[rows], axis=1, count=self.side * self.side).view(bool)
 
     @classmethod
     def render(cls, model: ObjectModel, config: TemplateConfig) -> Templates:
@@ -107,7 +117,8 @@ class Templates:
                 x, y, w, h = cv2.boundingRect((turned > 127).astype(np.uint8))
                 boxes[n] = x + (w - 1) / 2, y + (h - 1) / 2, max(w - 1, 1), max(h - 1, 1)
         # hi-res pixel centres to template pixels (u_S = u_hi / 2 - 1/4), +1 for the border
-        return cls(rotations, masks, np.concatenate([boxes[:, :2] / 2 + 0.75, boxes[:, 2:] / 2], 1))
+        packed = np.packbits(masks.reshape(len(masks), -1), axis=1)
+        return cls(rotations, packed, S + 2, np.concatenate([boxes[:, :2] / 2 + 0.75, boxes[:, 2:] / 2], 1))
 
     def match(self, mask: np.ndarray, bbox_xywh, grid: int) -> np.ndarray:
         """(N,) IoU of each template, fitted into the box as `translation.py` fits a projection, with the
@@ -121,15 +132,15 @@ class Templates:
         padded = np.pad(mask.astype(bool), 1)
         observed = padded[rows[:, None] + 1, cols[None, :] + 1]  # (G, G)
         scale = np.min(np.array([ex, ey]) / self.boxes[:, 2:], 1)  # image pixels per template pixel
-        last = self.masks.shape[1] - 1
+        last = self.side - 1
         t_cols = np.clip(np.rint(self.boxes[:, :1] + offsets[None] / scale[:, None]), 0, last).astype(np.int32)
         t_rows = np.clip(np.rint(self.boxes[:, 1:2] + offsets[None] / scale[:, None]), 0, last).astype(np.int32)
-        flat = self.masks.reshape(len(self.masks), -1)
-        inter, area = np.empty(len(flat)), np.empty(len(flat))
-        for s in range(0, len(flat), CHUNK):
-            e = min(s + CHUNK, len(flat))
-            index = t_rows[s:e, :, None] * (last + 1) + t_cols[s:e, None, :]
-            placed = np.take_along_axis(flat[s:e], index.reshape(e - s, -1), 1)
+        n = len(self.packed)
+        inter, area = np.empty(n), np.empty(n)
+        for s in range(0, n, CHUNK):
+            e = min(s + CHUNK, n)
+            index = t_rows[s:e, :, None] * self.side + t_cols[s:e, None, :]
+            placed = np.take_along_axis(self._unpack(slice(s, e)), index.reshape(e - s, -1), 1)
             inter[s:e] = (placed & observed.reshape(-1)).sum(1)
             area[s:e] = placed.sum(1)
         return inter / np.maximum(area + observed.sum() - inter, 1)
@@ -151,11 +162,12 @@ def onboard(model: ObjectModel, config: TemplateConfig) -> Templates:
     """The model's templates: from the cache folder if they were made before, else rendered and saved
     there (a folder that cannot be written only costs the next run the renders)."""
     path = template_folder() / f"{_key(model, config)}.npz"
-    side = config.size + 2
+    rotations = view_rotations(config.views, config.inplane)
     try:
         with np.load(path) as cached:
-            masks = np.unpackbits(cached["masks"], axis=-1, count=side * side).astype(bool)
-            return Templates(view_rotations(config.views, config.inplane), masks.reshape(-1, side, side), cached["boxes"])
+            packed, boxes = cached["packed"], cached["boxes"]
+        if packed.shape[0] == boxes.shape[0] == len(rotations):
+            return Templates(rotations, packed, config.size + 2, boxes)
     except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
         pass  # not made yet, or unreadable: made again
     templates = Templates.render(model, config)
@@ -164,7 +176,7 @@ def onboard(model: ObjectModel, config: TemplateConfig) -> Templates:
         path.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".npz", delete=False) as f:
             partial = Path(f.name)
-            np.savez(f, masks=np.packbits(templates.masks.reshape(len(templates.masks), -1), axis=-1), boxes=templates.boxes)
+            np.savez(f, packed=templates.packed, boxes=templates.boxes)
         os.replace(partial, path)  # whole or not at all, whoever else writes it
     except OSError:
         if partial is not None:

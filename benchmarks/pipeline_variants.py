@@ -1,0 +1,109 @@
+"""`genflow bop-csv`'s pipeline under other settings than the defaults, one after the other in this
+process: which trade of accuracy for time to make.
+
+On a BOP dataset (default lmo-dev) from ground-truth boxes and visible masks (estimate_benchmark.py
+--masks), with the dataset's depth where it has it (bop-csv's default), once per variant; prints per
+variant AR_MSSD, AR_MSPD, their mean, the seconds per image (all of it, and the coarse and refine
+stages'), the same images and detections for every variant.
+
+    .venv/bin/python benchmarks/pipeline_variants.py                                  # default, no-templates
+    .venv/bin/python benchmarks/pipeline_variants.py --variants default h5 samples64 --dataset out/heldout202
+
+Variants: "default" (PipelineConfig()); "no-templates" (the 2M, as before onboarding templates);
+"h5": 5 hypotheses a detection; "samples64": 64 search samples a round; "search6": 6 rounds from
+12 degrees; "candidates48": 48 templates rendered; and "+"-joined combinations ("h5+samples64").
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from estimate_benchmark import ROOT, write_gt_detections
+from genflow_cli.build import build_pose_estimator
+from genflow_cli.config import PipelineConfig
+from genflow_cli.eval import evaluate
+from genflow_cli.io.bop import BopDataset
+from genflow_cli.io.meshes import MeshLibrary
+from genflow_cli.io.results import read_results
+from genflow_cli.pipeline import estimate_work, in_process, prepare_bop_jobs, run_jobs
+from genflow_cli.timing import stage
+from machine import cpu_model
+from refine_benchmark import LMO_DEV
+
+
+def _coarse(config: PipelineConfig, **changes) -> PipelineConfig:
+    return replace(config, coarse=replace(config.coarse, **changes))
+
+
+def _search(config: PipelineConfig, **changes) -> PipelineConfig:
+    return _coarse(config, search=replace(config.coarse.search, **changes))
+
+
+def _templates(config: PipelineConfig, **changes) -> PipelineConfig:
+    return _coarse(config, templates=replace(config.coarse.templates, **changes))
+
+
+CHANGES = {  # name -> what it changes in a configuration
+    "default": lambda c: c,
+    "no-templates": lambda c: _templates(c, views=0),
+    "h5": lambda c: _coarse(c, hypotheses=5),
+    "samples64": lambda c: _search(c, samples=64),
+    "search6": lambda c: _search(c, rounds=6, sigma_deg=12.0),
+    "candidates48": lambda c: _templates(c, candidates=48),
+}
+
+
+def variant(name: str) -> PipelineConfig:
+    config = PipelineConfig()
+    for part in name.split("+"):
+        if part not in CHANGES:
+            raise SystemExit(f"unknown variant part {part!r}: use {', '.join(CHANGES)}, joined by +")
+        config = CHANGES[part](config)
+    return config
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--dataset", type=Path, default=LMO_DEV)
+    parser.add_argument("--images", type=int, default=None, help="only the first N target images")
+    parser.add_argument("--variants", nargs="+", default=["default", "no-templates"])
+    parser.add_argument("--out", type=Path, default=ROOT / "out" / "pipeline_variants")
+    args = parser.parse_args()
+    configs = {name: variant(name) for name in args.variants}
+    dataset = BopDataset(args.dataset)
+    library = MeshLibrary(dataset.models_dir())
+    out = args.out / args.dataset.name
+    out.mkdir(parents=True, exist_ok=True)
+    detections = out / "gt_detections.json"
+    write_gt_detections(dataset, detections, with_masks=True, images=args.images)
+    jobs = prepare_bop_jobs(dataset, detections, library)
+    images = {(j.scene_id, j.im_id) for j in jobs}
+    targets = [t for t in dataset.targets() if (t.scene_id, t.im_id) in images]
+    table = Table(title=f"bop-csv pipeline variants, {args.dataset.name}: {len(jobs)} images, GT boxes and masks "
+                        f"({cpu_model()}, {datetime.date.today()})")
+    for col in ("variant", "AR_MSSD", "AR_MSPD", "mean", "s/image", "coarse s/image", "refine s/image"):
+        table.add_column(col, justify="right")
+    for name, config in configs.items():
+        estimator = build_pose_estimator(config)
+        csv = out / f"{name}_bench-test.csv"
+        csv.unlink(missing_ok=True)
+        stage.reset()
+        start = time.perf_counter()
+        run_jobs(jobs, library, "estimate", in_process(estimate_work(estimator, library)), csv)
+        seconds = (time.perf_counter() - start) / len(jobs)
+        coarse, refine = (sum(s for n, s in stage.seconds.items() if n.startswith(prefix)) / len(jobs) for prefix in ("coarse", "refine"))
+        report = evaluate(read_results(csv), dataset, targets, vsd=False)
+        table.add_row(name, f"{report.ar_mssd:.3f}", f"{report.ar_mspd:.3f}", f"{(report.ar_mssd + report.ar_mspd) / 2:.3f}",
+                      f"{seconds:.1f}", f"{coarse:.1f}", f"{refine:.1f}")
+        Console(width=140).print(table)
+
+
+if __name__ == "__main__":
+    main()
