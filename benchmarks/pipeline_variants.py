@@ -10,8 +10,8 @@ stages'), the same images and detections for every variant.
     .venv/bin/python benchmarks/pipeline_variants.py --variants default h5 samples64 --dataset out/heldout202
 
 Variants: "default" (PipelineConfig()); "no-templates" (the 2M, as before onboarding templates);
-"h5": 5 hypotheses a detection; "samples64": 64 search samples a round; "search6": 6 rounds from
-12 degrees; "candidates48": 48 templates rendered; and "+"-joined combinations ("h5+samples64").
+"h5", "h3": 5 or 3 hypotheses a detection; "samples64", "samples48": search samples a round;
+"search6": 6 rounds from 12 degrees; "candidates48": 48 templates rendered; and "+"-joined combinations ("h5+samples64").
 """
 
 from __future__ import annotations
@@ -54,7 +54,9 @@ CHANGES = {  # name -> what it changes in a configuration
     "default": lambda c: c,
     "no-templates": lambda c: _templates(c, views=0),
     "h5": lambda c: _coarse(c, hypotheses=5),
+    "h3": lambda c: _coarse(c, hypotheses=3),
     "samples64": lambda c: _search(c, samples=64),
+    "samples48": lambda c: _search(c, samples=48),
     "search6": lambda c: _search(c, rounds=6, sigma_deg=12.0),
     "candidates48": lambda c: _templates(c, candidates=48),
 }

@@ -73,6 +73,9 @@ def test_the_template_nearest_the_truth_matches_the_mask_wherever_the_object_sta
     # a wrong turn direction, line of sight or fit into the box would leave the nearest template's outline off
     assert iou[nearest] > 0.8 and iou[nearest] > iou.max() - 0.05
     assert iou[nearest] > np.median(iou) + 0.1  # and the others do not all match as well
+    ranked = templates.ranked(mask, box, CONFIG.size)  # screened on a coarser grid first
+    assert sorted(ranked) == list(range(len(iou))) and iou[ranked[0]] == iou.max()
+    assert iou[ranked[:10]].min() >= np.sort(iou)[-30]  # its best are the whole grid's best, give or take
 
 
 def test_template_iou_agrees_with_the_rendered_iou(model, templates):

@@ -88,8 +88,7 @@ class CoarseEstimator:
         c = self.config.templates
         templates = self._templates(model)
         with stage("coarse.templates"):
-            iou = templates.match(mask, bbox_xywh, c.size)
-            keep = distinct(templates.rotations, np.argsort(-iou, kind="stable"), c.candidates, c.separation_deg)
+            keep = distinct(templates.rotations, templates.ranked(mask, bbox_xywh, c.size), c.candidates, c.separation_deg)
         return line_of_sight(K, bbox_xywh) @ templates.rotations[keep]
 
     def _poses(self, model: ObjectModel, rotations: np.ndarray, bbox, K) -> np.ndarray:

@@ -40,6 +40,7 @@ from ..render import get_renderer
 DISTANCE_DIAMETERS = 8.0  # the templates' camera distance, a tabletop one: their perspective is about a detection's
 FILL = 0.8  # share of the template's side the object's diameter spans
 CHUNK = 2048  # templates matched per array operation (bounds the index arrays' memory)
+SCREEN_SHARE = 0.1  # `ranked`: the share of the templates, best on a grid of half the side, matched again on the whole
 TEMPLATES_ENV = "GENFLOW_TEMPLATES"  # the cache folder, if not ~/.cache/genflow/templates
 FORMAT = 2  # of the cached files: a change to how templates are made must raise it
 
@@ -86,10 +87,7 @@ class Templates:
     @property
     def masks(self) -> np.ndarray:
         """(N, side, side) bool."""
-        return self._unpack(slice(None)).reshape(-1, self.side, self.side)
-
-    def _unpack(self, rows: slice) -> np.ndarray:
-        return np.unpackbits(self.packed[rows], axis=1, count=self.side * self.side).view(bool)
+        return np.unpackbits(self.packed, axis=1, count=self.side * self.side).view(bool).reshape(-1, self.side, self.side)
 
     @classmethod
     def render(cls, model: ObjectModel, config: TemplateConfig) -> Templates:
@@ -120,9 +118,17 @@ class Templates:
         packed = np.packbits(masks.reshape(len(masks), -1), axis=1)
         return cls(rotations, packed, S + 2, np.concatenate([boxes[:, :2] / 2 + 0.75, boxes[:, 2:] / 2], 1))
 
-    def match(self, mask: np.ndarray, bbox_xywh, grid: int) -> np.ndarray:
-        """(N,) IoU of each template, fitted into the box as `translation.py` fits a projection, with the
-        full-image mask, both sampled on a grid x grid square around the box."""
+    def ranked(self, mask: np.ndarray, bbox_xywh, grid: int) -> np.ndarray:
+        """Template indices, best first: all by their IoU on a grid of half the side (a quarter of the
+        work), then the best `SCREEN_SHARE` of them by their IoU on the whole grid."""
+        screen = np.argsort(-self.match(mask, bbox_xywh, max(grid // 2, 1)), kind="stable")
+        top = screen[: max(1, int(len(screen) * SCREEN_SHARE))]
+        return np.concatenate([top[np.argsort(-self.match(mask, bbox_xywh, grid, top), kind="stable")], screen[len(top):]])
+
+    def match(self, mask: np.ndarray, bbox_xywh, grid: int, which: np.ndarray | None = None) -> np.ndarray:
+        """(N,) IoU of each template (or of those `which` indexes), fitted into the box as
+        `translation.py` fits a projection, with the full-image mask, both sampled on a grid x grid
+        square around the box."""
         x, y, w, h = (float(v) for v in bbox_xywh)
         ex, ey = max(w - 1.0, 1.0), max(h - 1.0, 1.0)  # pixel extents, as translation.py counts them
         centre = np.array([x + ex / 2, y + ey / 2])
@@ -131,16 +137,19 @@ class Templates:
         cols = np.clip(np.rint(centre[0] + offsets).astype(int), -1, mask.shape[1])
         padded = np.pad(mask.astype(bool), 1)
         observed = padded[rows[:, None] + 1, cols[None, :] + 1]  # (G, G)
-        scale = np.min(np.array([ex, ey]) / self.boxes[:, 2:], 1)  # image pixels per template pixel
+        which = np.arange(len(self.packed)) if which is None else np.asarray(which)
+        boxes = self.boxes[which]
+        scale = np.min(np.array([ex, ey]) / boxes[:, 2:], 1)  # image pixels per template pixel
         last = self.side - 1
-        t_cols = np.clip(np.rint(self.boxes[:, :1] + offsets[None] / scale[:, None]), 0, last).astype(np.int32)
-        t_rows = np.clip(np.rint(self.boxes[:, 1:2] + offsets[None] / scale[:, None]), 0, last).astype(np.int32)
-        n = len(self.packed)
+        t_cols = np.clip(np.rint(boxes[:, :1] + offsets[None] / scale[:, None]), 0, last).astype(np.int32)
+        t_rows = np.clip(np.rint(boxes[:, 1:2] + offsets[None] / scale[:, None]), 0, last).astype(np.int32)
+        n = len(which)
         inter, area = np.empty(n), np.empty(n)
         for s in range(0, n, CHUNK):
             e = min(s + CHUNK, n)
             index = t_rows[s:e, :, None] * self.side + t_cols[s:e, None, :]
-            placed = np.take_along_axis(self._unpack(slice(s, e)), index.reshape(e - s, -1), 1)
+            unpacked = np.unpackbits(self.packed[which[s:e]], axis=1, count=self.side * self.side).view(bool)
+            placed = np.take_along_axis(unpacked, index.reshape(e - s, -1), 1)
             inter[s:e] = (placed & observed.reshape(-1)).sum(1)
             area[s:e] = placed.sum(1)
         return inter / np.maximum(area + observed.sum() - inter, 1)
