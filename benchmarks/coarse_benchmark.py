@@ -15,10 +15,10 @@ box-derived translation within 0.1 d, each alone; AR_MSSD and AR_MSPD of the top
     .venv/bin/python benchmarks/coarse_benchmark.py --masks --variants default --seed 1   # other random draws
 "default" is the estimator's defaults: for a masked detection the onboarding templates' best 104,
 rendered, then the local search (a box alone: the 2M, then the search); "2m" the 2M (GMM sampling,
-2 x 104) and the search for masked detections too, as before the templates; "gmm", "grid*" are the
-paper's sampling alone (no search), "search*", "samples64", "proxy*" the 2M with another search or
-proxy; "templates-*" the default with another search or fewer candidates; all of these use the
-default scorer. The others name the cues the scorer weighs (with the default sampling and search);
+2 x 104) and the search as it was before the templates (8 rounds of 96 from 15 degrees), for masked
+detections too; "gmm", "grid*" are the paper's sampling alone (no search), "search*", "samples64",
+"proxy*" the 2M with another search or proxy; "templates-*" the templates' candidates with that
+earlier search ("templates-8x96") or variants of it; all of these use the default scorer. The others name the cues the scorer weighs (with the default sampling and search);
 "learned" is the coarse model (`--coarse-checkpoint`, default: the shipped one) with the default
 sampling and search, "learned-gmm" the same without the search; "learned+mask" averages its
 probability with the mask's IoU ("-gmm": without the search).
@@ -55,7 +55,8 @@ LMO_DEV = ROOT.parent / "shared" / "data" / "lmo-dev"
 
 CLOSE_DEG, CLOSE_DIAMETERS = 15.0, 0.1
 PAPER = SearchConfig(rounds=0)
-TWO_M = CoarseConfig(templates=TemplateConfig(views=0))  # the 2M rendered hypotheses, then the search
+OLD_SEARCH = SearchConfig(rounds=8, samples=96, sigma_deg=15.0)  # the search before the templates (12-17 to 12-20)
+TWO_M = CoarseConfig(templates=TemplateConfig(views=0), search=OLD_SEARCH)  # the 2M rendered hypotheses, then that search
 VARIANTS = {  # (config, scorer weights with a mask, scorer weights with a box only)
     "default": (CoarseConfig(), None),
     "2m": (TWO_M, None),
@@ -64,20 +65,21 @@ VARIANTS = {  # (config, scorer weights with a mask, scorer weights with a box o
     "grid208": (replace(TWO_M, rotations=208, gmm=False, search=PAPER), None),
     "gmm-sigma0.25": (replace(TWO_M, sigma_fraction=0.25, search=PAPER), None),
     "gmm-sigma1": (replace(TWO_M, sigma_fraction=1.0, search=PAPER), None),
-    "search4": (replace(TWO_M, search=SearchConfig(rounds=4)), None),
-    "search12": (replace(TWO_M, search=SearchConfig(rounds=12)), None),
-    "search8-all-niches": (replace(TWO_M, search=SearchConfig(narrow=1.0)), None),
-    "search12-decay0.8": (replace(TWO_M, search=SearchConfig(rounds=12, decay=0.8)), None),
+    "search4": (replace(TWO_M, search=replace(OLD_SEARCH, rounds=4)), None),
+    "search12": (replace(TWO_M, search=replace(OLD_SEARCH, rounds=12)), None),
+    "search8-all-niches": (replace(TWO_M, search=replace(OLD_SEARCH, narrow=1.0)), None),
+    "search12-decay0.8": (replace(TWO_M, search=replace(OLD_SEARCH, rounds=12, decay=0.8)), None),
     "proxy2000": (replace(TWO_M, proxy_faces=2000), None),
     "proxy1000": (replace(TWO_M, proxy_faces=1000), None),
-    "samples64": (replace(TWO_M, search=SearchConfig(samples=64)), None),
-    "templates-search4": (CoarseConfig(search=SearchConfig(rounds=4, sigma_deg=8.0)), None),
-    "templates-search2": (CoarseConfig(search=SearchConfig(rounds=2, sigma_deg=6.0)), None),
+    "samples64": (replace(TWO_M, search=replace(OLD_SEARCH, samples=64)), None),
+    "templates-8x96": (CoarseConfig(search=OLD_SEARCH), None),
+    "templates-search4": (CoarseConfig(search=replace(OLD_SEARCH, rounds=4, sigma_deg=8.0)), None),
+    "templates-search2": (CoarseConfig(search=replace(OLD_SEARCH, rounds=2, sigma_deg=6.0)), None),
     "templates-nosearch": (CoarseConfig(search=PAPER), None),
-    "templates-search4-sigma15": (CoarseConfig(search=SearchConfig(rounds=4, decay=0.5)), None),
-    "templates-search6": (CoarseConfig(search=SearchConfig(rounds=6, sigma_deg=12.0)), None),
-    "templates-samples64": (CoarseConfig(search=SearchConfig(samples=64)), None),
-    "templates-candidates48": (CoarseConfig(templates=TemplateConfig(candidates=48)), None),
+    "templates-search4-sigma15": (CoarseConfig(search=replace(OLD_SEARCH, rounds=4, decay=0.5)), None),
+    "templates-search6": (CoarseConfig(search=replace(OLD_SEARCH, rounds=6, sigma_deg=12.0)), None),
+    "templates-samples64": (CoarseConfig(search=replace(OLD_SEARCH, samples=64)), None),
+    "templates-candidates48": (CoarseConfig(templates=TemplateConfig(candidates=48), search=OLD_SEARCH), None),
     "mask": (CoarseConfig(), {"mask": 1.0}),
     "mask+edges": (CoarseConfig(), {"mask": 1.0, "edges": 1.0}),
     "mask+edges0.25": (CoarseConfig(), {"mask": 1.0, "edges": 0.25}),

@@ -10,8 +10,10 @@ stages'), the same images and detections for every variant.
     .venv/bin/python benchmarks/pipeline_variants.py --variants default h5 samples64 --dataset out/heldout202
 
 Variants: "default" (PipelineConfig()); "no-templates" (the 2M, as before onboarding templates);
-"h5", "h3": 5 or 3 hypotheses a detection; "samples64", "samples48": search samples a round;
-"search6": 6 rounds from 12 degrees; "candidates48": 48 templates rendered; and "+"-joined combinations ("h5+samples64").
+"h5", "h3", "h10": hypotheses a detection; "samples64", "samples48": search samples a round;
+"search6": 6 rounds from 12 degrees; "search8x96": the search before 12-20 (8 rounds of 96 from 15
+degrees); "candidates48": 48 templates rendered; and "+"-joined combinations ("h5+samples64"): the
+code of 12-20 before the templates is "no-templates+h10+search8x96".
 """
 
 from __future__ import annotations
@@ -55,6 +57,8 @@ CHANGES = {  # name -> what it changes in a configuration
     "no-templates": lambda c: _templates(c, views=0),
     "h5": lambda c: _coarse(c, hypotheses=5),
     "h3": lambda c: _coarse(c, hypotheses=3),
+    "h10": lambda c: _coarse(c, hypotheses=10),
+    "search8x96": lambda c: _search(c, rounds=8, samples=96, sigma_deg=15.0),
     "samples64": lambda c: _search(c, samples=64),
     "samples48": lambda c: _search(c, samples=48),
     "search6": lambda c: _search(c, rounds=6, sigma_deg=12.0),

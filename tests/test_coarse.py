@@ -241,7 +241,7 @@ def test_the_refined_hypothesis_the_network_is_most_certain_of_is_kept(scene):
     model, pose, rgb, depth, mask = scene
     detection = Detection.from_mask(mask, 1)
     coarse = CoarseEstimator(_FlatScorer(), CoarseConfig(hypotheses=6))
-    starts = top_distinct(coarse.hypotheses(rgb, K, model, detection.bbox, detection.mask()), 6).poses
+    starts = coarse.best(rgb, K, model, detection.bbox, detection.mask()).poses  # what the estimate refines
     farthest = int(np.argmax(starts[:, 2, 3]))
     assert farthest != 0  # the flat scorer's first pick would be a different one
     found = PoseEstimator(coarse, Refiner(_StillBackend(), RefineConfig(iterations=4))).estimate(

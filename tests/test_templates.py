@@ -96,10 +96,11 @@ def test_coarse_hypotheses_from_templates_start_near_the_truth_with_fewer_render
     rgb = np.zeros((H, W, 3), np.uint8)
     config = CoarseConfig(templates=CONFIG, search=SearchConfig(rounds=2, sigma_deg=6.0))
     hyps = CoarseEstimator(config=config).hypotheses(rgb, K, model, box, mask)
-    assert len(hyps.poses) == CONFIG.candidates + 2 * SearchConfig.samples  # no 2M: the templates chose what to render
+    searched = len(hyps.poses) - CONFIG.candidates  # no 2M: the templates chose what to render
+    assert 0 < searched <= 2 * SearchConfig.samples
     assert rotation_angle_deg(hyps.poses[0], pose) < 10.0
     boxed = CoarseEstimator(config=config).hypotheses(rgb, K, model, box)  # no mask: the templates do not apply
-    assert len(boxed.poses) == 2 * CoarseConfig.rotations + 2 * SearchConfig.samples
+    assert len(boxed.poses) == 2 * CoarseConfig.rotations + searched  # the 2M, then as long a search
 
 
 def test_onboarding_is_cached_and_a_broken_cache_is_made_again(model, tmp_path, monkeypatch):

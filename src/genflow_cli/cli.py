@@ -102,7 +102,7 @@ HypothesesOpt = typer.Option(CoarseConfig.hypotheses, "--hypotheses", help="Coar
 IterationsOpt = typer.Option(RefineConfig.iterations, "--iterations", help="Outer refinement iterations.")
 ScorerOpt = typer.Option(PipelineConfig.scorer, "--scorer", help="Coarse scorer of the hypotheses (and of the refined ones): classical (mask, edges, colour; weights-free) or learned (the coarse model, at its checkpoint's crop size; one ships).")
 CoarseCheckpointOpt = typer.Option(None, "--coarse-checkpoint", help="Coarse-model checkpoint for --scorer learned (default: the shipped one).")
-CoarseSearchOpt = typer.Option(SearchConfig.rounds, "--coarse-search", help="Rounds of local search around the best distinct coarse hypotheses, 96 renders each (0: none; the hypotheses are the templates' best, or with --no-templates the paper's 2M = 208).")
+CoarseSearchOpt = typer.Option(SearchConfig.rounds, "--coarse-search", help=f"Rounds of local search around the best distinct coarse hypotheses, {SearchConfig.samples} renders each (0: none; the hypotheses are the templates' best, or with --no-templates the paper's 2M = 208).")
 TemplatesOpt = flag(TemplateConfig.views > 0, "--templates/--no-templates", help="Rank a masked detection's rotations against templates of the object (rendered once and cached) before rendering any; --no-templates: the paper's 2M.")
 DeviceOpt = typer.Option(DEFAULT_DEVICE, "--device", help=DEVICE_HELP)
 FormatOpt = typer.Option(FORMAT, "--format", help=FORMAT_HELP)

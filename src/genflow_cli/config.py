@@ -27,12 +27,13 @@ from .errors import InputError
 
 @dataclass(frozen=True)
 class SearchConfig:
-    """The local search after the 2M hypotheses (coarse/search.py)."""
+    """The local search after the templates' candidates or the 2M hypotheses (coarse/search.py);
+    the defaults were chosen on lmo-dev's bop-csv pipeline (docs/benchmarks.md, section 8)."""
 
-    rounds: int = 8  # 0: the paper's 2M hypotheses only
+    rounds: int = 6  # 0: no search
     niches: int = 16
-    samples: int = 96  # rotations drawn per round, over all niches
-    sigma_deg: float = 15.0  # first round's turn, per axis
+    samples: int = 64  # rotations drawn per round, over all niches
+    sigma_deg: float = 12.0  # first round's turn, per axis
     decay: float = 0.7  # sigma's factor per round
     separation_deg: float = 30.0
     narrow: float = 0.75  # share of the niches kept after each round (the best, at least 2): 16, 12, 9, 7, ...
@@ -55,7 +56,7 @@ class CoarseConfig:
 
     rotations: int = 104  # M, super-Fibonacci
     top_k: int = 16  # k, the GMM's centres
-    hypotheses: int = 10  # n, the paper's: refined per detection, the best kept (1: winner takes all)
+    hypotheses: int = 5  # n, refined per detection, the best kept (1: winner takes all); the paper's 10 add time, not AR, after the templates
     sigma_fraction: float = 0.5  # GMM std per Euler angle, as a share of the grid's spacing
     gmm: bool = True  # False: score the M grid rotations only (the paper's naive sampling)
     crop_size: int = 128  # scoring resolution (a learned scorer's own where it has one)
