@@ -7,7 +7,7 @@ detectors give. Prints AR_MSSD, AR_MSPD (and AR_VSD / AR where the images have d
 seconds per image, for each --hypotheses value asked for.
 
     .venv/bin/python benchmarks/estimate_benchmark.py --masks
-    .venv/bin/python benchmarks/estimate_benchmark.py --masks --coarse-search 0   # the paper's 2M hypotheses only
+    .venv/bin/python benchmarks/estimate_benchmark.py --masks --coarse-search 0   # no local search after the templates' (or the 2M's) candidates
     .venv/bin/python benchmarks/estimate_benchmark.py --masks --mask-margin 4   # a sloppier detector's masks
     .venv/bin/python benchmarks/estimate_benchmark.py --masks --rough-masks   # boundaries 1-3 px off, rough (SAM/CNOS-like)
     .venv/bin/python benchmarks/estimate_benchmark.py --images 8   # boxes only, the first 8 target images
@@ -30,6 +30,7 @@ from rich.console import Console
 from rich.table import Table
 
 from coarse_benchmark import LMO_DEV, detections
+from genflow_cli.config import CoarseConfig, RefineConfig, SearchConfig
 from genflow_cli.eval import evaluate
 from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.detections import Detection, write_detections
@@ -103,13 +104,13 @@ def main() -> None:
     parser.add_argument("--rough-masks", action="store_true", help="with --masks: give the masks a rough boundary, 1-3 px off (rough_mask)")
     parser.add_argument("--mask-seed", type=int, default=0, help="seed of --rough-masks")
     parser.add_argument("--images", type=int, default=None, help="only the first N target images (a quicker, noisier figure)")
-    parser.add_argument("--hypotheses", type=int, nargs="+", default=[10])
+    parser.add_argument("--hypotheses", type=int, nargs="+", default=[CoarseConfig.hypotheses])
     parser.add_argument("--backend", default="genflow")
     parser.add_argument("--checkpoint", type=Path, default=None, help="GenFlow checkpoint (default: the shipped one)")
     parser.add_argument("--scorer", default="classical", choices=["classical", "learned"])
     parser.add_argument("--coarse-checkpoint", type=Path, default=None, help="coarse model for --scorer learned")
-    parser.add_argument("--iterations", type=int, default=5)
-    parser.add_argument("--coarse-search", type=int, default=8, help="rounds of the coarse stage's local search (0: the paper's 2M)")
+    parser.add_argument("--iterations", type=int, default=RefineConfig.iterations)
+    parser.add_argument("--coarse-search", type=int, default=SearchConfig.rounds, help="rounds of the coarse stage's local search (0: none)")
     parser.add_argument("--refine-whole-crop", action="store_true", help="the refiner sees the whole crop, not the image within the mask")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "estimate_benchmark")
     args = parser.parse_args()
