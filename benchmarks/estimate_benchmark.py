@@ -30,7 +30,7 @@ from rich.console import Console
 from rich.table import Table
 
 from coarse_benchmark import LMO_DEV, detections
-from genflow_cli.config import CoarseConfig, RefineConfig, SearchConfig
+from genflow_cli.config import RefineConfig, SearchConfig
 from genflow_cli.eval import evaluate
 from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.detections import Detection, write_detections
@@ -104,7 +104,8 @@ def main() -> None:
     parser.add_argument("--rough-masks", action="store_true", help="with --masks: give the masks a rough boundary, 1-3 px off (rough_mask)")
     parser.add_argument("--mask-seed", type=int, default=0, help="seed of --rough-masks")
     parser.add_argument("--images", type=int, default=None, help="only the first N target images (a quicker, noisier figure)")
-    parser.add_argument("--hypotheses", type=int, nargs="+", default=[CoarseConfig.hypotheses])
+    parser.add_argument("--hypotheses", type=int, nargs="+", default=[None],
+                        help="n per detection, each value a run (default: bop-csv's, which differ with and without templates)")
     parser.add_argument("--backend", default="genflow")
     parser.add_argument("--checkpoint", type=Path, default=None, help="GenFlow checkpoint (default: the shipped one)")
     parser.add_argument("--scorer", default="classical", choices=["classical", "learned"])
@@ -128,13 +129,14 @@ def main() -> None:
     for col in ("hypotheses", "AR_MSSD", "AR_MSPD", "AR_VSD", "AR", "s/image"):
         table.add_column(col, justify="right")
     for hyps in args.hypotheses:
-        out_dir = args.out / f"h{hyps}{tag}{'_whole' if args.refine_whole_crop else ''}_{args.backend}_{args.scorer}_s{args.coarse_search}"
+        out_dir = args.out / f"h{hyps or 'default'}{tag}{'_whole' if args.refine_whole_crop else ''}_{args.backend}_{args.scorer}_s{args.coarse_search}"
         csv = out_dir / "genflow_bench-test.csv"
         if csv.exists():
             csv.unlink()
         cmd = [sys.executable, "-m", "genflow_cli", "bop-csv", str(args.dataset), "--detections", str(dets), "--out-dir", str(out_dir),
-               "--dataset-name", "bench", "--hypotheses", str(hyps), "--iterations", str(args.iterations), "--backend", args.backend,
+               "--dataset-name", "bench", "--iterations", str(args.iterations), "--backend", args.backend,
                "--scorer", args.scorer, "--coarse-search", str(args.coarse_search)] + (["--refine-whole-crop"] if args.refine_whole_crop else [])
+        cmd += [] if hyps is None else ["--hypotheses", str(hyps)]
         for flag, value in (("--checkpoint", args.checkpoint), ("--coarse-checkpoint", args.coarse_checkpoint)):
             cmd += [] if value is None else [flag, str(value)]
         subprocess.run(cmd, check=True)
@@ -143,7 +145,7 @@ def main() -> None:
         report = evaluate(results, dataset, [t for t in dataset.targets() if (t.scene_id, t.im_id) in keep])
         fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
         seconds = sum({(r.scene_id, r.im_id): r.time for r in results}.values()) / len({(r.scene_id, r.im_id) for r in results})
-        table.add_row(str(hyps), fmt(report.ar_mssd), fmt(report.ar_mspd), fmt(report.ar_vsd), fmt(report.ar), f"{seconds:.1f}")
+        table.add_row("default" if hyps is None else str(hyps), fmt(report.ar_mssd), fmt(report.ar_mspd), fmt(report.ar_vsd), fmt(report.ar), f"{seconds:.1f}")
         Console().print(table)
 
 

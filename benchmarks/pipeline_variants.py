@@ -52,12 +52,17 @@ def _templates(config: PipelineConfig, **changes) -> PipelineConfig:
     return _coarse(config, templates=replace(config.coarse.templates, **changes))
 
 
+def _hypotheses(config: PipelineConfig, n: int) -> PipelineConfig:
+    """n for every detection, as `--hypotheses n` sets it."""
+    return _coarse(_templates(config, hypotheses=n), hypotheses=n)
+
+
 CHANGES = {  # name -> what it changes in a configuration
     "default": lambda c: c,
     "no-templates": lambda c: _templates(c, views=0),
-    "h5": lambda c: _coarse(c, hypotheses=5),
-    "h3": lambda c: _coarse(c, hypotheses=3),
-    "h10": lambda c: _coarse(c, hypotheses=10),
+    "h5": lambda c: _hypotheses(c, 5),
+    "h3": lambda c: _hypotheses(c, 3),
+    "h10": lambda c: _hypotheses(c, 10),
     "search8x96": lambda c: _search(c, rounds=8, samples=96, sigma_deg=15.0),
     "samples64": lambda c: _search(c, samples=64),
     "samples48": lambda c: _search(c, samples=48),

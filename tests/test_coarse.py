@@ -33,6 +33,11 @@ K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
 W, H = 640, 480
 
 
+def _n_hypotheses(n: int) -> CoarseConfig:
+    """n hypotheses for every detection, masked (the templates start them) or not: `--hypotheses n`."""
+    return CoarseConfig(hypotheses=n, templates=TemplateConfig(hypotheses=n))
+
+
 class _Library:
     """The one-object mesh library the pipeline asks for models."""
 
@@ -146,7 +151,7 @@ def test_the_search_puts_a_closer_hypothesis_first(scene):
 
 def test_estimate_from_a_detection_to_the_pose_with_depth(scene):
     model, pose, rgb, depth, mask = scene
-    estimator = PoseEstimator(CoarseEstimator(config=CoarseConfig(hypotheses=10)), make_refiner(backend="classical", iterations=3, starts=1))
+    estimator = PoseEstimator(CoarseEstimator(config=_n_hypotheses(10)), make_refiner(backend="classical", iterations=3, starts=1))
     found = estimator.estimate(rgb, K, [Detection.from_mask(mask, 1, score=0.5)], _Library(model), depth)
     assert len(found) == 1
     result = found[0]
@@ -180,7 +185,7 @@ def test_multi_hypothesis_screens_all_then_culls_then_refines_the_best(scene):
     model, pose, rgb, depth, mask = scene
     iterations = S + 2
     refiner, calls, starts, results = _counted(make_refiner(backend="classical", iterations=iterations, starts=1))
-    found = PoseEstimator(CoarseEstimator(config=CoarseConfig(hypotheses=6)), refiner).estimate(
+    found = PoseEstimator(CoarseEstimator(config=_n_hypotheses(6)), refiner).estimate(
         rgb, K, [Detection.from_mask(mask, 1)], _Library(model), depth)
     expected = [(6, A), (min(C, 6), S - A), (1, iterations - S)] if A < S else [(6, S), (1, iterations - S)]
     assert calls == expected
@@ -192,7 +197,7 @@ def test_multi_hypothesis_screens_all_then_culls_then_refines_the_best(scene):
 def test_without_depth_the_refined_poses_are_not_rendered_again_for_a_score(scene):
     model, _, rgb, _, mask = scene
     refiner, _, _, results = _counted(make_refiner(backend="classical", iterations=2, starts=1))
-    found = PoseEstimator(CoarseEstimator(config=CoarseConfig(hypotheses=2)), refiner).estimate(
+    found = PoseEstimator(CoarseEstimator(config=_n_hypotheses(2)), refiner).estimate(
         rgb, K, [Detection.from_mask(mask, 1)], _Library(model))
     assert len(found) == 1 and all(r.scores is None for r in results)  # the alignment score is a cue with depth only
     scored = refiner.refine(rgb, K, [model], results[-1].poses[:1], iterations=1)
@@ -203,7 +208,7 @@ def test_without_depth_the_refined_poses_are_not_rendered_again_for_a_score(scen
 def test_one_hypothesis_is_refined_in_one_go(scene):
     model, pose, rgb, depth, mask = scene
     refiner, calls, _, _ = _counted(make_refiner(backend="classical", iterations=4, starts=1))
-    PoseEstimator(CoarseEstimator(config=CoarseConfig(hypotheses=1)), refiner).estimate(rgb, K, [Detection.from_mask(mask, 1)], _Library(model))
+    PoseEstimator(CoarseEstimator(config=_n_hypotheses(1)), refiner).estimate(rgb, K, [Detection.from_mask(mask, 1)], _Library(model))
     assert calls == [(1, 4)]
 
 
@@ -240,7 +245,7 @@ def test_the_refined_hypothesis_the_network_is_most_certain_of_is_kept(scene):
     """When the scorer cannot choose, the backend's certainty in its last iteration does."""
     model, pose, rgb, depth, mask = scene
     detection = Detection.from_mask(mask, 1)
-    coarse = CoarseEstimator(_FlatScorer(), CoarseConfig(hypotheses=6))
+    coarse = CoarseEstimator(_FlatScorer(), _n_hypotheses(6))
     starts = coarse.best(rgb, K, model, detection.bbox, detection.mask()).poses  # what the estimate refines
     farthest = int(np.argmax(starts[:, 2, 3]))
     assert farthest != 0  # the flat scorer's first pick would be a different one
@@ -267,7 +272,7 @@ class _WatchingBackend(_StillBackend):
 def test_the_refiner_sees_a_masked_detection_without_its_clutter(scene, in_mask):
     model, pose, rgb, depth, mask = scene
     backend = _WatchingBackend(mask)
-    PoseEstimator(CoarseEstimator(_FlatScorer(), CoarseConfig(hypotheses=3)), Refiner(backend, RefineConfig(iterations=2)),
+    PoseEstimator(CoarseEstimator(_FlatScorer(), _n_hypotheses(3)), Refiner(backend, RefineConfig(iterations=2)),
                   SelectionConfig(refine_in_mask=in_mask)).estimate(
         rgb, K, [Detection.from_mask(mask, 1)], _Library(model))
     assert len(backend.seen) == 3 + 3  # two iterations of three hypotheses (all screened)

@@ -3,6 +3,8 @@ detection's mask wherever the object stands in the image, and the coarse stage t
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -131,3 +133,15 @@ def test_no_templates_is_the_papers_coarse_stage():
     assert PipelineConfig.from_options().coarse.templates.views > 0
     paper = PipelineConfig.from_options(templates=False).coarse
     assert paper.templates.views == 0 and paper.templates.inplane == TemplateConfig.inplane
+
+
+def test_a_detection_the_templates_start_gets_their_hypotheses_count(model):
+    truth = Rotation.from_euler("xyz", [35, -50, 120], degrees=True).as_matrix()
+    _, mask, box = _seen(model, truth, (60.0, -40.0))
+    rgb = np.zeros((H, W, 3), np.uint8)
+    config = CoarseConfig(hypotheses=7, templates=replace(CONFIG, hypotheses=3), search=SearchConfig(rounds=1))
+    estimator = CoarseEstimator(config=config)
+    assert len(estimator.best(rgb, K, model, box, mask).poses) == 3  # from the templates: their n
+    assert len(estimator.best(rgb, K, model, box).poses) == 7  # a box alone: the 2M's
+    both = PipelineConfig.from_options(hypotheses=2).coarse  # --hypotheses sets both
+    assert both.hypotheses == both.templates.hypotheses == 2

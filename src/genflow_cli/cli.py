@@ -98,7 +98,7 @@ UnitsOpt = typer.Option(DEFAULT_UNITS, "--mesh-units", help="Unit of the mesh fi
 BackendOpt = typer.Option(PipelineConfig.backend, "--backend", help="Flow backend: genflow (the learned network; the default, it measures better on lmo-dev) or classical (weights-free).")
 RefineBackendOpt = typer.Option(PipelineConfig.backend, "--backend", help="Flow backend: genflow (the learned network; the default, it measures better on lmo-dev); classical (weights-free); oracle (ground-truth flow; benchmarks, needs --dataset).")
 CheckpointOpt = typer.Option(None, "--checkpoint", help="GenFlow checkpoint for --backend genflow (default: the shipped one).")
-HypothesesOpt = typer.Option(CoarseConfig.hypotheses, "--hypotheses", help="Coarse hypotheses refined per detection; the best refined one is kept (1 = winner takes all).")
+HypothesesOpt = typer.Option(None, "--hypotheses", help=f"Coarse hypotheses refined per detection; the best refined one is kept (1 = winner takes all). Default: {CoarseConfig.hypotheses}, {TemplateConfig.hypotheses} for a masked detection the templates start.")
 IterationsOpt = typer.Option(RefineConfig.iterations, "--iterations", help="Outer refinement iterations.")
 ScorerOpt = typer.Option(PipelineConfig.scorer, "--scorer", help="Coarse scorer of the hypotheses (and of the refined ones): classical (mask, edges, colour; weights-free) or learned (the coarse model, at its checkpoint's crop size; one ships).")
 CoarseCheckpointOpt = typer.Option(None, "--coarse-checkpoint", help="Coarse-model checkpoint for --scorer learned (default: the shipped one).")
@@ -119,7 +119,7 @@ def estimate(
     fmt: str = FormatOpt,
     depth: Optional[Path] = typer.Option(None, "--depth", help="Folder of depth PNGs (same names as the images) for RGB-D."),
     viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for a picture per image (each object: outline, box, axes, id, score) and, for several, an index.html."),
-    hypotheses: int = HypothesesOpt,
+    hypotheses: Optional[int] = HypothesesOpt,
     iterations: int = IterationsOpt,
     backend: str = BackendOpt,
     checkpoint: Optional[Path] = CheckpointOpt,
@@ -211,7 +211,7 @@ def bop_csv(
     dataset_name: Optional[str] = typer.Option(None, "--dataset-name", help="DATASET in the file name (default: the folder's name)."),
     bop24: bool = flag(False, "--bop24", help="BOP'24 mode: keep every detection's estimate."),
     depth: bool = flag(True, "--depth/--no-depth", help="Use the dataset's depth where it has it."),
-    hypotheses: int = HypothesesOpt,
+    hypotheses: Optional[int] = HypothesesOpt,
     iterations: int = IterationsOpt,
     backend: str = BackendOpt,
     checkpoint: Optional[Path] = CheckpointOpt,
@@ -344,7 +344,7 @@ def track(
     lost_certainty: float = typer.Option(LOST_CERTAINTY, "--lost-certainty", help="An object whose mean certainty over its render falls below this is lost (held, then found again)."),
     backend: str = BackendOpt,
     checkpoint: Optional[Path] = CheckpointOpt,
-    hypotheses: int = HypothesesOpt,
+    hypotheses: Optional[int] = HypothesesOpt,
     coarse_search: int = CoarseSearchOpt,
     templates: bool = TemplatesOpt,
     viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for a picture of each frame's poses."),

@@ -48,6 +48,7 @@ class TemplateConfig:
     size: int = 48  # template side, pixels; the box is sampled on as many points a side
     candidates: int = 104  # the best templates, at least `separation_deg` apart, rendered and scored
     separation_deg: float = 10.0
+    hypotheses: int = 5  # n for a detection the templates start: 10 add time, not accuracy (docs section 8)
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,7 @@ class CoarseConfig:
 
     rotations: int = 104  # M, super-Fibonacci
     top_k: int = 16  # k, the GMM's centres
-    hypotheses: int = 5  # n, refined per detection, the best kept (1: winner takes all); the paper's 10 add time, not AR, after the templates
+    hypotheses: int = 10  # n, the paper's: refined per detection from the 2M, the best kept (1: winner takes all)
     sigma_fraction: float = 0.5  # GMM std per Euler angle, as a share of the grid's spacing
     gmm: bool = True  # False: score the M grid rotations only (the paper's naive sampling)
     crop_size: int = 128  # scoring resolution (a learned scorer's own where it has one)
@@ -175,21 +176,25 @@ class PipelineConfig:
             raise InputError(self.checkpoint, "--checkpoint is for --backend genflow")
         if self.coarse_checkpoint is not None and self.scorer != "learned":
             raise InputError(self.coarse_checkpoint, "--coarse-checkpoint is for --scorer learned")
-        for name, value, least in (("--hypotheses", self.coarse.hypotheses, 1), ("--iterations", self.refine.iterations, 1),
+        for name, value, least in (("--hypotheses", min(self.coarse.hypotheses, self.coarse.templates.hypotheses), 1), ("--iterations", self.refine.iterations, 1),
                                    ("--starts", self.refine.starts.count, 1), ("--coarse-search", self.coarse.search.rounds, 0)):
             if value < least:
                 raise InputError(None, f"{name} must be {'at least 1' if least else '0 or more'}")
 
     @classmethod
     def from_options(cls, *, backend: str = backend, checkpoint=None, iterations: int = RefineConfig.iterations,
-                     hypotheses: int = CoarseConfig.hypotheses, scorer: str = scorer, coarse_checkpoint=None,
+                     hypotheses: int | None = None, scorer: str = scorer, coarse_checkpoint=None,
                      coarse_search: int = SearchConfig.rounds, refine_in_mask: bool = SelectionConfig.refine_in_mask,
                      starts: int = StartsConfig.count, templates: bool = TemplateConfig.views > 0,
                      device: str = device) -> PipelineConfig:
-        """The configuration for the CLI's options (the other settings at their defaults)."""
+        """The configuration for the CLI's options (the other settings at their defaults); `hypotheses`
+        sets n for every detection (None: each kind's default)."""
         base = cls()
+        tpl = base.coarse.templates if templates else replace(base.coarse.templates, views=0)
+        coarse = replace(base.coarse, search=replace(base.coarse.search, rounds=coarse_search), templates=tpl)
+        if hypotheses is not None:
+            coarse = replace(coarse, hypotheses=hypotheses, templates=replace(tpl, hypotheses=hypotheses))
         return cls(scorer=scorer, backend=backend, checkpoint=checkpoint, coarse_checkpoint=coarse_checkpoint, device=device,
-                   coarse=replace(base.coarse, hypotheses=hypotheses, search=replace(base.coarse.search, rounds=coarse_search),
-                                  templates=base.coarse.templates if templates else replace(base.coarse.templates, views=0)),
+                   coarse=coarse,
                    refine=replace(base.refine, iterations=iterations, starts=replace(base.refine.starts, count=starts)),
                    selection=replace(base.selection, refine_in_mask=refine_in_mask))

@@ -60,7 +60,7 @@ class CoarseEstimator:
         c = self.config
         rng = np.random.default_rng(c.seed)
         view, K_crop = self._view(image, K, bbox_xywh, mask)
-        templated = c.templates.views > 0 and mask is not None
+        templated = self.templated(mask)
         rotations = self._candidates(model, mask, bbox_xywh, K) if templated else self.grid
         poses = self._poses(model, rotations, bbox_xywh, K)
         scores = self._score(view, model, poses, K_crop)
@@ -74,9 +74,15 @@ class CoarseEstimator:
         order = np.argsort(-scores, kind="stable")
         return Hypotheses(poses[order], scores[order])
 
+    def templated(self, mask: np.ndarray | None) -> bool:
+        """Whether a detection's hypotheses start from the templates (it has a mask, the config templates)."""
+        return self.config.templates.views > 0 and mask is not None
+
     def best(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None = None) -> Hypotheses:
-        """What the refiner starts from: the config's n best hypotheses, distinct (`top_distinct`)."""
-        return top_distinct(self.hypotheses(image, K, model, bbox_xywh, mask), self.config.hypotheses, self.config.distinct_deg)
+        """What the refiner starts from: the n best hypotheses, distinct (`top_distinct`); n is the
+        templates' where they start the detection (their candidates need fewer), else the config's."""
+        n = self.config.templates.hypotheses if self.templated(mask) else self.config.hypotheses
+        return top_distinct(self.hypotheses(image, K, model, bbox_xywh, mask), n, self.config.distinct_deg)
 
     def score_poses(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None, poses: np.ndarray) -> np.ndarray:
         """(P,) the scorer's scores of given poses (refined hypotheses) in the detection's crop."""
@@ -86,7 +92,8 @@ class CoarseEstimator:
     def _candidates(self, model: ObjectModel, mask: np.ndarray, bbox_xywh, K) -> np.ndarray:
         """(C, 3, 3) camera-frame rotations of the templates that match the mask best, distinct."""
         c = self.config.templates
-        templates = self._templates(model)
+        with stage("coarse.onboard"):  # once per object and run, or loaded from the cache
+            templates = self._templates(model)
         with stage("coarse.templates"):
             keep = distinct(templates.rotations, templates.ranked(mask, bbox_xywh, c.size), c.candidates, c.separation_deg)
         return line_of_sight(K, bbox_xywh) @ templates.rotations[keep]
