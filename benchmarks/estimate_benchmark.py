@@ -96,6 +96,20 @@ def write_gt_detections(dataset: BopDataset, out: Path, with_masks: bool, margin
     return len(found)
 
 
+def gt_jobs(dataset: BopDataset, out: Path, images: int | None = None):
+    """(mesh library, bop-csv's jobs, BOP'19 targets) for GT boxes and visible masks written into
+    `out` (made): the in-process pipeline benchmarks' common start."""
+    from genflow_cli.pipeline import prepare_bop_jobs
+
+    library = MeshLibrary(dataset.models_dir())
+    out.mkdir(parents=True, exist_ok=True)
+    detections = out / "gt_detections.json"
+    write_gt_detections(dataset, detections, with_masks=True, images=images)
+    jobs = prepare_bop_jobs(dataset, detections, library)
+    done = {(j.scene_id, j.im_id) for j in jobs}
+    return library, jobs, [t for t in dataset.targets() if (t.scene_id, t.im_id) in done]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--dataset", type=Path, default=LMO_DEV)

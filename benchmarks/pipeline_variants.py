@@ -27,14 +27,13 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from estimate_benchmark import ROOT, write_gt_detections
+from estimate_benchmark import ROOT, gt_jobs
 from genflow_cli.build import build_pose_estimator
 from genflow_cli.config import PipelineConfig
 from genflow_cli.eval import evaluate
 from genflow_cli.io.bop import BopDataset
-from genflow_cli.io.meshes import MeshLibrary
 from genflow_cli.io.results import read_results
-from genflow_cli.pipeline import estimate_work, in_process, prepare_bop_jobs, run_jobs
+from genflow_cli.pipeline import estimate_work, in_process, run_jobs
 from genflow_cli.timing import stage
 from machine import cpu_model
 from refine_benchmark import LMO_DEV
@@ -89,14 +88,8 @@ def main() -> None:
     args = parser.parse_args()
     configs = {name: variant(name) for name in args.variants}
     dataset = BopDataset(args.dataset)
-    library = MeshLibrary(dataset.models_dir())
     out = args.out / args.dataset.name
-    out.mkdir(parents=True, exist_ok=True)
-    detections = out / "gt_detections.json"
-    write_gt_detections(dataset, detections, with_masks=True, images=args.images)
-    jobs = prepare_bop_jobs(dataset, detections, library)
-    images = {(j.scene_id, j.im_id) for j in jobs}
-    targets = [t for t in dataset.targets() if (t.scene_id, t.im_id) in images]
+    library, jobs, targets = gt_jobs(dataset, out, args.images)
     table = Table(title=f"bop-csv pipeline variants, {args.dataset.name}: {len(jobs)} images, GT boxes and masks "
                         f"({cpu_model()}, {datetime.date.today()})")
     for col in ("variant", "AR_MSSD", "AR_MSPD", "mean", "s/image", "coarse s/image", "refine s/image"):

@@ -23,15 +23,14 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from estimate_benchmark import ROOT, write_gt_detections
+from estimate_benchmark import ROOT, gt_jobs
 from genflow_cli.build import build_pose_estimator
 from genflow_cli.config import PipelineConfig, SelectionConfig
 from genflow_cli.estimate import PoseEstimator
 from genflow_cli.eval import evaluate
 from genflow_cli.io.bop import BopDataset
-from genflow_cli.io.meshes import MeshLibrary
 from genflow_cli.io.results import read_results
-from genflow_cli.pipeline import estimate_work, in_process, prepare_bop_jobs, run_jobs
+from genflow_cli.pipeline import estimate_work, in_process, run_jobs
 from genflow_cli.timing import stage
 from machine import cpu_model
 from refine_benchmark import LMO_DEV
@@ -60,16 +59,10 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "refine_rounds")
     args = parser.parse_args()
     dataset = BopDataset(args.dataset)
-    library = MeshLibrary(dataset.models_dir())
     out = args.out / args.dataset.name
-    out.mkdir(parents=True, exist_ok=True)
-    detections = out / "gt_detections.json"
-    write_gt_detections(dataset, detections, with_masks=True, images=args.images)
-    jobs = prepare_bop_jobs(dataset, detections, library)
+    library, jobs, targets = gt_jobs(dataset, out, args.images)
     base = build_pose_estimator(PipelineConfig())
     coarse = CachedCoarse(base.coarse)
-    images = {(j.scene_id, j.im_id) for j in jobs}
-    targets = [t for t in dataset.targets() if (t.scene_id, t.im_id) in images]
     table = Table(title=f"refinement rounds, genflow bop-csv defaults otherwise, {args.dataset.name}: {len(jobs)} images, "
                         f"GT boxes and masks ({cpu_model()}, {datetime.date.today()})")
     for col in ("all n for", "then the best", "AR_MSSD", "AR_MSPD", "mean", "refine s/image"):
