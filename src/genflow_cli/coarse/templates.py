@@ -185,7 +185,7 @@ def onboard(model: ObjectModel, config: TemplateConfig) -> Templates:
         path.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".npz", delete=False) as f:
             partial = Path(f.name)
-            np.savez(f, packed=templates.packed, boxes=templates.boxes)
+            np.savez_compressed(f, packed=templates.packed, boxes=templates.boxes)
         os.replace(partial, path)  # whole or not at all, whoever else writes it
     except OSError:
         if partial is not None:
