@@ -10,8 +10,9 @@ stages'), the same images and detections for every variant.
     .venv/bin/python benchmarks/pipeline_variants.py --variants default h5 samples64 --dataset out/heldout202
 
 Variants: "default" (PipelineConfig()); "no-templates" (the 2M, as before onboarding templates);
-"h5", "h3", "h10": hypotheses a detection; "samples64", "samples48": search samples a round;
-"search6": 6 rounds from 12 degrees; "search8x96": the search before 12-20 (8 rounds of 96 from 15
+"h5", "h3", "h10": hypotheses a detection (with and without templates); "samples64", "samples48":
+search samples a round; "search6": 6 rounds from 12 degrees ("samples64" and "search6" are the
+defaults since 12-20, kept to rebuild docs/benchmarks.md's rows); "search8x96": the search before 12-20 (8 rounds of 96 from 15
 degrees); "candidates48": 48 templates rendered; and "+"-joined combinations ("h5+samples64"): the
 code of 12-20 before the templates is "no-templates+h10+search8x96".
 """

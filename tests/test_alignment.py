@@ -57,3 +57,16 @@ def test_batched_scores_are_each_renders_own():
     assert scores[5] == 0.0
     assert np.allclose(scores, [_reference(field, a, b) for a, b in zip(rgb, mask)], atol=1e-6)
     assert scores[3] == scores.max()
+
+
+def test_renders_cut_by_the_crop_score_in_a_batch_as_alone():
+    """A render touching the top or bottom of its crop sits next to another in the batch: no filter
+    may carry one's pixels into the other's score."""
+    rgb, mask = _renders(6, seed=3)
+    rgb, mask = np.roll(rgb, 40, axis=1), np.roll(mask, 40, axis=1)  # the objects cut by the top and bottom
+    rgb[1::2], mask[1::2] = np.roll(rgb[1::2], -80, axis=1), np.roll(mask[1::2], -80, axis=1)
+    assert mask[:, 0].any() and mask[:, -1].any()
+    field = EdgeField(rgb[0])
+    batched = field.scores(rgb, mask)
+    alone = [field.score(a, b) for a, b in zip(rgb, mask)]
+    assert np.allclose(batched, alone, atol=1e-9)

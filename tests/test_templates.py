@@ -110,15 +110,21 @@ def test_onboarding_is_cached_and_a_broken_cache_is_made_again(model, tmp_path, 
     config = TemplateConfig(views=20, inplane=6, size=24)
     made = onboard(model, config)
     [cached] = list(tmp_path.glob("*.npz"))
-    loaded = onboard(model, config)
+    with monkeypatch.context() as patch:  # the second call must load, not render
+        patch.setattr(Templates, "render", classmethod(lambda cls, *a: pytest.fail("rendered again")))
+        loaded = onboard(model, config)
     assert np.array_equal(loaded.masks, made.masks) and np.allclose(loaded.boxes, made.boxes)
     assert np.allclose(loaded.rotations, made.rotations)
     assert list(tmp_path.glob("*.npz")) == [cached]  # the same key: no second file
     other = onboard(model, TemplateConfig(views=20, inplane=4, size=24))  # other settings, other file
     assert len(other.masks) == 80 and len(list(tmp_path.glob("*.npz"))) == 2
-    cached.write_bytes(b"not a zip")  # a truncated or foreign file is replaced, not trusted
-    assert np.array_equal(onboard(model, config).masks, made.masks)
-    assert np.array_equal(np.load(cached)["packed"], made.packed)
+    good = cached.read_bytes()
+    damaged = good[: len(good) // 3] + bytes(b ^ 0xFF for b in good[len(good) // 3: len(good) // 2]) + good[len(good) // 2:]
+    for broken in (b"not a zip", good[: len(good) // 2], damaged):  # foreign, truncated, corrupt: made again
+        cached.write_bytes(broken)
+        assert np.array_equal(onboard(model, config).masks, made.masks)
+        assert np.array_equal(np.load(cached)["packed"], made.packed)
+    assert not list(tmp_path.glob("*.partial"))  # no half-written file left behind
 
 
 def test_onboarding_works_where_the_cache_folder_cannot_be_written(model, tmp_path, monkeypatch):

@@ -72,7 +72,8 @@ class PoseEstimator:
         hypotheses for `cull_after` iterations, each detection's best `cull_to` for the rest of the
         screening, its best one for the rest of the iterations."""
         total = self.refiner.iterations
-        if max(self.coarse.config.hypotheses, self.coarse.config.templates.hypotheses) == 1:
+        c = self.coarse.config
+        if max(c.hypotheses, c.templates.hypotheses if c.templates.views else 0) == 1:
             return [(total, 1)]
         screen = min(self.config.screen_iterations, total)
         cull = min(self.config.cull_after, screen)

@@ -26,6 +26,7 @@ import hashlib
 import os
 import tempfile
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -177,15 +178,16 @@ def onboard(model: ObjectModel, config: TemplateConfig) -> Templates:
             packed, boxes = cached["packed"], cached["boxes"]
         if packed.shape[0] == boxes.shape[0] == len(rotations):
             return Templates(rotations, packed, config.size + 2, boxes)
-    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib.error):
         pass  # not made yet, or unreadable: made again
     templates = Templates.render(model, config)
     partial = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".npz", delete=False) as f:
+        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f"{path.stem}.", suffix=".partial", delete=False) as f:
             partial = Path(f.name)
             np.savez_compressed(f, packed=templates.packed, boxes=templates.boxes)
+        os.chmod(partial, 0o644)  # a shared cache folder serves every user
         os.replace(partial, path)  # whole or not at all, whoever else writes it
     except OSError:
         if partial is not None:

@@ -16,6 +16,7 @@ EDGE_SIGMA_PX = 3.0
 ORIENTATION_BINS = 8  # edges are matched only to observed edges of similar orientation (22.5 deg bins)
 DEPTH_TOLERANCE_MM = 10.0
 CANNY_LOW, CANNY_HIGH = 40, 100
+GAP = 6  # zero rows between batched renders: blur (1) + gradient (1) + thinning (1) each side, never linked
 
 
 def _edges(grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -49,18 +50,20 @@ class EdgeField:
 
     def scores(self, rendered_rgb: np.ndarray, rendered_mask: np.ndarray) -> np.ndarray:
         """(B,) scores of renders (B, S, S, 3) with their masks (B, S, S). The coarse stage scores some
-        1000 renders per detection: they are filtered as one tall image, each below a zero row that
-        keeps its neighbours' pixels out of its 3 x 3 filters."""
+        1000 renders per detection: they are filtered as one tall image, the renders `GAP` zero rows
+        apart, so that no filter (the blur, Canny's gradient, thinning and linking) reaches from one
+        into another; outside a render is background, as it is in the render."""
         n, h, w = rendered_mask.shape
-        grey = np.zeros((n * (h + 1) + 1, w), np.uint8)  # and a zero row below the last
-        tiles = grey[:-1].reshape(n, h + 1, w)[:, 1:]
+        pitch = h + GAP
+        grey = np.zeros((n * pitch + GAP, w), np.uint8)  # each render below GAP zero rows, and GAP below the last
+        tiles = grey[: n * pitch].reshape(n, pitch, w)[:, GAP:]
         tiles[:] = cv2.cvtColor(rendered_rgb.reshape(n * h, w, 3), cv2.COLOR_RGB2GRAY).reshape(n, h, w)
         tiles[~rendered_mask] = 0  # the silhouette is an edge too
         blurred = cv2.GaussianBlur(grey, (3, 3), 0, borderType=cv2.BORDER_CONSTANT)
         ys, xs = np.nonzero(cv2.Canny(blurred, CANNY_LOW, CANNY_HIGH))
-        item, row = np.divmod(ys, h + 1)
-        inside = (row > 0) & (item < n)
-        ys, xs, item, row = ys[inside], xs[inside], item[inside], row[inside] - 1
+        item, row = np.divmod(ys, pitch)
+        inside = (row >= GAP) & (item < n)
+        ys, xs, item, row = ys[inside], xs[inside], item[inside], row[inside] - GAP
         # the gradient's orientation (the Sobel filter's, as _edges gives it everywhere) at the edge pixels alone
         flat = blurred.reshape(-1)
 

@@ -533,6 +533,7 @@ class Renderer:
                 fbo.read_into(depth[start:stop], viewport, components=1, attachment=1, dtype="f4")
         finally:
             self.ctx.disable(moderngl.CULL_FACE)
+            self.ctx.cull_face = "back"  # OpenGL's default, for whatever draws next
         return rgb, depth
 
     def _culls_alike(self, gpu: _GpuMesh) -> bool:
