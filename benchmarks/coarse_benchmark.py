@@ -163,8 +163,7 @@ def run_variant(config, scorer, dets, meshes, dataset, symmetries) -> VariantFig
         rot, trans = _errors(hyps.poses, g, model, symmetries)
         close = (rot < CLOSE_DEG) & (trans < CLOSE_DIAMETERS)
         good.append(close[0])
-        kept = top_distinct(hyps, config.templates.hypotheses if estimator.templated(mask) else config.hypotheses,
-                            config.distinct_deg).poses  # what the refiner gets
+        kept = top_distinct(hyps, estimator.count(mask), config.distinct_deg).poses  # what the refiner gets
         kept_rot, kept_trans = _errors(kept, g, model, symmetries)
         top_n.append(((kept_rot < CLOSE_DEG) & (kept_trans < CLOSE_DIAMETERS)).any())
         any_good.append(close.any())

@@ -78,11 +78,14 @@ class CoarseEstimator:
         """Whether a detection's hypotheses start from the templates (it has a mask, the config templates)."""
         return self.config.templates.views > 0 and mask is not None
 
+    def count(self, mask: np.ndarray | None) -> int:
+        """n, the hypotheses a detection gets: the templates' where they start it (their candidates
+        need fewer), else the config's."""
+        return self.config.templates.hypotheses if self.templated(mask) else self.config.hypotheses
+
     def best(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None = None) -> Hypotheses:
-        """What the refiner starts from: the n best hypotheses, distinct (`top_distinct`); n is the
-        templates' where they start the detection (their candidates need fewer), else the config's."""
-        n = self.config.templates.hypotheses if self.templated(mask) else self.config.hypotheses
-        return top_distinct(self.hypotheses(image, K, model, bbox_xywh, mask), n, self.config.distinct_deg)
+        """What the refiner starts from: the `count` best hypotheses, distinct (`top_distinct`)."""
+        return top_distinct(self.hypotheses(image, K, model, bbox_xywh, mask), self.count(mask), self.config.distinct_deg)
 
     def score_poses(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None, poses: np.ndarray) -> np.ndarray:
         """(P,) the scorer's scores of given poses (refined hypotheses) in the detection's crop."""
