@@ -1,6 +1,6 @@
 """Where `genflow bop-csv` spends its time: seconds per image in each stage, and peak memory.
 
-Runs `genflow bop-csv` in this process on the first N target images of a BOP dataset (default:
+Runs `genflow bop-csv` in this process (`--workers 1`: the stages' clocks are this process's) on the first N target images of a BOP dataset (default:
 lmo-dev, 5 images), from detections made from the ground truth (visible boxes, and with --masks, the
 default, visible masks), and prints per stage (genflow_cli/timing.py): seconds per image, share of
 the pipeline's own time, calls per image; "other" is reading, cropping and writing (the pipeline's
@@ -63,7 +63,7 @@ def main() -> None:
     started = time.perf_counter()
     try:
         app(["bop-csv", str(args.dataset), "--detections", str(detections), "--out-dir", str(args.out), "--dataset-name", "profile",
-             "--targets", str(args.out / "targets.json"), *extra], standalone_mode=False)
+             "--targets", str(args.out / "targets.json"), "--workers", "1", *extra], standalone_mode=False)
     except InputError as error:
         sys.exit(f"genflow: error: {error}")
     wall = time.perf_counter() - started

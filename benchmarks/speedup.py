@@ -1,8 +1,11 @@
 """How much faster, and as accurate? `genflow bop-csv` with its defaults, run by a git revision (checked
 out into a temporary worktree) and by the working tree, one after the other in one run, on the same
 detections (each BOP'19 target's visible box and mask from the ground truth, as estimate_benchmark.py
---masks makes them): per dataset and version the seconds per image (the pipeline's own, from the CSV)
-and mean(AR_MSSD, AR_MSPD), and the tree's speed-up over the revision.
+--masks makes them): per dataset and version mean(AR_MSSD, AR_MSPD), the wall seconds per image (the
+whole command's, start-up included, over the images: what a user waits) and the seconds per image
+that the CSV's time column gives (an image's own, in whichever process ran it: with several worker
+processes each image takes longer while more are done at once), and the tree's speed-up over the
+revision in wall time.
 
     .venv/bin/python benchmarks/speedup.py --base f5efb4f
     .venv/bin/python benchmarks/speedup.py --base f5efb4f --datasets ../shared/data/lmo-dev out/heldout202 --images 5
@@ -17,6 +20,7 @@ import datetime
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from rich.console import Console
@@ -32,14 +36,15 @@ from refine_benchmark import LMO_DEV
 from revision import checked_out
 
 
-def bop_csv(src: Path, cwd: Path, dataset: Path, detections: Path, out: Path, extra: list[str]) -> Path:
-    """Run the version at `src` on the detections; the CSV it wrote."""
+def bop_csv(src: Path, cwd: Path, dataset: Path, detections: Path, out: Path, extra: list[str]) -> tuple[Path, float]:
+    """Run the version at `src` on the detections; the CSV it wrote and the command's wall seconds."""
     csv = out / "genflow_speedup-test.csv"
     csv.unlink(missing_ok=True)
     env = {**os.environ, "PYTHONPATH": str(src)}
+    start = time.perf_counter()
     subprocess.run([sys.executable, "-m", "genflow_cli", "-q", "bop-csv", str(dataset), "--detections", str(detections),
                     "--out-dir", str(out), "--dataset-name", "speedup", *extra], cwd=cwd, env=env, check=True)
-    return csv
+    return csv, time.perf_counter() - start
 
 
 def figures(csv: Path, dataset: BopDataset, images: int | None) -> tuple[float, float, float]:
@@ -64,7 +69,7 @@ def main() -> None:
         make_heldout(HELDOUT)
     table = Table(title=f"genflow bop-csv {' '.join(extra)}: {args.base} against the working tree, GT boxes and masks "
                         f"({cpu_model()}, {datetime.date.today()})")
-    for col in ("dataset", "version", "images", "AR_MSSD", "AR_MSPD", "mean", "s/image", "speed-up"):
+    for col in ("dataset", "version", "images", "AR_MSSD", "AR_MSPD", "mean", "wall s/image", "CSV s/image", "speed-up (wall)"):
         table.add_column(col, justify="right")
     with checked_out(args.base) as base:
         for path in args.datasets:
@@ -76,10 +81,11 @@ def main() -> None:
             n = len(target_images(dataset, args.images))
             rows = []
             for label, src, cwd in ((args.base, base / "src", base), ("working tree", ROOT / "src", ROOT)):
-                rows.append((label, *figures(bop_csv(src, cwd, path, detections, out / label.replace(" ", "_"), extra), dataset, args.images)))
-            for label, mssd, mspd, seconds in rows:
-                table.add_row(path.name, label, str(n), f"{mssd:.3f}", f"{mspd:.3f}", f"{(mssd + mspd) / 2:.3f}", f"{seconds:.1f}",
-                              f"{rows[0][3] / seconds:.2f}x")
+                csv, wall = bop_csv(src, cwd, path, detections, out / label.replace(" ", "_"), extra)
+                rows.append((label, *figures(csv, dataset, args.images), wall / n))
+            for label, mssd, mspd, seconds, wall in rows:
+                table.add_row(path.name, label, str(n), f"{mssd:.3f}", f"{mspd:.3f}", f"{(mssd + mspd) / 2:.3f}", f"{wall:.1f}",
+                              f"{seconds:.1f}", f"{rows[0][4] / wall:.2f}x")
     Console(width=150).print(table)
 
 

@@ -66,13 +66,14 @@ def world(tmp_path):
 def stub(monkeypatch):
     """A Stub the CLI uses instead of the networks; `stub.faults` may be set by the test."""
     made = Stub()
-    monkeypatch.setattr("genflow_cli.cli.build_pose_estimator", lambda *args, **kwargs: made)
+    for where in ("genflow_cli.cli", "genflow_cli.build"):  # estimate's, and bop-csv's (built in the run: --workers 1)
+        monkeypatch.setattr(f"{where}.build_pose_estimator", lambda *args, **kwargs: made)
     return made
 
 
 def bop_csv(w, out_dir, *extra, detections=None):
     return genflow_here("bop-csv", w["bop"], "--detections", detections or w["bop"] / "detections.json", "--out-dir", out_dir,
-                        *FAST, *extra)
+                        *FAST, "--workers", "1", *extra)  # in this process, where the stub is
 
 
 def two_images(w, tmp):
@@ -150,7 +151,7 @@ def test_resume_after_a_crash_inside_an_image_redoes_that_image(world, tmp_path,
 
     again = Stub()
     with pytest.MonkeyPatch.context() as m:
-        m.setattr("genflow_cli.cli.build_pose_estimator", lambda *a, **k: again)
+        m.setattr("genflow_cli.build.build_pose_estimator", lambda *a, **k: again)
         result = bop_csv(world, out, "--bop24", "--targets", world["bop"] / "test_targets_bop19.json", detections=two_each)
     assert result.returncode == 0, result.stderr
     assert again.images == 1  # image 5 alone was done again
@@ -278,15 +279,15 @@ def test_ctrl_c_before_the_first_image_leaves_nothing_behind(world, tmp_path, st
 def test_a_real_sigint_stops_bop_csv_with_one_line_and_a_rerun_finishes(world, tmp_path):
     """The signal itself, to a genflow process whose second image takes long (the stub sleeps)."""
     out = tmp_path / "out"
-    argv = ["bop-csv", str(world["bop"]), "--detections", str(world["bop"] / "detections.json"), "--out-dir", str(out), *FAST]
+    argv = ["bop-csv", str(world["bop"]), "--detections", str(world["bop"] / "detections.json"), "--out-dir", str(out), *FAST, "--workers", "1"]
     code = f"""
 import signal, sys, time
 signal.signal(signal.SIGINT, signal.default_int_handler)  # as a terminal's process has it, even if started in the background
 sys.path.insert(0, {str(Path(__file__).parent)!r})
 import test_faults_runs as t
-import genflow_cli.cli as cli
+import genflow_cli.build as build, genflow_cli.cli as cli
 stub = t.Stub(_2=lambda: time.sleep(120))
-cli.build_pose_estimator = lambda *a, **k: stub
+build.build_pose_estimator = lambda *a, **k: stub
 sys.argv = ["genflow", *{argv!r}]
 cli.main()
 """
@@ -303,7 +304,7 @@ cli.main()
     assert [line for line in stderr.splitlines() if line.startswith("genflow:")] == [
         f"genflow: interrupted: the 1 images done are in {out / CSV}; run the same command again to go on"]
     with pytest.MonkeyPatch.context() as m:
-        m.setattr("genflow_cli.cli.build_pose_estimator", lambda *a, **k: Stub())
+        m.setattr("genflow_cli.build.build_pose_estimator", lambda *a, **k: Stub())
         assert bop_csv(world, out).returncode == 0
     assert_whole(out / CSV)
 

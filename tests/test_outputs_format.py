@@ -101,9 +101,10 @@ class GroundTruth:
 
 
 def test_bop_csv_json_carries_detection_indices_and_refuses_a_rerun(tmp_path, monkeypatch):
-    monkeypatch.setattr("genflow_cli.cli.build_pose_estimator", lambda *args, **kwargs: GroundTruth())
+    monkeypatch.setattr("genflow_cli.build.build_pose_estimator", lambda *args, **kwargs: GroundTruth())
     w = small_world(tmp_path / "world")
-    run = ("bop-csv", w["bop"], "--detections", w["bop"] / "detections.json", "--out-dir", tmp_path / "sub", "--format", "json")
+    run = ("bop-csv", w["bop"], "--detections", w["bop"] / "detections.json", "--out-dir", tmp_path / "sub", "--format", "json",
+           "--workers", "1")  # in this process, where the ground truth stands in for the pipeline
     done = genflow_here(*run)
     assert done.returncode == 0, done.stderr
     records = json.loads((tmp_path / "sub" / "genflow_bop-test.json").read_text())

@@ -38,7 +38,7 @@ def serial(dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("serial")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     result = subprocess.run([sys.executable, "-m", "genflow_cli", "bop-csv", dataset, "--detections", dataset / "detections.json",
-                             "--out-dir", out, *FAST], capture_output=True, text=True, env=env)
+                             "--out-dir", out, *FAST, "--workers", "1"], capture_output=True, text=True, env=env)
     assert result.returncode == 0, result.stderr
     return read_results(out / CSV)
 

@@ -22,7 +22,7 @@ from rich.logging import RichHandler
 from . import __version__
 from .build import build_pose_estimator, make_refiner
 from .config import DEFAULT_DEVICE, CoarseConfig, PipelineConfig, RefineConfig, SearchConfig, SelectionConfig, StartsConfig, TemplateConfig
-from .device import DEVICE_HELP
+from .device import DEVICE_HELP, resolve_device
 from .errors import InputError, Interrupted
 from .io.bop import BopDataset
 from .io.meshes import DEFAULT_UNITS, MeshLibrary
@@ -106,6 +106,7 @@ CoarseSearchOpt = typer.Option(SearchConfig.rounds, "--coarse-search", help=f"Ro
 TemplatesOpt = flag(TemplateConfig.views > 0, "--templates/--no-templates", help="Rank a masked detection's rotations against templates of the object (rendered once and cached) before rendering any; --no-templates: the paper's 2M.")
 DeviceOpt = typer.Option(DEFAULT_DEVICE, "--device", help=DEVICE_HELP)
 FormatOpt = typer.Option(FORMAT, "--format", help=FORMAT_HELP)
+WorkersOpt = typer.Option(None, "--workers", help="Processes on this machine, one thread each, that take the images in turn (default: on a CPU one per core, as many as the memory holds; 1 on a GPU).")
 RefineInMaskOpt = flag(SelectionConfig.refine_in_mask, "--refine-in-mask/--refine-whole-crop", help="Where a detection has a mask, the refiner sees the image blanked outside it (default) or the whole crop.")
 
 
@@ -221,6 +222,7 @@ def bop_csv(
     templates: bool = TemplatesOpt,
     refine_in_mask: bool = RefineInMaskOpt,
     device: str = DeviceOpt,
+    workers: Optional[int] = WorkersOpt,
     ray: bool = flag(False, "--ray", help="Process the images on a Ray cluster: RAY_ADDRESS's, else a local one for the run (pip install 'genflow-cli[ray]')."),
     ray_workers: Optional[int] = typer.Option(None, "--ray-workers", help="With --ray: workers (default: as many as the cluster's CPUs, or GPUs, hold)."),
     ray_cpus: float = typer.Option(1.0, "--ray-cpus", help="With --ray: CPUs (torch threads) per worker."),
@@ -231,7 +233,8 @@ def bop_csv(
     Example: genflow bop-csv ../lmo --detections cnos_lmo.json --out-dir submissions/
     """
     from .io.results import results_filename
-    from .pipeline import estimate_work, in_process, prepare_bop_jobs, run_jobs
+    from .pipeline import prepare_bop_jobs, run_jobs
+    from .workers import estimate_here
 
     bop = BopDataset(dataset_dir.resolve() if ray else dataset_dir, split)  # the workers may not share our folder
     check_format(fmt)
@@ -239,13 +242,16 @@ def bop_csv(
     config = PipelineConfig.from_options(backend=backend, iterations=iterations, checkpoint=checkpoint, hypotheses=hypotheses,
                                          scorer=scorer, coarse_checkpoint=coarse_checkpoint, refine_in_mask=refine_in_mask,
                                          coarse_search=coarse_search, templates=templates, device=device)  # bad options: one line, before any worker starts
+    if ray and workers is not None:
+        raise InputError(None, "--workers is for a run on this machine: with --ray give --ray-workers")
     library = MeshLibrary(bop.models_dir())
     if ray:
         from .cluster import estimate_on_ray
 
         results = estimate_on_ray(bop.models_dir(), DEFAULT_UNITS, config, ray_workers, ray_cpus, ray_gpus)  # each worker builds its own
     else:
-        results = in_process(estimate_work(build_pose_estimator(config), library))
+        resolve_device(config.device)  # --device cuda where there is none: one line, before any work
+        results = estimate_here(config, bop.models_dir(), DEFAULT_UNITS, workers)
     jobs = prepare_bop_jobs(bop, detections, library, targets, bop24, use_depth=depth)
     out = out_dir / name
     written = run_jobs(jobs, library, "estimate", results, out, resume=True, fmt=fmt)

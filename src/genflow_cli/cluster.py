@@ -25,11 +25,11 @@ from pathlib import Path
 
 from .config import DEFAULT_DEVICE, PipelineConfig
 from .errors import InputError
+from .workers import MAX_ATTEMPTS, PoseWorker, build_estimate_work
 
 log = logging.getLogger("genflow")
 
 RAY_EXTRA = "pip install 'genflow-cli[ray]'"
-MAX_ATTEMPTS = 3  # tries an image gets on workers that die under it before it is skipped
 
 
 def require_ray():
@@ -39,50 +39,6 @@ def require_ray():
     except ImportError:
         raise InputError(None, f"--ray needs Ray, which is not installed: {RAY_EXTRA}") from None
     return ray
-
-
-class PoseWorker:
-    """One worker's state: the work function that `build()` makes, built once, for every image it gets."""
-
-    def __init__(self, build, threads: int):
-        import os
-
-        import torch
-
-        torch.set_num_threads(threads)
-        # Mesa's software renderer starts a thread per core of the node for each GL context: N
-        # workers on one node would run N times as many render threads as it has cores
-        os.environ.setdefault("LP_NUM_THREADS", str(threads))
-        self.work, self.problem = None, None
-        try:
-            self.work = build()
-        except InputError as exc:  # the run's options or inputs: the driver stops with this line
-            self.problem = str(exc)
-
-    def ready(self) -> str | None:
-        """None, or why this worker cannot work (what the serial run would have said)."""
-        return self.problem
-
-    def process(self, job):
-        """The image's rows, or the message of what went wrong with it (an exception of ours may
-        not survive the trip back to the driver; its message does)."""
-        from .pipeline import process_job
-
-        if self.problem is not None:
-            return self.problem
-        try:
-            return process_job(job, self.work)
-        except Exception as exc:
-            return str(exc)
-
-
-def build_estimate_work(models: Path, mesh_units: str, config: PipelineConfig):
-    """`bop-csv`'s work, made on the worker: the pipeline for `config` over the meshes in `models`."""
-    from .build import build_pose_estimator
-    from .io.meshes import MeshLibrary
-    from .pipeline import estimate_work
-
-    return estimate_work(build_pose_estimator(config), MeshLibrary(models, mesh_units))
 
 
 def estimate_on_ray(models: Path, mesh_units: str, config: PipelineConfig, workers: int | None = None, cpus: float = 1.0,

@@ -20,11 +20,14 @@ import numpy as np
 ITERATIONS = 3
 
 
-def _projected_boxes(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(M, 4) boxes (x0, y0, x1, y1) of points (P, 3) under rotations R (M, 3, 3), translations t (M, 3)."""
-    cam = R @ points.T + t[:, :, None]  # (M, 3, P)
-    uv = cam[:, :2] / np.maximum(cam[:, 2:], 1e-6) * K[[0, 1], [0, 1], None] + K[:2, 2, None]
-    return np.concatenate([uv.min(2), uv.max(2)], 1)
+def _projected_boxes(turned: np.ndarray, t: np.ndarray, K: np.ndarray, cam: np.ndarray, ratio: np.ndarray) -> np.ndarray:
+    """(M, 4) boxes (x0, y0, x1, y1) of points turned by M rotations, (M, 3, P), then moved by t (M, 3).
+    `cam` (M, 3, P) and `ratio` (M, 2, P) are scratch arrays: made once per `translations_from_box`,
+    not per call (fresh arrays of this size cost more in page faults than in arithmetic)."""
+    np.add(turned, t[:, :, None], out=cam)
+    np.divide(cam[:, :2], np.maximum(cam[:, 2:], 1e-6, out=cam[:, 2:]), out=ratio)
+    f, c = K[[0, 1], [0, 1], None], K[:2, 2, None]  # f > 0: the extreme pixels are the extreme ratios'
+    return np.concatenate([ratio.min(2) * f[:, 0] + c[:, 0], ratio.max(2) * f[:, 0] + c[:, 0]], 1)
 
 
 def translations_from_box(points: np.ndarray, rotations: np.ndarray, bbox_xywh, K: np.ndarray, diameter: float) -> np.ndarray:
@@ -35,12 +38,13 @@ def translations_from_box(points: np.ndarray, rotations: np.ndarray, bbox_xywh, 
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     z = np.full(len(rotations), fx * diameter / max(w, h))  # a first guess: the diameter spans the box
     t = np.stack([(centre[0] - cx) / fx * z, (centre[1] - cy) / fy * z, z], 1)
-    pts = np.asarray(points, np.float64)
+    turned = rotations @ np.asarray(points, np.float64).T  # (M, 3, P)
+    scratch = np.empty_like(turned), np.empty_like(turned[:, :2])
     for _ in range(ITERATIONS):
-        boxes = _projected_boxes(pts, rotations, t, K)
+        boxes = _projected_boxes(turned, t, K, *scratch)
         scale = np.min((boxes[:, 2:] - boxes[:, :2]) / [w, h], 1)  # > 1: the projection is too big
         t = t * np.maximum(scale, 1e-3)[:, None]  # along the same ray, to the depth that fits
-        boxes = _projected_boxes(pts, rotations, t, K)
+        boxes = _projected_boxes(turned, t, K, *scratch)
         shift = centre - (boxes[:, :2] + boxes[:, 2:]) / 2  # pixels the projection's box is off-centre
         t[:, :2] += shift * t[:, 2:] / [fx, fy]
     return t

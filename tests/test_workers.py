@@ -1,0 +1,124 @@
+"""`bop-csv --workers N`: the images on N local processes of one thread each. The serial run's rows
+and poses; a process killed under an image (the image retried, nothing lost or written twice); an
+image that always kills its process (reported and skipped, the others written); the defaults; and
+one-line errors for options no worker can start with."""
+
+from __future__ import annotations
+
+import logging
+import os
+import subprocess
+import sys
+from functools import partial
+from pathlib import Path
+
+import pytest
+
+from cli_helpers import assert_one_line_error, genflow, genflow_here, synth_with_detections
+from genflow_cli import workers
+from genflow_cli.config import PipelineConfig
+from genflow_cli.io.bop import BopDataset
+from genflow_cli.io.meshes import MeshLibrary
+from genflow_cli.io.results import read_results
+from genflow_cli.pipeline import prepare_bop_jobs, run_jobs
+from genflow_cli.workers import build_estimate_work, in_processes
+
+FAST = ["--hypotheses", "1", "--iterations", "1", "--coarse-search", "0"]
+FAST_CONFIG = PipelineConfig.from_options(hypotheses=1, iterations=1, coarse_search=0, device="cpu")  # the same, for the API
+CSV = "genflow_synthset-test.csv"
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """Four RGB-D images of two procedural objects, with detections from their visible masks."""
+    return synth_with_detections(tmp_path_factory.mktemp("workers") / "synthset", 4)
+
+
+@pytest.fixture(scope="module")
+def serial(dataset, tmp_path_factory):
+    """The serial run's rows, with one torch thread as each worker process has."""
+    out = tmp_path_factory.mktemp("serial")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run([sys.executable, "-m", "genflow_cli", "bop-csv", dataset, "--detections", dataset / "detections.json",
+                             "--out-dir", out, *FAST, "--workers", "1"], capture_output=True, text=True, env=env)
+    assert result.returncode == 0, result.stderr
+    return read_results(out / CSV)
+
+
+def poses(rows) -> dict:
+    """Per (image, object) the exact pose and score written (time aside)."""
+    return {(r.scene_id, r.im_id, r.obj_id): (r.score, r.R.tobytes(), r.t.tobytes()) for r in rows}
+
+
+def test_workers_write_the_serial_runs_rows_and_poses(dataset, serial, tmp_path):
+    result = genflow("bop-csv", dataset, "--detections", dataset / "detections.json", "--out-dir", tmp_path, *FAST, "--workers", "2")
+    assert result.returncode == 0, result.stderr
+    rows = read_results(tmp_path / CSV)
+    assert len(rows) == len(serial) == 8
+    assert poses(rows) == poses(serial)
+
+
+def _dying(marker: Path, always: bool, models: Path, config: PipelineConfig):
+    """The estimate work, except that a process that gets image 1 dies under it (a hard exit, as a
+    crash or the OOM killer ends a process): the first one only, or, with `always`, every one."""
+    work = build_estimate_work(models, "mm", config)
+
+    def work_or_die(job, image, depth):
+        if job.im_id == 1 and (always or not marker.exists()):
+            marker.touch()
+            os._exit(1)
+        return work(job, image, depth)
+
+    return work_or_die
+
+
+def _jobs(dataset: Path):
+    library = MeshLibrary(dataset / "models")
+    return library, prepare_bop_jobs(BopDataset(dataset), dataset / "detections.json", library)
+
+
+def test_a_process_that_dies_has_its_image_tried_again(dataset, serial, tmp_path, caplog):
+    library, jobs = _jobs(dataset)
+    marker = tmp_path / "died"
+    results = in_processes(partial(_dying, marker, False, dataset / "models", FAST_CONFIG), workers=2)
+    with caplog.at_level(logging.WARNING, logger="genflow"):
+        written = run_jobs(jobs, library, "estimate", results, tmp_path / CSV, resume=True)
+    assert marker.exists()  # a process did die
+    assert "worker process died" in caplog.text and "image 1 " in caplog.text and "tried again" in caplog.text
+    assert written == 4
+    rows = read_results(tmp_path / CSV)
+    assert len(rows) == 8  # every image once: none lost, none twice
+    assert poses(rows) == poses(serial)
+
+
+def test_an_image_that_always_kills_its_process_is_skipped_and_the_others_written(dataset, serial, tmp_path, caplog):
+    library, jobs = _jobs(dataset)
+    results = in_processes(partial(_dying, tmp_path / "died", True, dataset / "models", FAST_CONFIG), workers=2)
+    with caplog.at_level(logging.WARNING, logger="genflow"):
+        written = run_jobs(jobs, library, "estimate", results, tmp_path / CSV, resume=True)
+    assert written == 3
+    assert f"died {workers.MAX_ATTEMPTS} times" in caplog.text
+    rows = read_results(tmp_path / CSV)
+    assert {r.im_id for r in rows} == {0, 2, 3}
+    assert poses(rows) == {k: v for k, v in poses(serial).items() if k[1] != 1}
+
+
+def test_options_a_worker_cannot_start_with_are_one_line(dataset, tmp_path):
+    result = genflow_here("bop-csv", dataset, "--detections", dataset / "detections.json", "--out-dir", tmp_path, *FAST,
+                          "--workers", "2", "--checkpoint", tmp_path / "missing.pt")
+    assert_one_line_error(result, "missing.pt", "no such GenFlow checkpoint")
+    for options, words in ((["--workers", "0"], "--workers must be at least 1"), (["--workers", "2", "--ray"], "give --ray-workers")):
+        result = genflow_here("bop-csv", dataset, "--detections", dataset / "detections.json", "--out-dir", tmp_path / "bad", *options)
+        assert_one_line_error(result, words)
+    assert not (tmp_path / "bad").exists()  # refused before anything is written
+
+
+def test_default_workers_one_per_core_on_a_cpu_as_the_memory_allows_and_one_on_a_gpu(monkeypatch):
+    assert workers.default_workers("cuda") == workers.default_workers("cuda:1") == 1
+    monkeypatch.setattr(workers, "usable_cores", lambda: 8)
+    pages = workers.MEMORY_PER_WORKER * 3 // os.sysconf("SC_PAGE_SIZE")  # memory for three workers
+    real_sysconf = os.sysconf
+    monkeypatch.setattr(os, "sysconf", lambda name: pages if name == "SC_PHYS_PAGES" else real_sysconf(name))
+    assert workers.default_workers("cpu") == 3
+    monkeypatch.setattr(workers, "usable_cores", lambda: 2)
+    assert workers.default_workers("cpu") == 2
