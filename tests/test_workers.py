@@ -1,14 +1,17 @@
 """`bop-csv --workers N`: the images on N local processes of one thread each. The serial run's rows
 and poses; a process killed under an image (the image retried, nothing lost or written twice); an
-image that always kills its process (reported and skipped, the others written); the defaults; and
-one-line errors for options no worker can start with."""
+image that always kills its process (reported and skipped, the others written); Ctrl-C (the run
+stops at once, the images done kept, a rerun finishes them); the defaults; and one-line errors for
+options no worker can start with."""
 
 from __future__ import annotations
 
 import logging
 import os
+import signal
 import subprocess
 import sys
+import time
 from functools import partial
 from pathlib import Path
 
@@ -101,6 +104,49 @@ def test_an_image_that_always_kills_its_process_is_skipped_and_the_others_writte
     rows = read_results(tmp_path / CSV)
     assert {r.im_id for r in rows} == {0, 2, 3}
     assert poses(rows) == {k: v for k, v in poses(serial).items() if k[1] != 1}
+
+
+def _slow_on_image_2(models: Path, mesh_units: str, config: PipelineConfig):
+    """bop-csv's work, except that image 2 takes two minutes."""
+    work = build_estimate_work(models, mesh_units, config)
+
+    def work_or_wait(job, image, depth):
+        if job.im_id == 2:
+            time.sleep(120)
+        return work(job, image, depth)
+
+    return work_or_wait
+
+
+def test_ctrl_c_stops_the_workers_at_once_and_keeps_the_images_done(dataset, serial, tmp_path):
+    out = tmp_path / "out"
+    argv = ["bop-csv", str(dataset), "--detections", str(dataset / "detections.json"), "--out-dir", str(out), *FAST, "--workers", "2"]
+    code = f"""
+import signal, sys
+signal.signal(signal.SIGINT, signal.default_int_handler)  # as a terminal's process has it, even if started in the background
+sys.path.insert(0, {str(Path(__file__).parent)!r})
+import test_workers as t
+import genflow_cli.cli as cli, genflow_cli.workers as w
+w.build_estimate_work = t._slow_on_image_2  # the workers unpickle it from this test module
+sys.argv = ["genflow", *{argv!r}]
+cli.main()
+"""
+    process = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    journal = out / (CSV + ".journal")
+    deadline = time.monotonic() + 120
+    while not (journal.is_file() and journal.read_text().count("\n") == 3):  # all but image 2
+        assert process.poll() is None and time.monotonic() < deadline, process.communicate()
+        time.sleep(0.1)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=30)  # not the two minutes of image 2
+    assert process.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert [line for line in stderr.splitlines() if line.startswith("genflow:")] == [
+        f"genflow: interrupted: the 3 images done are in {out / CSV}; run the same command again to go on"]
+    again = genflow("bop-csv", dataset, "--detections", dataset / "detections.json", "--out-dir", out, *FAST, "--workers", "2")
+    assert again.returncode == 0, again.stderr
+    rows = read_results(out / CSV)
+    assert len(rows) == 8 and poses(rows) == poses(serial)
 
 
 def test_options_a_worker_cannot_start_with_are_one_line(dataset, tmp_path):

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 from collections import deque
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -101,7 +102,9 @@ _problem: str | None = None  # or why it could not be made
 
 
 def _start(build, threads: int, level: int) -> None:
+    """A pool process's start: its worker built once, or the reason it could not be."""
     global _worker, _problem
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the driver stops the pool
     log.setLevel(level)  # the driver's -q or -v
     try:
         _worker = PoseWorker(build, threads)
@@ -138,11 +141,15 @@ def in_processes(build, workers: int, threads: int = 1):
         raise InputError(None, "--workers must be at least 1")
 
     def results(jobs):
-        if len(jobs) < 2 or workers == 1:  # no one to share with: here, with every thread
+        if not jobs:
+            return
+        if workers == 1:
             from .pipeline import in_process
 
             yield from in_process(build())(jobs)
             return
+        # even one image goes to a process of `threads` threads: the thread count changes the
+        # floating-point sums, and a resumed run must give the poses an uninterrupted one gives
         with _thread_variables(threads):
             yield from _Pool(build, min(workers, len(jobs)), threads).dispatch(jobs)
 
@@ -209,8 +216,12 @@ class _Pool:
                     suspects.appendleft(job)
                 else:
                     yield job, RuntimeError(f"its worker process died {tries} times under it")
-        finally:
-            executor.shutdown(wait=True, cancel_futures=True)
+        except BaseException:  # Ctrl-C, or the run ended early: the images in flight are not waited for
+            for process in (getattr(executor, "_processes", None) or {}).values():  # no public way before Python 3.14
+                process.terminate()
+            executor.shutdown(wait=False, cancel_futures=True)
+            raise
+        executor.shutdown(wait=True)
 
 
 def _crashed(future) -> bool:
