@@ -1,8 +1,8 @@
 """Where `genflow bop-csv` spends its time: seconds per image in each stage, and peak memory.
 
-Runs `genflow bop-csv` in this process (`--workers 1`: the stages' clocks are this process's) on the first N target images of a BOP dataset (default:
-lmo-dev, 5 images), from detections made from the ground truth (visible boxes, and with --masks, the
-default, visible masks), and prints per stage (genflow_cli/timing.py): seconds per image, share of
+Runs `genflow bop-csv` in this process (`--workers 1`: the stages' clocks are this process's) on
+the first N target images of a BOP dataset (default: lmo-dev, 5 images), from detections made from
+the ground truth (visible boxes, and with --masks, the default, visible masks), and prints per stage (genflow_cli/timing.py): seconds per image, share of
 the pipeline's own time, calls per image; "other" is reading, cropping and writing (the pipeline's
 per-image time less the stages); "setup" loads meshes and networks once. Then the peak resident
 memory (and peak CUDA memory on a GPU), and the accuracy on those images (mean of AR_MSSD, AR_MSPD).

@@ -74,7 +74,7 @@ def test_there_are_no_import_circles():
     ("selection", ("coarse", "refine", "eval", "train", "synth")),
 ])
 def test_a_stage_imports_the_shared_layers_not_the_other_stages(stage, others):
-    above = {"pipeline", "cli", "api", "build", "estimate", "cluster", "track", "viz"}
+    above = {"pipeline", "cli", "api", "build", "estimate", "cluster", "workers", "track", "viz"}
     for name, imported in GRAPH.items():
         if name.startswith(f"genflow_cli.{stage}"):
             wrong = {m for m in imported if m.split(".")[1] in others or m.split(".")[1] in above}
