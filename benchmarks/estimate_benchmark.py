@@ -24,7 +24,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 from rich.console import Console
 from rich.table import Table
@@ -36,36 +35,10 @@ from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.detections import Detection, write_detections
 from genflow_cli.io.meshes import MeshLibrary
 from genflow_cli.io.results import read_results
+from genflow_cli.synth.detector_masks import grown, rough_mask
 from machine import cpu_model
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def detector_mask(mask: np.ndarray, margin: int) -> np.ndarray:
-    """A worse detector's mask: `mask` grown by `margin` pixels (shrunk if negative)."""
-    if margin == 0:
-        return mask
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * abs(margin) + 1,) * 2)
-    return (cv2.dilate if margin > 0 else cv2.erode)(mask.astype(np.uint8), kernel) > 0
-
-
-ROUGH_PX = 3.0  # --rough-masks: the boundary moves in and out by up to this many pixels
-ROUGH_SCALE_PX = 3.0  # along the boundary the offset changes over about this many pixels
-
-
-def rough_mask(mask: np.ndarray, rng: np.random.Generator, amplitude: float = ROUGH_PX) -> np.ndarray:
-    """A SAM/CNOS-like mask: `mask` with its boundary moved in or out by a smooth random offset of
-    up to `amplitude` pixels (most of it 1-3 px at the default), plus up to half a pixel of
-    per-pixel jitter, so that the edge is rough; seeded by `rng`."""
-    mask = np.asarray(mask, bool)
-    if not mask.any():
-        return mask
-    u8 = mask.astype(np.uint8)
-    signed = cv2.distanceTransform(u8, cv2.DIST_L2, 5) - cv2.distanceTransform(1 - u8, cv2.DIST_L2, 5)
-    field = cv2.GaussianBlur(rng.standard_normal(mask.shape).astype(np.float32), (0, 0), ROUGH_SCALE_PX)
-    offset = amplitude * np.tanh(field / max(float(field.std()), 1e-6))
-    jitter = rng.uniform(-0.5, 0.5, mask.shape)
-    return signed + offset + jitter > 0
 
 
 def target_images(dataset: BopDataset, images: int | None = None) -> set[tuple[int, int]]:
@@ -85,7 +58,7 @@ def write_gt_detections(dataset: BopDataset, out: Path, with_masks: bool, margin
     for scene_id, im_id, _, _, g, box, mask in detections(dataset, MeshLibrary(dataset.models_dir()), with_masks):
         if (scene_id, im_id) not in keep:
             continue
-        mask = None if mask is None else detector_mask(mask, margin)
+        mask = None if mask is None else grown(mask, margin)
         if mask is not None and rough:
             mask = rough_mask(mask, rng)
         if mask is not None and mask.any():  # (a shrunk sliver may be empty: the box alone then)

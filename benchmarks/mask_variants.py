@@ -4,8 +4,9 @@ monkeypatches of `refine.refiner`, kept so that docs/benchmarks.md section 4 (20
 
     .venv/bin/python benchmarks/mask_variants.py --margins 0 3 -3 rough none box0 --limit 30
     .venv/bin/python benchmarks/mask_variants.py --variant blur:0:1:8 --margins 0 3 --limit 30
+    .venv/bin/python benchmarks/mask_variants.py --margins 0 3 -3 rough --checkpoint out/masked.pt   # other weights
 
---margins: px grown (negative: shrunk), `rough` (estimate_benchmark.rough_mask), `none` (the whole
+--margins: px grown (negative: shrunk), `rough` (synth.detector_masks.rough_mask), `none` (the whole
 crop), `boxN` (the visible mask's box grown by N px as the mask). --limit: the first N targets (in
 target order: the first few images). Variants: base (today's blanking), feather:A:W (black outside
 the mask grown A crop px, ramping over W), blur:A:W:S (a Gaussian-blurred image, sigma S, instead
@@ -24,8 +25,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from estimate_benchmark import detector_mask, rough_mask
 from genflow_cli.build import make_refiner
+from genflow_cli.synth.detector_masks import grown, rough_mask
 from genflow_cli.eval import evaluate
 from genflow_cli.geometry.se3 import perturb_pose
 from genflow_cli.io.bop import BopDataset
@@ -136,6 +137,7 @@ p.add_argument("--variant", default="base")
 p.add_argument("--starts", type=int, default=1)
 p.add_argument("--seed", type=int, default=0)
 p.add_argument("--limit", type=int, default=0)
+p.add_argument("--checkpoint", default=None, help="GenFlow weights (default: the shipped ones)")
 args = p.parse_args()
 ds = BopDataset(Path(args.dataset))
 meshes = MeshLibrary(ds.models_dir())
@@ -176,10 +178,10 @@ def perturb(mask, spec, k):
         return out
     if spec.startswith("rough"):
         return rough_mask(mask, np.random.default_rng(1000 + k))
-    return detector_mask(mask, int(spec))
+    return grown(mask, int(spec))
 
 install(args.variant)
-ref = make_refiner(starts=args.starts)
+ref = make_refiner(starts=args.starts, checkpoint=args.checkpoint)
 for spec in args.margins:
     t0 = time.time()
     rows = []

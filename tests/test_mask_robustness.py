@@ -17,7 +17,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from estimate_benchmark import detector_mask, rough_mask  # noqa: E402
+from genflow_cli.synth.detector_masks import detector_like, grown, rough_mask  # noqa: E402
 
 EXAMPLE = ROOT / "examples" / "lmo"
 
@@ -51,11 +51,24 @@ def test_rough_mask_moves_the_boundary_in_and_out_by_up_to_3_px_and_is_seeded():
     assert not rough_mask(np.zeros((8, 8), bool), np.random.default_rng(0)).any()
 
 
-def test_detector_mask_grows_and_shrinks_by_the_margin():
+def test_grown_grows_and_shrinks_by_the_margin():
     mask = disc()
-    assert np.median(boundary_offsets(detector_mask(mask, 3))) == pytest.approx(3, abs=0.5)
-    assert np.median(boundary_offsets(detector_mask(mask, -3))) == pytest.approx(-3, abs=0.5)
-    assert detector_mask(mask, 0) is mask
+    assert np.median(boundary_offsets(grown(mask, 3))) == pytest.approx(3, abs=0.5)
+    assert np.median(boundary_offsets(grown(mask, -3))) == pytest.approx(-3, abs=0.5)
+    np.testing.assert_array_equal(grown(mask, 0), mask)
+
+
+def test_detector_like_masks_are_off_by_up_to_3_px_in_both_directions_some_rough():
+    mask = disc()
+    medians, spreads = [], []
+    for seed in range(40):
+        offsets = boundary_offsets(detector_like(mask, np.random.default_rng(seed)))
+        assert np.abs(offsets).max() <= 6.75  # grown 3 px, then 3 px rough and the jitter
+        medians.append(np.median(offsets))
+        spreads.append(offsets.std())
+    assert min(medians) <= -2 and max(medians) >= 2  # shrunk and grown
+    assert sum(s < 0.5 for s in spreads) >= 10 and sum(s > 0.75 for s in spreads) >= 10  # clean and rough ones
+    assert not detector_like(np.zeros((8, 8), bool), np.random.default_rng(0)).any()
 
 
 @pytest.mark.xfail(strict=True, reason="issue 24 item 1, open: the refiner's depth follows the mask edge "

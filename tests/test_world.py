@@ -173,3 +173,24 @@ def test_licence_of_takes_the_last_matching_paragraph():
     assert collect_assets.licence_of(rules, "/usr/share/backgrounds/mate/nature/Dune.jpg") == "GPL-2+"
     assert collect_assets.licence_of(rules, "scopia/wardrobe1/wardrobe1.obj") == "CC-BY-3.0"
     assert collect_assets.licence_of([], "x") == "see the package's copyright file"
+
+
+def test_masked_samples_are_blanked_outside_a_mask_a_few_pixels_off_the_visible_one():
+    """`masked`: the observed crop black outside a detector-like mask (within a few pixels of the
+    visible one, not on it); without the feature the clutter around the target stays."""
+    from genflow_cli.synth.detector_masks import grown
+
+    masked = SampleGenerator(n_procedural=4, seed=0, world=replace(World.procedural(), masked=1.0))
+    plain = SampleGenerator(n_procedural=4, seed=0)
+    off_edge = 0
+    for seed in range(4):
+        sample = masked.sample(np.random.default_rng(seed))
+        shown = sample.rgb.any(-1)
+        scale = 8  # the crop's pixels per image pixel are at most about this
+        assert not (shown & ~grown(sample.mask_visib, 3 * scale + 1)).any()  # nothing far outside
+        assert (shown & sample.mask_visib).sum() >= 0.5 * sample.mask_visib.sum()  # most of the object kept
+        off_edge += int((shown != sample.mask_visib).sum() > 0.02 * sample.mask_visib.sum())
+        outside = plain.sample(np.random.default_rng(seed))
+        assert outside.rgb[~grown(outside.mask_visib, 3 * scale + 1)].any()  # the unmasked crop shows its surroundings
+    assert off_edge >= 2  # the blank edge is not the true outline
+    assert World.without("masked").masked == 0.0 and World.procedural().masked == 0.0

@@ -21,13 +21,14 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from ..geometry.camera import crop_around_pose
+from ..geometry.camera import blank_outside, crop_around_pose
 from ..geometry.se3 import perturb_pose
 from ..io.meshes import ObjectModel, load_mesh
 from ..refine.network import GenFlowConfig
 from ..render import Light, get_renderer
 from .assets import asset_files
 from .capture import Capture, capture
+from .detector_masks import detector_like
 from .objects import procedural_object
 from .scenes import CLUTTER_GAP_MM, CLUTTER_PACKING, FOOTPRINT_GAP_MM, PACKING, Scene, View, floor_model, make_scene, random_view
 from .sensor import SensorEffects, with_camera_effects
@@ -211,7 +212,7 @@ class SampleGenerator:
             return None
         rendered = renderer.render(self.rendered_model(staged.index, rng), pose_init, K, size, size, Light())
         return RefinerSample(
-            rgb=crop.apply(shot.rgb),
+            rgb=self._observed(crop, shot, staged.target, rng),
             depth=crop.apply(shot.depth_mm, nearest=True),
             mask_visib=mask_visib,
             mask=mask,
@@ -224,6 +225,18 @@ class SampleGenerator:
             render_mask=rendered.mask[0],
             obj_index=staged.index,
         )
+
+    def _observed(self, crop, shot: Capture, target: int, rng: np.random.Generator) -> np.ndarray:
+        """The observed crop; in `world.masked` of the samples blanked outside a detector-like mask
+        of the target's visible pixels (drawn in a world that has the feature only: the procedural
+        world's samples, the validation sets', stay what they were)."""
+        observed = crop.apply(shot.rgb)
+        if self.world.masked <= 0:
+            return observed
+        mask_rng = np.random.default_rng(rng.integers(2**63))
+        if mask_rng.random() >= self.world.masked:
+            return observed
+        return blank_outside(observed, crop.apply(detector_like(shot.instance == target, mask_rng), nearest=True))
 
     def _view(self, rng: np.random.Generator, scene, target: int, model: ObjectModel):
         """A camera aimed near the target; `occlusion_prob` of the time low and from behind the

@@ -13,6 +13,9 @@ figures stay comparable across runs. The default world adds, where each is avail
   clutter   tabletop clutter: many distractors close together, the camera more often behind one
   grey-cad  a share of samples whose rendered model is untextured grey while the observed object
             is printed (users' CAD often has no colour)
+  masked    a share of samples whose observed crop is blanked outside a detector-like mask of the
+            target (synth/detector_masks.py: a few pixels off), as the refiner sees a masked
+            detection at test time
 `--without a,b` on `genflow train` turns features off, for the ablation.
 """
 
@@ -22,8 +25,10 @@ from dataclasses import dataclass, replace
 
 from ..errors import InputError
 
-FEATURES = ("photos", "meshes", "lighting", "camera", "clutter", "grey-cad")
+FEATURES = ("photos", "meshes", "lighting", "camera", "clutter", "grey-cad", "masked")
+SHARES = ("grey-cad", "masked")  # features that are a share of the samples, not on or off
 GREY_CAD_SHARE = 0.2
+MASKED_SHARE = 0.5
 
 
 @dataclass(frozen=True)
@@ -34,16 +39,17 @@ class World:
     camera: bool = True
     clutter: bool = True
     grey_cad: float = GREY_CAD_SHARE  # share of samples
+    masked: float = MASKED_SHARE  # share of samples
 
     @classmethod
     def procedural(cls) -> "World":
-        return cls(photos=False, meshes=False, lighting=False, camera=False, clutter=False, grey_cad=0.0)
+        return cls(photos=False, meshes=False, lighting=False, camera=False, clutter=False, grey_cad=0.0, masked=0.0)
 
     def describe(self) -> str:
         """One line for a training log: the features on, and what the asset folder holds."""
         from .assets import asset_files, asset_folder
 
-        on = [n for n in FEATURES if getattr(self, "grey_cad" if n == "grey-cad" else n)]
+        on = [n for n in FEATURES if getattr(self, n.replace("-", "_"))]
         counts = {k: len(asset_files(k)) for k in ("photos", "textures", "meshes")}
         held = ", ".join(f"{n} {k}" for k, n in counts.items()) if any(counts.values()) else "nothing (`make assets` collects them)"
         return f"training world: {', '.join(on) or 'procedural'}; {asset_folder()} holds {held}"
@@ -55,4 +61,4 @@ class World:
         unknown = [n for n in off if n not in FEATURES]
         if unknown:
             raise InputError(None, f"--without {', '.join(unknown)}: the world's features are {', '.join(FEATURES)}")
-        return replace(cls(), **{("grey_cad" if n == "grey-cad" else n): (0.0 if n == "grey-cad" else False) for n in off})
+        return replace(cls(), **{n.replace("-", "_"): (0.0 if n in SHARES else False) for n in off})
