@@ -127,3 +127,22 @@ def synth_with_detections(root: Path, images: int, weak_copies: bool = False) ->
                 detections.append(Detection.from_mask(mask, gt.obj_id, 0, im_id, score=0.2))
     write_detections(root / "detections.json", detections)
     return root
+
+
+def serial_bop_csv(dataset: Path, out: Path, *options) -> list:
+    """The rows of a serial `bop-csv` run (one process, one torch thread, as each worker of a
+    `--workers` or `--ray` run has) on a dataset made by `synth_with_detections`."""
+    import os
+
+    from genflow_cli.io.results import read_results
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run([sys.executable, "-m", "genflow_cli", "bop-csv", dataset, "--detections", dataset / "detections.json",
+                             "--out-dir", out, *options, "--workers", "1"], capture_output=True, text=True, env=env)
+    assert result.returncode == 0, result.stderr
+    return read_results(next(out.glob("*.csv")))
+
+
+def exact_poses(rows) -> dict:
+    """Per (image, object) the exact pose and score written (time aside)."""
+    return {(r.scene_id, r.im_id, r.obj_id): (r.score, r.R.tobytes(), r.t.tobytes()) for r in rows}

@@ -6,14 +6,13 @@ from __future__ import annotations
 
 import logging
 import os
-import subprocess
 import sys
 from functools import partial
 from pathlib import Path
 
 import pytest
 
-from cli_helpers import assert_one_line_error, genflow, genflow_here, synth_with_detections
+from cli_helpers import assert_one_line_error, exact_poses, genflow, genflow_here, serial_bop_csv, synth_with_detections
 from genflow_cli.config import PipelineConfig
 from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.meshes import MeshLibrary
@@ -34,18 +33,9 @@ def dataset(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def serial(dataset, tmp_path_factory):
-    """The serial run's rows, with one torch thread as each Ray worker has."""
-    out = tmp_path_factory.mktemp("serial")
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    result = subprocess.run([sys.executable, "-m", "genflow_cli", "bop-csv", dataset, "--detections", dataset / "detections.json",
-                             "--out-dir", out, *FAST, "--workers", "1"], capture_output=True, text=True, env=env)
-    assert result.returncode == 0, result.stderr
-    return read_results(out / CSV)
+    """The serial run's rows, with one torch thread as each worker has."""
+    return serial_bop_csv(dataset, tmp_path_factory.mktemp("serial"), *FAST)
 
-
-def poses(rows) -> dict:
-    """Per (image, object) the exact pose and score written (time aside)."""
-    return {(r.scene_id, r.im_id, r.obj_id): (r.score, r.R.tobytes(), r.t.tobytes()) for r in rows}
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +51,7 @@ def test_ray_run_writes_the_serial_runs_rows_and_poses(dataset, serial, tmp_path
     assert result.returncode == 0, result.stderr
     rows = read_results(tmp_path / CSV)
     assert len(rows) == len(serial) == 8
-    assert poses(rows) == poses(serial)
+    assert exact_poses(rows) == exact_poses(serial)
 
 
 def _dying(marker: Path, models: Path, config: PipelineConfig):
@@ -104,7 +94,7 @@ def test_a_worker_that_dies_has_its_image_retried_on_another(dataset, serial, tm
     assert written == 4
     rows = read_results(tmp_path / CSV)
     assert len(rows) == 8  # every image once: none lost, none twice
-    assert poses(rows) == poses(serial)
+    assert exact_poses(rows) == exact_poses(serial)
 
 
 def test_a_ray_run_resumes_where_it_stopped(dataset, serial, tmp_path, local_ray):
@@ -133,7 +123,7 @@ def test_a_ray_run_resumes_where_it_stopped(dataset, serial, tmp_path, local_ray
     assert run_jobs(jobs, library, "estimate", counted, tmp_path / CSV, resume=True) == 4
     assert sorted(asked) == sorted({0, 1, 2, 3} - {first[0].im_id})  # the image done is not redone
     rows = read_results(tmp_path / CSV)
-    assert len(rows) == 8 and poses(rows) == poses(serial)
+    assert len(rows) == 8 and exact_poses(rows) == exact_poses(serial)
     assert {r.time for r in rows if r.im_id == first[0].im_id} == {first[0].time}
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from cli_helpers import assert_one_line_error, genflow, genflow_here, synth_with_detections
+from cli_helpers import assert_one_line_error, exact_poses, genflow, genflow_here, serial_bop_csv, synth_with_detections
 from genflow_cli import workers
 from genflow_cli.config import PipelineConfig
 from genflow_cli.io.bop import BopDataset
@@ -39,18 +39,9 @@ def dataset(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def serial(dataset, tmp_path_factory):
-    """The serial run's rows, with one torch thread as each worker process has."""
-    out = tmp_path_factory.mktemp("serial")
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    result = subprocess.run([sys.executable, "-m", "genflow_cli", "bop-csv", dataset, "--detections", dataset / "detections.json",
-                             "--out-dir", out, *FAST, "--workers", "1"], capture_output=True, text=True, env=env)
-    assert result.returncode == 0, result.stderr
-    return read_results(out / CSV)
+    """The serial run's rows, with one torch thread as each worker has."""
+    return serial_bop_csv(dataset, tmp_path_factory.mktemp("serial"), *FAST)
 
-
-def poses(rows) -> dict:
-    """Per (image, object) the exact pose and score written (time aside)."""
-    return {(r.scene_id, r.im_id, r.obj_id): (r.score, r.R.tobytes(), r.t.tobytes()) for r in rows}
 
 
 def test_workers_write_the_serial_runs_rows_and_poses(dataset, serial, tmp_path):
@@ -58,7 +49,7 @@ def test_workers_write_the_serial_runs_rows_and_poses(dataset, serial, tmp_path)
     assert result.returncode == 0, result.stderr
     rows = read_results(tmp_path / CSV)
     assert len(rows) == len(serial) == 8
-    assert poses(rows) == poses(serial)
+    assert exact_poses(rows) == exact_poses(serial)
 
 
 def _dying(marker: Path, always: bool, models: Path, config: PipelineConfig):
@@ -91,7 +82,7 @@ def test_a_process_that_dies_has_its_image_tried_again(dataset, serial, tmp_path
     assert written == 4
     rows = read_results(tmp_path / CSV)
     assert len(rows) == 8  # every image once: none lost, none twice
-    assert poses(rows) == poses(serial)
+    assert exact_poses(rows) == exact_poses(serial)
 
 
 def test_an_image_that_always_kills_its_process_is_skipped_and_the_others_written(dataset, serial, tmp_path, caplog):
@@ -103,7 +94,7 @@ def test_an_image_that_always_kills_its_process_is_skipped_and_the_others_writte
     assert f"died {workers.MAX_ATTEMPTS} times" in caplog.text
     rows = read_results(tmp_path / CSV)
     assert {r.im_id for r in rows} == {0, 2, 3}
-    assert poses(rows) == {k: v for k, v in poses(serial).items() if k[1] != 1}
+    assert exact_poses(rows) == {k: v for k, v in exact_poses(serial).items() if k[1] != 1}
 
 
 def _slow_on_image_2(models: Path, mesh_units: str, config: PipelineConfig):
@@ -146,7 +137,7 @@ cli.main()
     again = genflow("bop-csv", dataset, "--detections", dataset / "detections.json", "--out-dir", out, *FAST, "--workers", "2")
     assert again.returncode == 0, again.stderr
     rows = read_results(out / CSV)
-    assert len(rows) == 8 and poses(rows) == poses(serial)
+    assert len(rows) == 8 and exact_poses(rows) == exact_poses(serial)
 
 
 def test_options_a_worker_cannot_start_with_are_one_line(dataset, tmp_path):

@@ -178,13 +178,18 @@ class _Pool:
         executor, running = self.start(), {}
         try:
             while waiting or suspects or running:
-                if suspects:  # after a crash: one at a time, to find the image that kills
-                    if not running:
-                        job = suspects.popleft()
+                # after a crash the images that were in flight go one at a time, to find the one that kills
+                queue, room = (suspects, 1) if suspects else (waiting, self.count)
+                while queue and len(running) < room:
+                    job = queue.popleft()
+                    try:
                         running[executor.submit(_process, job)] = job
-                while waiting and not suspects and len(running) < self.count:
-                    job = waiting.popleft()
-                    running[executor.submit(_process, job)] = job
+                    except BrokenProcessPool:  # a process died since the last wait
+                        queue.appendleft(job)
+                        if running:
+                            break  # the wait below sees which image it held
+                        executor.shutdown(wait=False, cancel_futures=True)  # it died idle: no image to blame
+                        executor = self.start()
                 alone = len(running) == 1
                 done, _ = wait(running, return_when=FIRST_COMPLETED)
                 if any(_crashed(f) for f in done):
