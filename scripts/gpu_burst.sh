@@ -22,6 +22,8 @@ RUN_DIR=${RUN_DIR:-training/refiner}
 DEVICE=${DEVICE:-cuda}
 BATCH=${BATCH:-32}
 WORKERS=${WORKERS:-14}
+WITHOUT=${WITHOUT-photos,meshes,lighting,camera,clutter,grey-cad}  # the world of the run in training/refiner (training/README.md)
+LR=${LR:-5e-5}
 PY=${PY:-python3}
 source scripts/gpu_env.sh
 
@@ -43,7 +45,7 @@ run() {
     resume=(--resume)
     [ -f "$RUN_DIR/genflow.train.pt" ] || resume=(--from src/genflow_cli/refine/weights/genflow.pt)
     $PY -m genflow_cli train refiner --out "$RUN_DIR/genflow.pt" "${resume[@]}" --device "$DEVICE" \
-        --steps 20000 --lr 2e-4 --pose-start 0 --batch "$BATCH" --workers "$WORKERS" --val-every 250 \
+        --steps 20000 --lr "$LR" --pose-start 0 --batch "$BATCH" --workers "$WORKERS" --val-every 250 --without "$WITHOUT" \
         --checkpoint-every 25 --max-minutes "$(awk -v m="$MINUTES" -v s=$((SECONDS - began)) 'BEGIN { print m - s / 60 }')"
     tail -n 3 "$RUN_DIR"/genflow.log.jsonl
 }
