@@ -5,24 +5,17 @@ and the one-line error when Ray is not installed."""
 from __future__ import annotations
 
 import logging
-import os
 import sys
 from functools import partial
-from pathlib import Path
 
 import pytest
 
 from cli_helpers import assert_one_line_error, exact_poses, genflow, genflow_here, serial_bop_csv, synth_with_detections
-from genflow_cli.config import PipelineConfig
-from genflow_cli.io.bop import BopDataset
-from genflow_cli.io.meshes import MeshLibrary
+import scale_out
 from genflow_cli.io.results import read_results
+from scale_out import CSV, FAST, FAST_CONFIG, bop_jobs, dying_work
 
 ray = pytest.importorskip("ray")
-
-FAST = ["--hypotheses", "1", "--iterations", "1", "--coarse-search", "0"]
-FAST_CONFIG = PipelineConfig.from_options(hypotheses=1, iterations=1, coarse_search=0, device="cpu")  # the same, for the API
-CSV = "genflow_synthset-test.csv"
 
 
 @pytest.fixture(scope="module")
@@ -54,39 +47,16 @@ def test_ray_run_writes_the_serial_runs_rows_and_poses(dataset, serial, tmp_path
     assert exact_poses(rows) == exact_poses(serial)
 
 
-def _dying(marker: Path, models: Path, config: PipelineConfig):
-    """The estimate work, except that the first worker to get image 1 dies under it (a hard exit,
-    as a crash or the OOM killer ends a process)."""
-    from genflow_cli.cluster import build_estimate_work
-
-    work = build_estimate_work(models, "mm", config)
-
-    def work_or_die(job, image, depth):
-        if job.im_id == 1 and not marker.exists():
-            marker.touch()
-            os._exit(1)
-        return work(job, image, depth)
-
-    return work_or_die
-
-
-def _jobs(dataset: Path):
-    from genflow_cli.pipeline import prepare_bop_jobs
-
-    library = MeshLibrary(dataset / "models")
-    return library, prepare_bop_jobs(BopDataset(dataset), dataset / "detections.json", library)
-
-
 def test_a_worker_that_dies_has_its_image_retried_on_another(dataset, serial, tmp_path, local_ray, caplog):
     from ray import cloudpickle
 
     from genflow_cli.cluster import on_ray
     from genflow_cli.pipeline import run_jobs
 
-    cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this test module
-    library, jobs = _jobs(dataset)
+    cloudpickle.register_pickle_by_value(scale_out)  # the workers cannot import the tests' modules
+    library, jobs = bop_jobs(dataset)
     marker = tmp_path / "died"
-    results = on_ray(partial(_dying, marker, (dataset / "models").resolve(), FAST_CONFIG), workers=2)
+    results = on_ray(partial(dying_work, marker, False, (dataset / "models").resolve(), FAST_CONFIG), workers=2)
     with caplog.at_level(logging.WARNING, logger="genflow"):
         written = run_jobs(jobs, library, "estimate", results, tmp_path / CSV, resume=True)
     assert marker.exists()  # a worker did die
@@ -101,7 +71,7 @@ def test_a_ray_run_resumes_where_it_stopped(dataset, serial, tmp_path, local_ray
     from genflow_cli.cluster import estimate_on_ray
     from genflow_cli.pipeline import run_jobs
 
-    library, jobs = _jobs(dataset)
+    library, jobs = bop_jobs(dataset)
     source = estimate_on_ray(dataset / "models", "mm", FAST_CONFIG, workers=2)
 
     def stopped_after_one(todo):

@@ -20,15 +20,10 @@ import pytest
 from cli_helpers import assert_one_line_error, exact_poses, genflow, genflow_here, serial_bop_csv, synth_with_detections
 from genflow_cli import workers
 from genflow_cli.config import PipelineConfig
-from genflow_cli.io.bop import BopDataset
-from genflow_cli.io.meshes import MeshLibrary
 from genflow_cli.io.results import read_results
-from genflow_cli.pipeline import prepare_bop_jobs, run_jobs
+from genflow_cli.pipeline import run_jobs
 from genflow_cli.workers import build_estimate_work, in_processes
-
-FAST = ["--hypotheses", "1", "--iterations", "1", "--coarse-search", "0"]
-FAST_CONFIG = PipelineConfig.from_options(hypotheses=1, iterations=1, coarse_search=0, device="cpu")  # the same, for the API
-CSV = "genflow_synthset-test.csv"
+from scale_out import CSV, FAST, FAST_CONFIG, bop_jobs, dying_work
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +38,6 @@ def serial(dataset, tmp_path_factory):
     return serial_bop_csv(dataset, tmp_path_factory.mktemp("serial"), *FAST)
 
 
-
 def test_workers_write_the_serial_runs_rows_and_poses(dataset, serial, tmp_path):
     result = genflow("bop-csv", dataset, "--detections", dataset / "detections.json", "--out-dir", tmp_path, *FAST, "--workers", "2")
     assert result.returncode == 0, result.stderr
@@ -52,29 +46,10 @@ def test_workers_write_the_serial_runs_rows_and_poses(dataset, serial, tmp_path)
     assert exact_poses(rows) == exact_poses(serial)
 
 
-def _dying(marker: Path, always: bool, models: Path, config: PipelineConfig):
-    """The estimate work, except that a process that gets image 1 dies under it (a hard exit, as a
-    crash or the OOM killer ends a process): the first one only, or, with `always`, every one."""
-    work = build_estimate_work(models, "mm", config)
-
-    def work_or_die(job, image, depth):
-        if job.im_id == 1 and (always or not marker.exists()):
-            marker.touch()
-            os._exit(1)
-        return work(job, image, depth)
-
-    return work_or_die
-
-
-def _jobs(dataset: Path):
-    library = MeshLibrary(dataset / "models")
-    return library, prepare_bop_jobs(BopDataset(dataset), dataset / "detections.json", library)
-
-
 def test_a_process_that_dies_has_its_image_tried_again(dataset, serial, tmp_path, caplog):
-    library, jobs = _jobs(dataset)
+    library, jobs = bop_jobs(dataset)
     marker = tmp_path / "died"
-    results = in_processes(partial(_dying, marker, False, dataset / "models", FAST_CONFIG), workers=2)
+    results = in_processes(partial(dying_work, marker, False, dataset / "models", FAST_CONFIG), workers=2)
     with caplog.at_level(logging.WARNING, logger="genflow"):
         written = run_jobs(jobs, library, "estimate", results, tmp_path / CSV, resume=True)
     assert marker.exists()  # a process did die
@@ -86,8 +61,8 @@ def test_a_process_that_dies_has_its_image_tried_again(dataset, serial, tmp_path
 
 
 def test_an_image_that_always_kills_its_process_is_skipped_and_the_others_written(dataset, serial, tmp_path, caplog):
-    library, jobs = _jobs(dataset)
-    results = in_processes(partial(_dying, tmp_path / "died", True, dataset / "models", FAST_CONFIG), workers=2)
+    library, jobs = bop_jobs(dataset)
+    results = in_processes(partial(dying_work, tmp_path / "died", True, dataset / "models", FAST_CONFIG), workers=2)
     with caplog.at_level(logging.WARNING, logger="genflow"):
         written = run_jobs(jobs, library, "estimate", results, tmp_path / CSV, resume=True)
     assert written == 3
