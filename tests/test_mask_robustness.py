@@ -1,9 +1,11 @@
 """Masks a few pixels off (issue 24, item 1): the benchmarks' detector-like perturbations, and the
 refiner's depth against a mask edge that is off.
 
-The depth test pins the issue's target and fails today: it is marked xfail (strict), so that a
-change that makes the refiner robust to the mask edge turns it into a failure until the marker is
-removed, and the test then guards the robustness (docs/benchmarks.md section 4, 2026-12-18)."""
+With the sensor's depth the depth step has the last word on the depth, and the test guards it. From
+RGB the mask's edge still sets the depth: that test pins the issue's target and fails today, so it
+is marked xfail (strict): a change that makes the refiner robust to the mask edge turns it into a
+failure until the marker is removed, and the test then guards the robustness (docs/benchmarks.md
+section 4)."""
 
 from __future__ import annotations
 
@@ -71,16 +73,13 @@ def test_detector_like_masks_are_off_by_up_to_3_px_in_both_directions_some_rough
     assert not detector_like(np.zeros((8, 8), bool), np.random.default_rng(0)).any()
 
 
-@pytest.mark.xfail(strict=True, reason="issue 24 item 1, open: the refiner's depth follows the mask edge "
-                   "(examples/lmo from the truth, masks grown 3 px: median |dz| 37 mm on 2026-12-18)")
-def test_the_depth_does_not_follow_a_mask_edge_3_px_off():
-    """Refined from the true poses within the GT masks grown and shrunk by 3 px, the objects of
-    examples/lmo stay within 15 mm of the truth in depth (median): the mask's edge alone must not set
-    the depth. Within the exact masks the median is about 6 mm (2026-12-18)."""
-    from genflow_cli.io.bop import read_camera, read_scene_gt
-    from genflow_cli.io.images import read_rgb
-    from genflow_cli.io.meshes import MeshLibrary
+def depth_errors_within_masks_3_px_off(with_depth: bool) -> np.ndarray:
+    """|dz| (mm) of the objects of examples/lmo image 3 refined from the true poses within their GT
+    masks grown and shrunk by 3 px (3 iterations, one start), from RGB or with the image's depth."""
     from genflow_cli.build import make_refiner
+    from genflow_cli.io.bop import read_camera, read_scene_gt
+    from genflow_cli.io.images import read_depth, read_rgb
+    from genflow_cli.io.meshes import MeshLibrary
     from genflow_cli.render import get_renderer
 
     camera = read_camera(EXAMPLE / "camera.json")
@@ -95,10 +94,25 @@ def test_the_depth_does_not_follow_a_mask_edge_3_px_off():
         truth.append(pose)
     truth = np.stack(truth)
     image = read_rgb(EXAMPLE / "rgb" / "000003.png")
+    depth = read_depth(EXAMPLE / "depth" / "000003.png", camera.depth_scale) if with_depth else None
     instance = get_renderer().render_scene(models, truth, camera.K, image.shape[1], image.shape[0]).instance
-    masks = [detector_mask(instance == i, margin) for margin in (3, -3) for i in range(len(gt))]
+    masks = [grown(instance == i, margin) for margin in (3, -3) for i in range(len(gt))]
     keep = [i for i, m in enumerate(masks) if m.any()]
     refiner = make_refiner(iterations=3, starts=1)
     both = np.concatenate([truth, truth])[keep]
-    result = refiner.refine(image, camera.K, [(models + models)[i] for i in keep], both.copy(), masks=[masks[i] for i in keep])
-    assert np.median(np.abs(result.poses[:, 2, 3] - both[:, 2, 3])) < 15.0
+    result = refiner.refine(image, camera.K, [(models + models)[i] for i in keep], both.copy(), depth,
+                            masks=[masks[i] for i in keep])
+    return np.abs(result.poses[:, 2, 3] - both[:, 2, 3])
+
+
+@pytest.mark.xfail(strict=True, reason="issue 24 item 1, open: from RGB the refiner's depth follows the mask edge "
+                   "(examples/lmo from the truth, masks grown 3 px: median |dz| 37 mm on 2026-12-18)")
+def test_from_rgb_the_depth_does_not_follow_a_mask_edge_3_px_off():
+    """From RGB, the objects stay within 15 mm of the truth in depth (median): the mask's edge alone
+    must not set the depth. Within the exact masks the median is about 6 mm (2026-12-18)."""
+    assert np.median(depth_errors_within_masks_3_px_off(with_depth=False)) < 15.0
+
+
+def test_with_the_sensors_depth_the_depth_does_not_follow_a_mask_edge_3_px_off():
+    """With the image's depth, the depth step refuses the flow's pull towards the mask's edge."""
+    assert np.median(depth_errors_within_masks_3_px_off(with_depth=True)) < 15.0

@@ -268,3 +268,20 @@ def test_refine_with_detections_hands_each_pose_its_objects_mask(tmp_path, scene
     jobs = prepare_refine_folder(EXAMPLE / "rgb", EXAMPLE / "camera.json", init, library)
     run_refine(jobs, library, refiner, tmp_path / "out.csv")
     assert refiner.masks is None
+
+
+def test_the_sensor_depth_refuses_a_flow_that_pulls_the_object_nearer(scene, tmp_path):
+    """What a mask 3 px too large does to the flow (it aligns the render with the mask's edge): every
+    iteration the flow says the object is 60 mm nearer than it is. From the true pose, with the
+    sensor's depth, the pose stays where the depth puts it instead of following the flow on every
+    other iteration."""
+    from genflow_cli.refine.depth import DepthRefiner
+
+    drill = next(m for m in scene[2] if m.obj_id == 5)
+    rgb, depth, K, truth = render_over_floor(drill, 200, tmp_path)
+    nearer = truth.copy()
+    nearer[:3, 3] *= (800 - 60) / 800  # along the line of sight: the same silhouette, larger
+    refiner = Refiner(OracleBackend(), RefineConfig(iterations=3), depth_refiner=DepthRefiner())
+    result = refiner.refine(rgb, K, [drill], truth[None], depth, gt_poses=nearer[None])
+    assert np.linalg.norm(result.poses[0][:3, 3] - truth[:3, 3]) < 5.0
+    assert rotation_error_deg(result.poses[0][:3, :3], truth[:3, :3]) < 2.0

@@ -64,6 +64,13 @@ def prefer_depth_pose(depth: DepthConfig, flow_score: float, current_score: floa
     return depth_score > current_score + depth.converged_margin and depth_score >= flow_score - depth.flow_margin and not same
 
 
+def depth_refuses_flow(depth: DepthConfig, flow_score: float, current_score: float) -> bool:
+    """Whether the sensor's depth refuses the flow's PnP pose its depth (render-free depth scores): it
+    agrees with the depth clearly worse than the current pose. The flow follows the edge of the mask
+    it is shown, so a mask a few pixels too large pulls the object nearer."""
+    return flow_score < current_score - depth.veto_margin
+
+
 def fit(cues: list[np.ndarray], moved: np.ndarray | None = None, move_prior: float = 0.0) -> np.ndarray:
     """The mean of the cues, less `move_prior` per squared `moved` (a distance as a share of the
     object's diameter, from where the pose started)."""

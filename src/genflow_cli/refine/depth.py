@@ -19,7 +19,11 @@ depth-only alignment that needs no flow at all.
      turning far from the current pose, so that where the depth cannot tell (a symmetric shape, a
      heavily occluded object next to a background) the pose stays where it was.
 The depth pose is kept (`selection.prefer_depth_pose`) when it improves on the current pose and the
-flow's PnP pose is not clearly better (then the flow's pose goes to the loop's guards). A pose that a full search found is, the
+flow's PnP pose is not clearly better (then the flow's pose goes to the loop's guards). Where the
+flow's pose agrees with the depth much worse than the current pose (`selection.depth_refuses_flow`),
+its depth is refused: it goes to the guards moved along its line of sight to the current depth. The
+flow aligns the render with the edge of the mask it is shown, and a mask a few pixels too large
+would otherwise pull the object nearer every other iteration. A pose that a full search found is, the
 next iteration, only searched around in rotation: its depth was fixed already.
 """
 
@@ -34,7 +38,7 @@ from ..config import DepthConfig
 from ..geometry.kabsch import ransac_kabsch
 from ..geometry.poses import along_line_of_sight, rotation_angle_deg
 from ..io.meshes import ObjectModel, PerModel
-from ..selection import prefer_depth_pose
+from ..selection import depth_refuses_flow, prefer_depth_pose
 from ..stages import CropBatch, FlowEstimate
 from .icp import CLOUD_STRIDE, ObservedSurface, icp
 
@@ -201,7 +205,8 @@ class DepthRefiner:
     def refine(
         self, batch: CropBatch, estimate: FlowEstimate, candidates: np.ndarray, models: list[ObjectModel]
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Per item the pose to take, and whether the depth chose it (else it is the flow's PnP pose)."""
+        """Per item the pose to take, and whether the depth chose it (else it is the flow's PnP pose,
+        moved along its line of sight to the current depth where the depth refuses the flow's)."""
         c = self.config
         rng = np.random.default_rng(c.seed)
         out = candidates.copy()
@@ -221,5 +226,7 @@ class DepthRefiner:
             flow, now, new = self.score(np.stack([candidates[b], current, pose]), current, model, batch.observed_depth[b], batch.K[b])
             if prefer_depth_pose(c, flow, now, new, _same(pose, current, model.diameter, c)):
                 out[b], from_depth[b] = pose, True
+            elif depth_refuses_flow(c, flow, now):  # the flow's pose at the current depth, for the guards
+                out[b] = along_line_of_sight(candidates[b], current[2, 3] - candidates[b][2, 3])
         self._searched = {p.tobytes() for p in out[from_depth]}
         return out, from_depth
