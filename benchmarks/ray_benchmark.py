@@ -1,11 +1,12 @@
 """`bop-csv --ray` against the serial run, and the driver's cost per image: a throughput model.
 
 1. The same images (the first --images target images of the dataset, GT boxes and visible masks as
-   `estimate_benchmark.py --masks` makes them) through `genflow bop-csv` twice, one run after the
-   other: serially with one thread (torch's and Mesa llvmpipe's), then with `--ray --ray-workers W` (a local Ray started by
-   the run, one thread per worker). Wall seconds of each whole command (Ray's start included), their
-   ratio, and whether every pose is identical; and, as the ceiling of any scale-out on the machine,
-   two serial runs at once, each on half the images, without Ray.
+   `estimate_benchmark.py --masks` makes them) through `genflow bop-csv` three times, one run after
+   the other: serially with one thread (torch's and Mesa llvmpipe's), with `--ray --ray-workers W` (a
+   local Ray started by the run, one thread per worker), and with `--workers W` (local processes of
+   one thread). Wall seconds of each whole command (Ray's start included), their ratios to the
+   serial run, and whether every pose is identical; and, as the ceiling of any scale-out on the
+   machine, two serial runs at once, each on half the images, without Ray.
 2. The driver alone: --driver-images jobs whose work returns no pose at once, through `cluster.on_ray`
    and a results writer as `run_jobs` uses them; the driver's CPU seconds and wall seconds per image
    and the time it spends writing (each image's rows synced to disk) are what it costs to hand out an
@@ -126,19 +127,21 @@ def main() -> None:
     name = "genflow_bench-test.csv"
 
     runs = {}
-    for label, extra in (("serial, 1 thread", ()), (f"--ray, {args.workers} workers of 1 thread", ("--ray", "--ray-workers", str(args.workers)))):
+    serial = ("--workers", "1")  # bop-csv's default is a worker per core
+    for label, extra in (("serial, 1 thread", serial), (f"--ray, {args.workers} workers of 1 thread", ("--ray", "--ray-workers", str(args.workers))),
+                         (f"--workers {args.workers} (local processes, no Ray)", ("--workers", str(args.workers)))):
         out = Path(tempfile.mkdtemp(dir=args.out))
         wall = bop_csv_at_once(args.dataset, detections, [(targets, out, extra)])
         runs[label] = (wall, read_results(out / name))
     halves = (first_targets(dataset, args.images, args.out / "first_half.json", slice(0, args.images // 2)),
               first_targets(dataset, args.images, args.out / "second_half.json", slice(args.images // 2, None)))
     pair_out = Path(tempfile.mkdtemp(dir=args.out))
-    pair_wall = bop_csv_at_once(args.dataset, detections, [(half, pair_out / half.stem, ()) for half in halves])
+    pair_wall = bop_csv_at_once(args.dataset, detections, [(half, pair_out / half.stem, serial) for half in halves])
     runs["2 serial runs at once, half the images each (no Ray)"] = (
         pair_wall, [r for half in halves for r in read_results(pair_out / half.stem / name)])
-    (serial_wall, serial_rows), (_, ray_rows), _ = runs.values()
+    (serial_wall, serial_rows), (_, ray_rows), (_, local_rows), _ = runs.values()
     key = lambda rows: {(r.scene_id, r.im_id, r.obj_id): (r.score, r.R.tobytes(), r.t.tobytes()) for r in rows}
-    identical = key(serial_rows) == key(ray_rows)
+    identical = key(serial_rows) == key(ray_rows) == key(local_rows)
     images = len({(r.scene_id, r.im_id) for r in serial_rows})
 
     console = Console()
