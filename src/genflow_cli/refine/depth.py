@@ -226,7 +226,7 @@ class DepthRefiner:
             flow, now, new = self.score(np.stack([candidates[b], current, pose]), current, model, batch.observed_depth[b], batch.K[b])
             if prefer_depth_pose(c, flow, now, new, _same(pose, current, model.diameter, c)):
                 out[b], from_depth[b] = pose, True
-            elif depth_refuses_flow(c, flow, now):  # the flow's pose at the current depth, for the guards
+            elif candidates[b][2, 3] > 0 and depth_refuses_flow(c, flow, now):  # the flow's pose at the current depth, for the guards
                 out[b] = along_line_of_sight(candidates[b], current[2, 3] - candidates[b][2, 3])
         self._searched = {p.tobytes() for p in out[from_depth]}
         return out, from_depth
