@@ -270,18 +270,20 @@ def test_refine_with_detections_hands_each_pose_its_objects_mask(tmp_path, scene
     assert refiner.masks is None
 
 
-def test_the_sensor_depth_refuses_a_flow_that_pulls_the_object_nearer(scene, tmp_path):
+def test_within_a_mask_the_sensor_depth_refuses_a_flow_that_pulls_the_object_nearer(scene, tmp_path):
     """What a mask 3 px too large does to the flow (it aligns the render with the mask's edge): every
-    iteration the flow says the object is 60 mm nearer than it is. From the true pose, with the
-    sensor's depth, the pose stays where the depth puts it instead of following the flow on every
-    other iteration."""
+    iteration the flow says the object is 60 mm nearer than it is. From the true pose, refined within
+    the mask with the sensor's depth, the pose stays where the depth puts it instead of following the
+    flow on every other iteration."""
     from genflow_cli.refine.depth import DepthRefiner
+    from genflow_cli.render import get_renderer
 
     drill = next(m for m in scene[2] if m.obj_id == 5)
     rgb, depth, K, truth = render_over_floor(drill, 200, tmp_path)
+    mask = get_renderer().render(drill, truth, K, rgb.shape[1], rgb.shape[0]).mask[0]
     nearer = truth.copy()
     nearer[:3, 3] *= (800 - 60) / 800  # along the line of sight: the same silhouette, larger
     refiner = Refiner(OracleBackend(), RefineConfig(iterations=3), depth_refiner=DepthRefiner())
-    result = refiner.refine(rgb, K, [drill], truth[None], depth, gt_poses=nearer[None])
+    result = refiner.refine(rgb, K, [drill], truth[None], depth, gt_poses=nearer[None], masks=[mask])
     assert np.linalg.norm(result.poses[0][:3, 3] - truth[:3, 3]) < 5.0
     assert rotation_error_deg(result.poses[0][:3, :3], truth[:3, :3]) < 2.0

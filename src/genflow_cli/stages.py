@@ -74,6 +74,7 @@ class CropBatch:
     poses: np.ndarray  # (B, 4, 4) current poses
     observed_depth: np.ndarray | None = None  # (B, S, S) float32 mm, when the input is RGB-D
     gt_poses: np.ndarray | None = None  # (B, 4, 4) ground truth; only the oracle may read it
+    masked: np.ndarray | None = None  # (B,) bool: the observed crop is blanked outside a detection's mask
 
     @property
     def rendered_mask(self) -> np.ndarray:

@@ -19,11 +19,13 @@ depth-only alignment that needs no flow at all.
      turning far from the current pose, so that where the depth cannot tell (a symmetric shape, a
      heavily occluded object next to a background) the pose stays where it was.
 The depth pose is kept (`selection.prefer_depth_pose`) when it improves on the current pose and the
-flow's PnP pose is not clearly better (then the flow's pose goes to the loop's guards). Where the
-flow's pose agrees with the depth much worse than the current pose (`selection.depth_refuses_flow`),
-its depth is refused: it goes to the guards moved along its line of sight to the current depth. The
-flow aligns the render with the edge of the mask it is shown, and a mask a few pixels too large
-would otherwise pull the object nearer every other iteration. A pose that a full search found is, the
+flow's PnP pose is not clearly better (then the flow's pose goes to the loop's guards). Within a
+detection's mask, where the flow's pose agrees with the depth much worse than the current pose
+(`selection.depth_refuses_flow`), its depth is refused: it goes to the guards moved along its line
+of sight to the current depth. The flow aligns the render with the edge of the mask it is shown,
+and a mask a few pixels too large would otherwise pull the object nearer every other iteration;
+in the whole crop (boxes alone) the flow's large first corrections often pass through a worse depth
+fit, and refusing them cost held-out objects (docs/benchmarks.md, section 4). A pose that a full search found is, the
 next iteration, only searched around in rotation: its depth was fixed already.
 """
 
@@ -206,11 +208,13 @@ class DepthRefiner:
         self, batch: CropBatch, estimate: FlowEstimate, candidates: np.ndarray, models: list[ObjectModel]
     ) -> tuple[np.ndarray, np.ndarray]:
         """Per item the pose to take, and whether the depth chose it (else it is the flow's PnP pose,
-        moved along its line of sight to the current depth where the depth refuses the flow's)."""
+        moved along its line of sight to the current depth where the item is refined within a mask and
+        the depth refuses the flow's)."""
         c = self.config
         rng = np.random.default_rng(c.seed)
         out = candidates.copy()
         from_depth = np.zeros(len(models), bool)
+        masked = batch.masked if batch.masked is not None else np.zeros(len(models), bool)
         for b, model in enumerate(models):
             starts = [candidates[b]]
             src, dst = flow_pairs(batch, estimate, b, c.certainty_threshold)
@@ -226,7 +230,7 @@ class DepthRefiner:
             flow, now, new = self.score(np.stack([candidates[b], current, pose]), current, model, batch.observed_depth[b], batch.K[b])
             if prefer_depth_pose(c, flow, now, new, _same(pose, current, model.diameter, c)):
                 out[b], from_depth[b] = pose, True
-            elif candidates[b][2, 3] > 0 and depth_refuses_flow(c, flow, now):  # the flow's pose at the current depth, for the guards
+            elif masked[b] and candidates[b][2, 3] > 0 and depth_refuses_flow(c, flow, now):  # the flow's pose at the current depth
                 out[b] = along_line_of_sight(candidates[b], current[2, 3] - candidates[b][2, 3])
         self._searched = {p.tobytes() for p in out[from_depth]}
         return out, from_depth

@@ -104,6 +104,7 @@ class Refiner:
             poses=poses,
             observed_depth=None if depth is None else np.stack([c.apply(depth, nearest=True) for c in crops]),
             gt_poses=gt_poses,
+            masked=np.array([m is not None for m in masks]),
         )
 
     def _scores(self, batch: CropBatch, fields: list[EdgeField], rgb: np.ndarray, rdepth: np.ndarray) -> np.ndarray:
