@@ -96,7 +96,7 @@ class DepthConfig:
     converged_margin: float = 0.005  # if it scores this much better than the current pose
     same_deg: float = 3.0  # and moves more than this or same_size of the diameter: else converged
     same_size: float = 0.05
-    veto_margin: float = 0.1  # a flow pose this much worse in depth than the current one keeps the current depth
+    veto_margin: float = 0.1  # within a mask, a flow pose this much worse in depth than the current one keeps the current depth
     depth_modes: int = 2  # depth fixes tried: the highest modes of the depth gaps
     mean_shift_steps: int = 5
     start_angle_deg: float = 30.0  # the best ICP start is turned by this about start_axes axes

@@ -25,8 +25,8 @@ detection's mask, where the flow's pose agrees with the depth much worse than th
 of sight to the current depth. The flow aligns the render with the edge of the mask it is shown,
 and a mask a few pixels too large would otherwise pull the object nearer every other iteration;
 in the whole crop (boxes alone) the flow's large first corrections often pass through a worse depth
-fit, and refusing them cost held-out objects (docs/benchmarks.md, section 4). A pose that a full search found is, the
-next iteration, only searched around in rotation: its depth was fixed already.
+fit, and refusing them cost held-out objects (docs/benchmarks.md, section 4). A pose that a full
+search found is, the next iteration, only searched around in rotation: its depth was fixed already.
 """
 
 from __future__ import annotations
