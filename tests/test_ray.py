@@ -30,7 +30,6 @@ def serial(dataset, tmp_path_factory):
     return serial_bop_csv(dataset, tmp_path_factory.mktemp("serial"), *FAST)
 
 
-
 @pytest.fixture(scope="module")
 def local_ray():
     ray.init(num_cpus=2, logging_level=logging.WARNING)

@@ -65,9 +65,9 @@ def prefer_depth_pose(depth: DepthConfig, flow_score: float, current_score: floa
 
 
 def depth_refuses_flow(depth: DepthConfig, flow_score: float, current_score: float) -> bool:
-    """Whether the sensor's depth refuses the flow's PnP pose its depth (render-free depth scores): it
-    agrees with the depth clearly worse than the current pose. The flow follows the edge of the mask
-    it is shown, so a mask a few pixels too large pulls the object nearer."""
+    """Whether the sensor's depth refuses the depth of the flow's PnP pose (render-free depth scores):
+    that pose agrees with the depth clearly worse than the current one. The flow follows the edge of
+    the mask it is shown, so a mask a few pixels too large pulls the object nearer."""
     return flow_score < current_score - depth.veto_margin
 
 
