@@ -12,7 +12,8 @@ stages'), the same images and detections for every variant.
 Variants: "default" (PipelineConfig()); "no-templates" (the 2M, as before onboarding templates);
 "h5", "h3", "h10": hypotheses a detection (with and without templates); "samples64", "samples48":
 search samples a round; "search6": 6 rounds from 12 degrees ("samples64" and "search6" are the
-defaults since 12-20, kept to rebuild docs/benchmarks.md's rows); "search8x96": the search before 12-20 (8 rounds of 96 from 15
+defaults since 12-20, kept to rebuild docs/benchmarks.md's rows); "search4", "search5": 4 or 5
+rounds (the first ones: the turns as large); "search8x96": the search before 12-20 (8 rounds of 96 from 15
 degrees); "candidates48": 48 templates rendered; "cull2": each detection's best 2 (not 3) go on after the
 first iteration; "screen2": they go on for 2 iterations (not 3) before its best alone does; and "+"-joined combinations ("h5+samples64"): the
 code of 12-20 before the templates is "no-templates+h10+search8x96".
@@ -68,6 +69,8 @@ CHANGES = {  # name -> what it changes in a configuration
     "samples64": lambda c: _search(c, samples=64),
     "samples48": lambda c: _search(c, samples=48),
     "search6": lambda c: _search(c, rounds=6, sigma_deg=12.0),
+    "search4": lambda c: _search(c, rounds=4),
+    "search5": lambda c: _search(c, rounds=5),
     "candidates48": lambda c: _templates(c, candidates=48),
     "cull2": lambda c: replace(c, selection=replace(c.selection, cull_to=2)),
     "screen2": lambda c: replace(c, selection=replace(c.selection, screen_iterations=2)),

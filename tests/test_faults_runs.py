@@ -89,7 +89,7 @@ def two_images(w, tmp):
 
 def estimate(w, out, images=None, detections=None, *extra):
     return genflow_here("estimate", images or w["rgb"], "--meshes", w["models"], "--camera", w["camera"],
-                        "--detections", detections or w["detections"], "--out", out, *FAST, *extra)
+                        "--detections", detections or w["detections"], "--out", out, *FAST, "--workers", "1", *extra)  # where the stub is
 
 
 @contextlib.contextmanager

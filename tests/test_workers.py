@@ -1,5 +1,5 @@
-"""`bop-csv --workers N`: the images on N local processes of one thread each. The serial run's rows
-and poses; a process killed under an image (the image retried, nothing lost or written twice); an
+"""`bop-csv --workers N` (and `estimate`'s over a folder): the images on N local processes of one
+thread each. The serial run's rows and poses; a process killed under an image (the image retried, nothing lost or written twice); an
 image that always kills its process (reported and skipped, the others written); Ctrl-C (the run
 stops at once, the images done kept, a rerun finishes them); the defaults; and one-line errors for
 options no worker can start with."""
@@ -44,6 +44,23 @@ def test_workers_write_the_serial_runs_rows_and_poses(dataset, serial, tmp_path)
     rows = read_results(tmp_path / CSV)
     assert len(rows) == len(serial) == 8
     assert exact_poses(rows) == exact_poses(serial)
+
+
+def test_estimate_on_a_folder_takes_the_images_on_workers_and_draws_their_pictures(dataset, tmp_path):
+    """`estimate --workers 2` over an image folder: the rows and poses of `--workers 1` with one
+    thread, and each image's picture, drawn in the worker that estimated it, in the run's index."""
+    folder = ("estimate", dataset / "test" / "000000" / "rgb", "--meshes", dataset / "models",
+              "--camera", dataset / "test" / "000000" / "scene_camera.json", "--detections", dataset / "detections.json", *FAST)
+    one = subprocess.run([sys.executable, "-m", "genflow_cli", *map(str, folder), "--out", tmp_path / "one.csv", "--workers", "1"],
+                         capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert one.returncode == 0, one.stderr
+    result = genflow(*folder, "--out", tmp_path / "two.csv", "--workers", "2", "--viz", tmp_path / "viz")
+    assert result.returncode == 0, result.stderr
+    rows = read_results(tmp_path / "two.csv")
+    assert len(rows) == 8 and sorted({r.im_id for r in rows}) == [0, 1, 2, 3]
+    assert exact_poses(rows) == exact_poses(read_results(tmp_path / "one.csv"))
+    assert len(list((tmp_path / "viz").glob("*.png"))) == 4
+    assert (tmp_path / "viz" / "index.html").read_text().count("<img") == 4
 
 
 def test_a_process_that_dies_has_its_image_tried_again(dataset, serial, tmp_path, caplog):

@@ -131,23 +131,30 @@ def estimate(
     refine_in_mask: bool = RefineInMaskOpt,
     mesh_units: str = UnitsOpt,
     device: str = DeviceOpt,
+    workers: Optional[int] = typer.Option(None, "--workers", help="Processes on this machine, one thread each, that take a folder's images in turn (default: one image in this process; several on a CPU one per core, as many as the memory holds; 1 on a GPU)."),
 ) -> None:
     """Estimate the 6D pose of every detected object: coarse hypotheses, refinement, BOP CSV.
 
     Example: genflow estimate examples/lmo/rgb --meshes examples/lmo/models --camera examples/lmo/camera.json --detections examples/lmo/detections.json --out poses.csv --viz overlays/
     """
-    from .pipeline import run_estimate
+    from .pipeline import run_estimate, run_jobs
+    from .workers import estimate_here
 
     check_format(fmt)
     config = PipelineConfig.from_options(backend=backend, iterations=iterations, checkpoint=checkpoint, hypotheses=hypotheses, scorer=scorer,
                                          coarse_checkpoint=coarse_checkpoint, refine_in_mask=refine_in_mask, coarse_search=coarse_search,
                                          templates=templates, device=device)
-    estimator = build_pose_estimator(config)
+    if workers is not None and workers < 1:
+        raise InputError(None, "--workers must be at least 1")
     library = MeshLibrary(meshes, mesh_units)
-    jobs = prepare_jobs(images, camera, detections, library, depth)
-    written = run_estimate([j for j in jobs if j.detections], library, estimator, out, viz, fmt=fmt)
-    note(f"wrote {out}: {written} of {sum(bool(j.detections) for j in jobs)} images with detections")
-    if written < sum(bool(j.detections) for j in jobs):
+    jobs = [j for j in prepare_jobs(images, camera, detections, library, depth) if j.detections]
+    if workers == 1 or (workers is None and len(jobs) == 1):  # here, on every core's threads
+        written = run_estimate(jobs, library, build_pose_estimator(config), out, viz, fmt=fmt)
+    else:
+        resolve_device(config.device)  # --device cuda where there is none: one line, before any worker starts
+        written = run_jobs(jobs, library, "estimate", estimate_here(config, meshes, mesh_units, workers, viz), out, viz=viz, fmt=fmt)
+    note(f"wrote {out}: {written} of {len(jobs)} images with detections")
+    if written < len(jobs):
         raise typer.Exit(1)
 
 

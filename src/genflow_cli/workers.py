@@ -69,13 +69,14 @@ class PoseWorker:
             return str(exc)
 
 
-def build_estimate_work(models: Path, mesh_units: str, config: PipelineConfig):
-    """`bop-csv`'s work, made on the worker: the pipeline for `config` over the meshes in `models`."""
+def build_estimate_work(models: Path, mesh_units: str, config: PipelineConfig, viz: Path | None = None):
+    """`estimate`'s and `bop-csv`'s work, made on the worker: the pipeline for `config` over the
+    meshes in `models` (with `viz`, each image's picture drawn there too)."""
     from .build import build_pose_estimator
     from .io.meshes import MeshLibrary
     from .pipeline import estimate_work
 
-    return estimate_work(build_pose_estimator(config), MeshLibrary(models, mesh_units))
+    return estimate_work(build_pose_estimator(config), MeshLibrary(models, mesh_units), viz)
 
 
 def usable_cores() -> int:
@@ -156,9 +157,10 @@ def in_processes(build, workers: int, threads: int = 1):
     return results
 
 
-def estimate_here(config: PipelineConfig, models: Path, mesh_units: str, workers: int | None = None):
-    """`bop-csv`'s results source on this machine: `workers` processes (None: `default_workers`)."""
-    return in_processes(partial(build_estimate_work, Path(models), mesh_units, config),
+def estimate_here(config: PipelineConfig, models: Path, mesh_units: str, workers: int | None = None,
+                  viz: Path | None = None):
+    """The pipeline's results source on this machine: `workers` processes (None: `default_workers`)."""
+    return in_processes(partial(build_estimate_work, Path(models), mesh_units, config, viz),
                         default_workers(config.device) if workers is None else workers)
 
 
