@@ -109,6 +109,7 @@ def test_counts_out_of_range(tmp_path):
     examples = (EXAMPLE / "rgb", EXAMPLE / "models", EXAMPLE / "camera.json", EXAMPLE / "detections.json")
     assert_one_line_error(estimate(tmp_path, *examples, "--coarse-search", "-1"), "--coarse-search must be 0 or more")
     assert_one_line_error(estimate(tmp_path, *examples, "--hypotheses", "0"), "--hypotheses must be at least 1")
+    assert_one_line_error(estimate(tmp_path, *examples, "--workers", "0"), "--workers must be at least 1")
 
 
 def test_render_bad_pose_string(tmp_path):
