@@ -22,7 +22,7 @@ RUN_DIR=${RUN_DIR:-training/refiner}
 DEVICE=${DEVICE:-cuda}
 BATCH=${BATCH:-32}
 WORKERS=${WORKERS:-14}
-WITHOUT=${WITHOUT-photos,meshes,lighting,camera,clutter,grey-cad}  # the world of the run in training/refiner (training/README.md)
+WITHOUT=${WITHOUT-clutter,masked}  # the world of the run in training/refiner (training/README.md)
 LR=${LR:-5e-5}
 PY=${PY:-python3}
 source scripts/gpu_env.sh
