@@ -4,7 +4,8 @@ on a detection file made from the ground truth, scored with `genflow eval`.
 Detections: each BOP'19 target's visible box (scene_gt_info's bbox_visib), score 1, and with --masks
 its visible mask (the GT render z-buffered against the other annotated objects), as CNOS-style
 detectors give. Prints AR_MSSD, AR_MSPD (and AR_VSD / AR where the images have depth) and the
-seconds per image, for each --hypotheses value asked for.
+seconds per image, for each --hypotheses value asked for: the command's wall time over the images,
+and the CSV's (an image's time in its worker: with bop-csv's workers, several at once).
 
     .venv/bin/python benchmarks/estimate_benchmark.py --masks
     .venv/bin/python benchmarks/estimate_benchmark.py --masks --coarse-search 0   # no local search after the templates' (or the 2M's) candidates
@@ -22,6 +23,7 @@ import argparse
 import datetime
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -113,7 +115,7 @@ def main() -> None:
     table = Table(title=f"genflow bop-csv on {args.dataset.name}{subset}, {n} detections from GT boxes{f' and masks (grown {args.mask_margin:+d} px{rough})' if args.masks else ''}, "
                         f"refiner sees {'the whole crop' if args.refine_whole_crop else 'the masked crop'}, backend {args.backend}, scorer {args.scorer}, "
                         f"coarse search {args.coarse_search} rounds ({cpu_model()}, {datetime.date.today()})")
-    for col in ("hypotheses", "AR_MSSD", "AR_MSPD", "AR_VSD", "AR", "s/image"):
+    for col in ("hypotheses", "AR_MSSD", "AR_MSPD", "AR_VSD", "AR", "wall s/image", "CSV s/image"):
         table.add_column(col, justify="right")
     for hyps in args.hypotheses:
         out_dir = args.out / f"h{hyps or 'default'}{tag}{'_whole' if args.refine_whole_crop else ''}_{args.backend}_{args.scorer}_s{args.coarse_search}"
@@ -126,13 +128,17 @@ def main() -> None:
         cmd += [] if hyps is None else ["--hypotheses", str(hyps)]
         for flag, value in (("--checkpoint", args.checkpoint), ("--coarse-checkpoint", args.coarse_checkpoint)):
             cmd += [] if value is None else [flag, str(value)]
+        start = time.perf_counter()
         subprocess.run(cmd, check=True)
+        wall = time.perf_counter() - start
         results = read_results(csv)
         keep = target_images(dataset, args.images)
         report = evaluate(results, dataset, [t for t in dataset.targets() if (t.scene_id, t.im_id) in keep])
         fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
-        seconds = sum({(r.scene_id, r.im_id): r.time for r in results}.values()) / len({(r.scene_id, r.im_id) for r in results})
-        table.add_row("default" if hyps is None else str(hyps), fmt(report.ar_mssd), fmt(report.ar_mspd), fmt(report.ar_vsd), fmt(report.ar), f"{seconds:.1f}")
+        images = len({(r.scene_id, r.im_id) for r in results})
+        seconds = sum({(r.scene_id, r.im_id): r.time for r in results}.values()) / images  # an image's time in its worker
+        table.add_row("default" if hyps is None else str(hyps), fmt(report.ar_mssd), fmt(report.ar_mspd), fmt(report.ar_vsd), fmt(report.ar),
+                      f"{wall / images:.1f}", f"{seconds:.1f}")
         Console().print(table)
 
 
