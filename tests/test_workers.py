@@ -133,9 +133,13 @@ cli.main()
 
 
 def test_options_a_worker_cannot_start_with_are_one_line(dataset, tmp_path):
-    result = genflow_here("bop-csv", dataset, "--detections", dataset / "detections.json", "--out-dir", tmp_path, *FAST,
-                          "--workers", "2", "--checkpoint", tmp_path / "missing.pt")
-    assert_one_line_error(result, "missing.pt", "no such GenFlow checkpoint")
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(b"not a checkpoint")
+    for checkpoint, words in ((tmp_path / "missing.pt", "no such GenFlow checkpoint"), (broken, "not a GenFlow checkpoint")):
+        result = genflow_here("bop-csv", dataset, "--detections", dataset / "detections.json", "--out-dir", tmp_path / "out", *FAST,
+                              "--workers", "2", "--checkpoint", checkpoint)
+        assert_one_line_error(result, checkpoint.name, words)
+        assert not (tmp_path / "out").exists()  # refused by the driver, not by its workers after the CSV was begun
     for options, words in ((["--workers", "0"], "--workers must be at least 1"), (["--workers", "2", "--ray"], "give --ray-workers")):
         result = genflow_here("bop-csv", dataset, "--detections", dataset / "detections.json", "--out-dir", tmp_path / "bad", *options)
         assert_one_line_error(result, words)

@@ -67,6 +67,19 @@ def make_refiner(config: PipelineConfig | None = None, **options) -> PoseRefiner
     return with_starts(_loop(config, resolve_device(config.device)), config.refine.starts)
 
 
+def check_checkpoints(config: PipelineConfig) -> None:
+    """Read the checkpoint files `config` names (not the networks in them): a run whose workers
+    build the pipeline refuses a missing or broken one here, as a worker would, before anything is
+    written."""
+    from .coarse.network import read_checkpoint as read_coarse
+    from .refine.network import read_checkpoint as read_genflow
+
+    if config.backend == "genflow" and config.checkpoint is not None:
+        read_genflow(config.checkpoint)
+    if config.scorer == "learned" and config.coarse_checkpoint is not None:
+        read_coarse(config.coarse_checkpoint)
+
+
 def build_pose_estimator(config: PipelineConfig | None = None, **options) -> PoseEstimator:
     """The pipeline of `genflow estimate`: coarse hypotheses, refinement, the best kept."""
     config = _config(config, options)

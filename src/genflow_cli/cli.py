@@ -20,7 +20,7 @@ from typer.core import TyperGroup
 from rich.logging import RichHandler
 
 from . import __version__
-from .build import build_pose_estimator, make_refiner
+from .build import build_pose_estimator, check_checkpoints, make_refiner
 from .config import DEFAULT_DEVICE, CoarseConfig, PipelineConfig, RefineConfig, SearchConfig, SelectionConfig, StartsConfig, TemplateConfig
 from .device import DEVICE_HELP, resolve_device
 from .errors import InputError, Interrupted
@@ -152,6 +152,7 @@ def estimate(
         written = run_estimate(jobs, library, build_pose_estimator(config), out, viz, fmt=fmt)
     else:
         resolve_device(config.device)  # --device cuda where there is none: one line, before any worker starts
+        check_checkpoints(config)
         written = run_jobs(jobs, library, "estimate", estimate_here(config, meshes, mesh_units, workers, viz), out, viz=viz, fmt=fmt)
     note(f"wrote {out}: {written} of {len(jobs)} images with detections")
     if written < len(jobs):
@@ -251,6 +252,7 @@ def bop_csv(
                                          coarse_search=coarse_search, templates=templates, device=device)  # bad options: one line, before any worker starts
     if ray and workers is not None:
         raise InputError(None, "--workers is for a run on this machine: with --ray give --ray-workers")
+    check_checkpoints(config)
     library = MeshLibrary(bop.models_dir())
     if ray:
         from .cluster import estimate_on_ray
