@@ -44,6 +44,28 @@ def test_bop_ply_matches_models_info():
     assert lib.get(1) is lib.get(1), "meshes load once"
 
 
+def test_a_dense_convex_scan_gets_its_diameter_without_measuring_every_pair(tmp_path, monkeypatch):
+    """A ball scanned at 40k vertices has them all on its hull: 800M pairs would need 6 GB (a
+    scan of 160k, 100 GB: it did not load)."""
+    import scipy.spatial.distance
+    from scipy.spatial.distance import pdist
+
+    from genflow_cli.io import meshes
+
+    def few_pairs(points):
+        assert len(points) <= meshes.DIAMETER_EXACT
+        return pdist(points)
+
+    ball = trimesh.creation.icosphere(subdivisions=6, radius=50.0)
+    assert len(ball.vertices) > meshes.DIAMETER_EXACT
+    ball.export(tmp_path / "ball.ply")
+    with monkeypatch.context() as m:
+        m.setattr(scipy.spatial.distance, "pdist", few_pairs)
+        assert load_mesh(tmp_path / "ball.ply").diameter == pytest.approx(100.0, rel=2.5e-3)
+    cloud = np.random.default_rng(0).normal(size=(3000, 3)) * (1.0, 2.0, 0.5)
+    assert pdist(meshes._extremes(cloud)).max() == pytest.approx(pdist(cloud).max(), rel=2.5e-3)  # within the bound
+
+
 def test_surface_points_fixed_and_on_surface(tmp_path):
     trimesh.creation.box(extents=(40, 60, 80)).export(tmp_path / "obj_000001.ply")
     a = load_mesh(tmp_path / "obj_000001.ply", 1)

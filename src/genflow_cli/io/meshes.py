@@ -31,6 +31,8 @@ MAPPING_FILE = "objects.json"
 BOP_NAME = re.compile(r"^obj_(\d+)$")
 N_SURFACE_POINTS = 2048
 PLAUSIBLE_DIAMETER_MM = (5.0, 5000.0)
+DIAMETER_EXACT = 5000  # hull vertices whose pairs are all measured (12.5M distances, 100 MB)
+DIAMETER_DIRECTIONS = 500  # else: the extremes along this many directions (0.25% short at worst)
 DEFAULT_GREY = (0.7, 0.7, 0.7)
 T = TypeVar("T")
 
@@ -118,8 +120,25 @@ def _vertex_colors(mesh: trimesh.Trimesh) -> np.ndarray | None:
     return None
 
 
+def _extremes(points: np.ndarray, directions: int = DIAMETER_DIRECTIONS) -> np.ndarray:
+    """The points that are farthest along +-u for `directions` directions u spread over the sphere
+    (a golden-angle spiral): the two ends of the diameter are among them to within the spiral's
+    spacing, so the largest distance between these is the diameter to within 0.25%."""
+    k = np.arange(directions) + 0.5
+    z = 1 - 2 * k / directions
+    ring = np.sqrt(1 - z**2)
+    u = np.stack([ring * np.cos(np.pi * (3 - np.sqrt(5)) * k), ring * np.sin(np.pi * (3 - np.sqrt(5)) * k), z], 1)
+    ends = []
+    for block in np.array_split(u, max(1, directions * len(points) // 2**22)):  # (N, block) at most 32 MB at a time
+        along = points @ block.T
+        ends += [along.argmax(0), along.argmin(0)]
+    return points[np.unique(np.concatenate(ends))]
+
+
 def diameter_of(vertices: np.ndarray) -> float:
-    """Largest distance between two vertices (as BOP's models_info), via the convex hull."""
+    """Largest distance between two vertices (as BOP's models_info), via the convex hull: exact
+    among up to DIAMETER_EXACT hull vertices (all pairs), else among the hull's extremes along many
+    directions (a dense convex scan, a ball or a can, has more hull vertices than pairs fit memory)."""
     from scipy.spatial import ConvexHull, QhullError
     from scipy.spatial.distance import pdist
 
@@ -128,6 +147,8 @@ def diameter_of(vertices: np.ndarray) -> float:
         pts = pts[ConvexHull(pts).vertices]
     except (QhullError, ValueError):
         pass  # flat or degenerate: all vertices
+    if len(pts) > DIAMETER_EXACT:
+        pts = _extremes(pts)
     return float(pdist(pts).max()) if len(pts) > 1 else 0.0
 
 
