@@ -10,7 +10,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from genflow_cli.build import make_refiner
-from genflow_cli.coarse.estimator import CoarseEstimator, top_distinct
+from genflow_cli.coarse.estimator import CoarseEstimator
 from genflow_cli.coarse.gmm import gmm_rotations
 from genflow_cli.coarse.rotations import spacing_deg, super_fibonacci
 from genflow_cli.coarse.scorer import ClassicalScorer
@@ -298,4 +298,28 @@ def test_render_proxy_is_light_and_looks_the_same(scene):
     full, light = (get_renderer().render(m, pose, Kc, 128, 128) for m in (model, proxy))
     assert (full.mask & light.mask).sum() / (full.mask | light.mask).sum() > 0.97
     assert np.abs(full.rgb[full.mask & light.mask].astype(int) - light.rgb[full.mask & light.mask]).mean() < 10
-    assert coarse_proxy(scene[0], 1000) is scene[0]  # textured: left whole
+
+
+def test_a_textured_models_proxy_keeps_its_texture_without_smearing_it_across_seams(scene):
+    """Decimated too, to 4 times the triangles (a textured scan can have 300k): they take their texture
+    coordinates from the nearest original vertices, except those that span a seam of the texture,
+    which take one texel. The render stays close to the whole model's, nearer than with the
+    coordinates carried over at the seams too."""
+    from genflow_cli.coarse import proxy as proxies
+
+    model = scene[0]
+    assert model.is_textured and proxies.coarse_proxy(model, 4000) is model  # 8224 triangles: within 4 x 4000
+    proxy = proxies.coarse_proxy(model, 500)
+    assert len(proxy.faces) <= 4 * 500 and proxy.is_textured
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(proxies, "SEAM_SPREAD", np.inf)  # no triangle is taken for a seam
+        smeared = proxies.coarse_proxy(model, 500)
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_euler("xyz", [120, -40, 10], degrees=True).as_matrix()
+    pose[:3, 3] = [0, 0, 4 * model.diameter]
+    Kc = np.array([[500.0, 0, 64], [0, 500.0, 64], [0, 0, 1]])
+    full, light, worse = (get_renderer().render(m, pose, Kc, 128, 128) for m in (model, proxy, smeared))
+    both = full.mask & light.mask
+    assert both.sum() / (full.mask | light.mask).sum() > 0.97
+    seams, carried = (np.abs(full.rgb[both].astype(int) - r.rgb[both]).mean() for r in (light, worse))
+    assert seams < 0.85 * carried  # measured: 5.0 against 6.8
