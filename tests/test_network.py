@@ -321,8 +321,9 @@ def test_bad_checkpoints_are_input_errors_naming_the_file(tmp_path):
         load_checkpoint(tmp_path / "unknown.pt")
 
 
-def test_backend_answers_the_refinement_loop(tmp_path, batch):
+def test_backend_answers_the_refinement_loop(tmp_path, batch, monkeypatch):
     from genflow_cli.config import RefineConfig
+    from genflow_cli.refine import genflow_backend
     from genflow_cli.refine.refiner import Refiner
     from genflow_cli.stages import CropBatch
 
@@ -342,6 +343,12 @@ def test_backend_answers_the_refinement_loop(tmp_path, batch):
     assert estimate.flow.shape == (2, 64, 64, 2)
     torch.testing.assert_close(estimate.flow, last.flow, atol=1e-4, rtol=0)
     torch.testing.assert_close(estimate.weights, last.weights, atol=1e-5, rtol=0)
+    # on a CPU the batch goes through the network in chunks, put back together in their order
+    assert (last.flow[0] - last.flow[1]).abs().max() > 0.01
+    monkeypatch.setattr(genflow_backend, "CPU_CHUNK", 1)
+    one_by_one = backend.estimate(crops)
+    torch.testing.assert_close(one_by_one.flow, last.flow, atol=1e-4, rtol=0)
+    torch.testing.assert_close(one_by_one.weights, last.weights, atol=1e-5, rtol=0)
     # the whole loop runs on it (an untrained network: only that the poses stay finite and rigid)
     model = textured_box()
     K = batch["K_crop"][0].numpy().copy()

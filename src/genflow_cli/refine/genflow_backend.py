@@ -20,6 +20,10 @@ from ..stages import CropBatch, FlowEstimate
 from .network import GenFlowNet, load_checkpoint
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "genflow.pt"
+# On a CPU the network takes a batch this many crops at a time: a crop costs more in a larger batch, whose
+# activations no longer fit the cache (40 crops as one batch took 1.6x as long as in fives of 8; a GPU
+# takes the whole batch at once)
+CPU_CHUNK = 8
 
 
 class GenFlowBackend:
@@ -41,12 +45,13 @@ class GenFlowBackend:
     @torch.no_grad()
     def estimate(self, batch: CropBatch) -> FlowEstimate:
         device = self.device
-        outputs = self.net(
+        inputs = (
             images_to_tensor(batch.observed, device),
             images_to_tensor(batch.rendered_rgb, device),
             torch.as_tensor(batch.rendered_depth, device=device),
             torch.as_tensor(batch.K, device=device),
             torch.as_tensor(batch.poses, device=device),
         )
-        last = outputs.updates[-1]
-        return FlowEstimate(last.flow.cpu(), last.certainty.cpu(), last.sensitivity.cpu())
+        step = CPU_CHUNK if device.type == "cpu" else len(batch.K)
+        lasts = [self.net(*(x[i:i + step] for x in inputs)).updates[-1] for i in range(0, len(batch.K), step)]
+        return FlowEstimate(*(torch.cat([getattr(u, name) for u in lasts]).cpu() for name in ("flow", "certainty", "sensitivity")))
