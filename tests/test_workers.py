@@ -89,9 +89,9 @@ def test_an_image_that_always_kills_its_process_is_skipped_and_the_others_writte
     assert exact_poses(rows) == {k: v for k, v in exact_poses(serial).items() if k[1] != 1}
 
 
-def _slow_on_image_2(models: Path, mesh_units: str, config: PipelineConfig):
+def _slow_on_image_2(models: Path, mesh_units: str, config: PipelineConfig, viz: Path | None = None):
     """bop-csv's work, except that image 2 takes two minutes."""
-    work = build_estimate_work(models, mesh_units, config)
+    work = build_estimate_work(models, mesh_units, config, viz)
 
     def work_or_wait(job, image, depth):
         if job.im_id == 2:

@@ -223,12 +223,16 @@ class _Pool:
                     suspects.appendleft(job)
                 else:
                     yield job, RuntimeError(f"its worker process died {tries} times under it")
-        except BaseException:  # Ctrl-C, or the run ended early: the images in flight are not waited for
-            for process in (getattr(executor, "_processes", None) or {}).values():  # no public way before Python 3.14
-                process.terminate()
-            executor.shutdown(wait=False, cancel_futures=True)
-            raise
-        executor.shutdown(wait=True)
+        finally:  # the run's end, Ctrl-C or an early stop: the images in flight are not waited for
+            _stop(executor)
+
+
+def _stop(executor: ProcessPoolExecutor) -> None:
+    """End the pool's processes now: they hold nothing that is not back with the driver, and their
+    own exit (unloading torch) would keep the driver waiting most of a second."""
+    for process in (getattr(executor, "_processes", None) or {}).values():  # no public way before Python 3.14
+        process.terminate()
+    executor.shutdown(wait=False, cancel_futures=True)
 
 
 def _crashed(future) -> bool:
