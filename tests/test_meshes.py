@@ -66,6 +66,33 @@ def test_a_dense_convex_scan_gets_its_diameter_without_measuring_every_pair(tmp_
     assert pdist(meshes._extremes(cloud)).max() == pytest.approx(pdist(cloud).max(), rel=2.5e-3)  # within the bound
 
 
+def test_a_parsed_mesh_is_kept_for_the_next_load_until_its_file_changes(tmp_path, monkeypatch):
+    from genflow_cli.io import meshes
+
+    parses = []
+    parse = meshes._parse
+    monkeypatch.setattr(meshes, "_parse", lambda *args: parses.append(args[0].name) or parse(*args))
+    ply = tmp_path / "obj_000005.ply"
+    shutil.copy(EXAMPLE_MODELS / ply.name, ply)
+    first, again = load_mesh(ply, 5), load_mesh(ply, 5)
+    assert parses == [ply.name]  # the second from the cache
+    for name in ("vertices", "faces", "normals", "colors", "points"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(first, name))
+    assert again.diameter == first.diameter and again.obj_id == 5 and again.path == ply
+    assert load_mesh(ply, 5, units="cm").diameter == pytest.approx(10 * first.diameter)  # its own entry
+    assert parses == [ply.name] * 2
+    trimesh.creation.box(extents=(10, 20, 30)).export(ply)  # the file changes: parsed again
+    assert load_mesh(ply, 5).diameter == pytest.approx(np.sqrt(1400), rel=1e-5)
+    assert parses == [ply.name] * 3
+    textured = tmp_path / "obj_000003.ply"  # a texture is another file (or none): parsed every time
+    textured_box().export(textured)
+    assert load_mesh(textured).is_textured and load_mesh(textured).is_textured
+    assert parses[3:] == [textured.name] * 2
+    (tmp_path / "a_file").write_text("")
+    monkeypatch.setenv(meshes.MESHES_ENV, str(tmp_path / "a_file"))  # a cache folder that cannot be made
+    assert load_mesh(ply, 5).diameter == pytest.approx(np.sqrt(1400), rel=1e-5)
+
+
 def test_surface_points_fixed_and_on_surface(tmp_path):
     trimesh.creation.box(extents=(40, 60, 80)).export(tmp_path / "obj_000001.ply")
     a = load_mesh(tmp_path / "obj_000001.ply", 1)

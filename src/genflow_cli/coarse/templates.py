@@ -23,10 +23,6 @@ the rendered mesh and the settings, so that a later run (or another worker) load
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
-import zipfile
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +30,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..cache import cache_folder, read_arrays, write_arrays
 from ..config import TemplateConfig
 from ..io.meshes import ObjectModel
 from ..render import get_renderer
@@ -157,8 +154,7 @@ class Templates:
 
 
 def template_folder() -> Path:
-    configured = os.environ.get(TEMPLATES_ENV)
-    return Path(configured).expanduser() if configured else Path.home() / ".cache" / "genflow" / "templates"
+    return cache_folder(TEMPLATES_ENV, "templates")
 
 
 def _key(model: ObjectModel, config: TemplateConfig) -> str:
@@ -170,26 +166,12 @@ def _key(model: ObjectModel, config: TemplateConfig) -> str:
 
 def onboard(model: ObjectModel, config: TemplateConfig) -> Templates:
     """The model's templates: from the cache folder if they were made before, else rendered and saved
-    there (a folder that cannot be written only costs the next run the renders)."""
+    there."""
     path = template_folder() / f"{_key(model, config)}.npz"
     rotations = view_rotations(config.views, config.inplane)
-    try:
-        with np.load(path) as cached:
-            packed, boxes = cached["packed"], cached["boxes"]
-        if packed.shape[0] == boxes.shape[0] == len(rotations):
-            return Templates(rotations, packed, config.size + 2, boxes)
-    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile, zlib.error):
-        pass  # not made yet, or unreadable: made again
+    cached = read_arrays(path)
+    if cached is not None and {"packed", "boxes"} <= cached.keys() and len(cached["packed"]) == len(cached["boxes"]) == len(rotations):
+        return Templates(rotations, cached["packed"], config.size + 2, cached["boxes"])
     templates = Templates.render(model, config)
-    partial = None
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f"{path.stem}.", suffix=".partial", delete=False) as f:
-            partial = Path(f.name)
-            np.savez_compressed(f, packed=templates.packed, boxes=templates.boxes)
-        os.chmod(partial, 0o644)  # a shared cache folder serves every user
-        os.replace(partial, path)  # whole or not at all, whoever else writes it
-    except OSError:
-        if partial is not None:
-            partial.unlink(missing_ok=True)
+    write_arrays(path, packed=templates.packed, boxes=templates.boxes)
     return templates

@@ -8,6 +8,7 @@ a run over one object never pays for (or fails on) the others.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import re
 import weakref
@@ -18,6 +19,7 @@ from typing import Callable, Generic, TypeVar
 import numpy as np
 import trimesh
 
+from ..cache import cache_folder, read_arrays, write_arrays
 from ..errors import InputError
 from .bop import read_symmetries
 from .jsonfile import read_json
@@ -34,6 +36,10 @@ PLAUSIBLE_DIAMETER_MM = (5.0, 5000.0)
 DIAMETER_EXACT = 5000  # hull vertices whose pairs are all measured (12.5M distances, 100 MB)
 DIAMETER_DIRECTIONS = 500  # else: the extremes along this many directions (0.25% short at worst)
 DEFAULT_GREY = (0.7, 0.7, 0.7)
+MESHES_ENV = "GENFLOW_MESHES"  # the mesh cache's folder, if not ~/.cache/genflow/meshes
+CACHE_FORMAT = 1  # of the cached meshes: a change to what `_parse` makes must raise it
+ONE_FILE_FORMATS = (".ply", ".stl", ".off")  # an OBJ's material and a GLTF's buffers live in other files
+CACHED = ("vertices", "faces", "normals", "colors", "diameter", "points")  # what the cache keeps of an untextured mesh
 T = TypeVar("T")
 
 
@@ -155,12 +161,57 @@ def diameter_of(vertices: np.ndarray) -> float:
 def load_mesh(path: str | Path, obj_id: int = 0, units: str = DEFAULT_UNITS,
               symmetries: tuple[np.ndarray, list[dict]] | None = None) -> ObjectModel:
     """Load one mesh file into an `ObjectModel` in millimetres, with its symmetries (discrete
-    (S, 4, 4) transforms in mm and continuous axes, as `read_symmetries` gives them) if known."""
+    (S, 4, 4) transforms in mm and continuous axes, as `read_symmetries` gives them) if known.
+    An untextured mesh of a one-file format comes from the mesh cache after its first load (parsing
+    a BOP model's text PLY takes most of a tenth of a second, in every process of every run)."""
     path = Path(path)
     if units not in UNIT_TO_MM:
         raise InputError(None, f"unknown mesh unit {units!r}: use one of {', '.join(UNIT_TO_MM)}")
     if not path.is_file():
         raise InputError(path, "mesh file not found")
+    cache = _cache_file(path, units)
+    arrays = read_arrays(cache) if cache is not None else None
+    if arrays is None or not set(CACHED) <= arrays.keys():
+        arrays = _parse(path, units)
+        if cache is not None and arrays["texture"] is None:
+            write_arrays(cache, **{name: arrays[name] for name in CACHED})
+    diameter = float(arrays["diameter"])
+    lo, hi = PLAUSIBLE_DIAMETER_MM
+    if not lo <= diameter <= hi:
+        log.warning(
+            "%s: diameter %.4g mm is implausible for unit %r (expected %g mm to %g m); check --mesh-units",
+            path, diameter, units, lo, hi / 1000,
+        )
+    discrete, continuous = symmetries if symmetries is not None else (np.zeros((0, 4, 4)), [])
+    return ObjectModel(
+        obj_id=obj_id,
+        path=path,
+        vertices=arrays["vertices"],
+        faces=arrays["faces"],
+        normals=arrays["normals"],
+        colors=arrays["colors"],
+        uv=arrays.get("uv"),
+        texture=arrays.get("texture"),
+        diameter=diameter,
+        points=arrays["points"],
+        symmetries_discrete=np.asarray(discrete, np.float64),
+        symmetries_continuous=list(continuous),
+    )
+
+
+def _cache_file(path: Path, units: str) -> Path | None:
+    """Where the mesh cache keeps this file's mesh: named by the file's place, inode, size and time
+    of change (an edited or replaced file is parsed again), for formats whose one file holds the
+    whole mesh."""
+    if path.suffix.lower() not in ONE_FILE_FORMATS:
+        return None
+    stat = path.stat()
+    key = hashlib.sha1(f"{CACHE_FORMAT} {path.resolve()} {stat.st_ino} {stat.st_size} {stat.st_mtime_ns} {units}".encode()).hexdigest()
+    return cache_folder(MESHES_ENV, "meshes") / f"{key}.npz"
+
+
+def _parse(path: Path, units: str) -> dict:
+    """The arrays of an `ObjectModel` (CACHED's, and uv and texture: None where untextured)."""
     try:
         mesh = _flatten(trimesh.load(path, process=False), path)
     except InputError:
@@ -168,8 +219,7 @@ def load_mesh(path: str | Path, obj_id: int = 0, units: str = DEFAULT_UNITS,
     except Exception as exc:  # trimesh raises many types for broken files
         raise InputError(path, f"cannot load mesh: {exc}") from None
 
-    scale = UNIT_TO_MM[units]
-    vertices = np.asarray(mesh.vertices, np.float32) * scale
+    vertices = np.asarray(mesh.vertices, np.float32) * UNIT_TO_MM[units]
     if not np.isfinite(vertices).all():
         raise InputError(path, "mesh has non-finite vertex coordinates")
     uv, texture, colour = _texture_of(mesh)
@@ -179,33 +229,18 @@ def load_mesh(path: str | Path, obj_id: int = 0, units: str = DEFAULT_UNITS,
             colors = np.broadcast_to(texture.reshape(-1, 3).mean(0) / 255.0, vertices.shape)
         else:
             colors = np.broadcast_to(colour if colour is not None else DEFAULT_GREY, vertices.shape)
-    colors = np.ascontiguousarray(colors, np.float32)
-
-    diameter = diameter_of(vertices)
-    lo, hi = PLAUSIBLE_DIAMETER_MM
-    if not lo <= diameter <= hi:
-        log.warning(
-            "%s: diameter %.4g mm is implausible for unit %r (expected %g mm to %g m); check --mesh-units",
-            path, diameter, units, lo, hi / 1000,
-        )
     scaled = trimesh.Trimesh(vertices=vertices, faces=mesh.faces, process=False)
     points, _ = trimesh.sample.sample_surface(scaled, N_SURFACE_POINTS, seed=0)
-
-    discrete, continuous = symmetries if symmetries is not None else (np.zeros((0, 4, 4)), [])
-    return ObjectModel(
-        obj_id=obj_id,
-        path=path,
-        vertices=np.ascontiguousarray(vertices),
-        faces=np.ascontiguousarray(mesh.faces, dtype=np.int32),
-        normals=np.ascontiguousarray(scaled.vertex_normals, dtype=np.float32),
-        colors=colors,
-        uv=uv,
-        texture=texture,
-        diameter=diameter,
-        points=np.asarray(points, np.float32),
-        symmetries_discrete=np.asarray(discrete, np.float64),
-        symmetries_continuous=list(continuous),
-    )
+    return {
+        "vertices": np.ascontiguousarray(vertices),
+        "faces": np.ascontiguousarray(mesh.faces, dtype=np.int32),
+        "normals": np.ascontiguousarray(scaled.vertex_normals, dtype=np.float32),
+        "colors": np.ascontiguousarray(colors, np.float32),
+        "diameter": np.float64(diameter_of(vertices)),
+        "points": np.asarray(points, np.float32),
+        "uv": uv,
+        "texture": texture,
+    }
 
 
 class MeshLibrary:
