@@ -1,9 +1,10 @@
 """Seconds per outer iteration of the GenFlow network (all N = 8 updates, PnP included), forward and
 forward + backward (the training loss over all updates), B = 1 and 4, per preset and crop size; and
 of the whole refinement loop with the genflow backend (crop, render, network, the loop's PnP) on the
-shipped LM-O example image, one object and all eight.
+shipped LM-O example image, one object and all eight; and 40 crops of the shipped preset taken
+through the network at once or in chunks (on a CPU a crop costs more in a larger batch).
 
-Run: .venv/bin/python benchmarks/network_benchmark.py [--threads 1 2] [--repeats 5]
+Run: .venv/bin/python benchmarks/network_benchmark.py [--threads 1 2] [--repeats 5] [--tables chunks]
 Inputs are random images and a rendered-looking depth: a hemisphere covering about half the crop
 (the share of a crop an object fills); time does not depend on the pixels' values. Each row is the
 median (and minimum) over repeats after one warm-up. A shared machine slows multi-threaded runs
@@ -38,6 +39,7 @@ from machine import cpu_model
 
 CASES = (("default", 256), ("small", 256), ("small", 128))
 BATCHES = (1, 4)
+TABLES = ("network", "loop", "chunks")
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "lmo"
 
 
@@ -86,6 +88,24 @@ def seconds(net: GenFlowNet, x: dict, backward: bool, repeats: int) -> tuple[flo
     return statistics.median(times), min(times)
 
 
+def chunked_seconds(net: GenFlowNet, crops: int, chunks: list[int], repeats: int) -> dict[int, tuple[float, float]]:
+    """Forward seconds for `crops` crops (the small preset's 128 px) taken `chunk` at a time, per
+    chunk size, the sizes alternating within each repeat so that the machine's drift hits all alike."""
+    x = inputs(crops, 128)
+    names = ("observed", "rendered", "depth", "K", "pose")
+    runs: dict[int, list[float]] = {c: [] for c in chunks}
+    net.eval()
+    with torch.no_grad():
+        for i in range(repeats + 1):
+            for chunk in chunks:
+                start = time.perf_counter()
+                for j in range(0, crops, chunk):
+                    net(*(x[name][j:j + chunk] for name in names))
+                if i:  # the first is a warm-up
+                    runs[chunk].append(time.perf_counter() - start)
+    return {c: (statistics.median(t), min(t)) for c, t in runs.items()}
+
+
 def loop_seconds(net: GenFlowNet, n_objects: int, repeats: int) -> tuple[float, float]:
     """Per outer iteration of Refiner.refine on the example image: (time of 3 iterations - time of 1) / 2,
     so that the final render and score, paid once per call, are left out."""
@@ -111,15 +131,7 @@ def loop_seconds(net: GenFlowNet, n_objects: int, repeats: int) -> tuple[float, 
     return statistics.median(per), min(per)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, nargs="+", default=[torch.get_num_threads(), 1])
-    parser.add_argument("--repeats", type=int, default=5)
-    args = parser.parse_args()
-    console = Console()
-    load = " / ".join(f"{x:.1f}" for x in os.getloadavg())
-    console.print(f"{datetime.datetime.now():%Y-%m-%d %H:%M}  {cpu_model()}, load average {load}  "
-                  f"torch {torch.__version__}")
+def network_table(args) -> Table:
     table = Table(title="GenFlow network: seconds per outer iteration (8 updates), median (min)")
     for column in ("preset", "crop", "batch", "threads", "forward", "forward + backward"):
         table.add_column(column, justify="right")
@@ -133,7 +145,10 @@ def main() -> None:
                 fwd = seconds(net, x, False, args.repeats)
                 bwd = seconds(net, x, True, max(2, args.repeats // 2))
                 table.add_row(preset, str(size), str(B), str(threads), timing(fwd), timing(bwd))
-    console.print(table)
+    return table
+
+
+def loop_table(args) -> Table:
     loop = Table(title="Refinement loop, genflow backend (default preset, 256 crops, RGB): seconds per outer iteration")
     for column in ("objects", "threads", "median (min)"):
         loop.add_column(column, justify="right")
@@ -143,7 +158,42 @@ def main() -> None:
         net = GenFlowNet(PRESETS["default"])
         for n in (1, 8):
             loop.add_row(str(n), str(threads), timing(loop_seconds(net, n, max(2, args.repeats // 2))))
-    console.print(loop)
+    return loop
+
+
+def chunk_table(args) -> Table:
+    chunked = Table(title=f"{args.crops} crops (small preset, 128 px) through the network, this many at a time "
+                          f"(genflow_backend.CPU_CHUNK): forward seconds, median (min)")
+    for column in ("at a time", "threads", "seconds", "against one batch"):
+        chunked.add_column(column, justify="right")
+    for threads in dict.fromkeys(args.threads):
+        torch.set_num_threads(threads)
+        torch.manual_seed(0)
+        times = chunked_seconds(GenFlowNet(PRESETS["small"]), args.crops, args.chunks, args.repeats)
+        whole = times.get(args.crops, times[max(times)])[0]
+        for chunk, t in times.items():
+            chunked.add_row(str(chunk), str(threads), timing(t), f"{t[0] / whole:.2f}")
+    return chunked
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, nargs="+", default=[torch.get_num_threads(), 1])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--crops", type=int, default=40, help="for the chunk table: an lmo-dev image's first round (8 detections x 5)")
+    parser.add_argument("--chunks", type=int, nargs="+", default=[40, 20, 8, 4])
+    parser.add_argument("--tables", nargs="+", choices=TABLES, default=list(TABLES))
+    args = parser.parse_args()
+    console = Console()
+    load = " / ".join(f"{x:.1f}" for x in os.getloadavg())
+    console.print(f"{datetime.datetime.now():%Y-%m-%d %H:%M}  {cpu_model()}, load average {load}  "
+                  f"torch {torch.__version__}")
+    if "network" in args.tables:
+        console.print(network_table(args))
+    if "loop" in args.tables:
+        console.print(loop_table(args))
+    if "chunks" in args.tables:
+        console.print(chunk_table(args))
     console.print(f"load average after: {' / '.join(f'{x:.1f}' for x in os.getloadavg())}")
 
 

@@ -15,7 +15,8 @@ search samples a round; "search6": 6 rounds from 12 degrees ("samples64" and "se
 defaults since 12-20, kept to rebuild docs/benchmarks.md's rows); "search4", "search5": 4 or 5
 rounds (the first ones: the turns as large); "search8x96": the search before 12-20 (8 rounds of 96 from 15
 degrees); "candidates48": 48 templates rendered; "cull2": each detection's best 2 (not 3) go on after the
-first iteration; "screen2": they go on for 2 iterations (not 3) before its best alone does; and "+"-joined combinations ("h5+samples64"): the
+first iteration; "screen2": they go on for 2 iterations (not 3) before its best alone does; "pnp2048": the refiner's PnP
+on 2048 correspondences an object (not 4096); and "+"-joined combinations ("h5+samples64"): the
 code of 12-20 before the templates is "no-templates+h10+search8x96".
 """
 
@@ -74,6 +75,7 @@ CHANGES = {  # name -> what it changes in a configuration
     "candidates48": lambda c: _templates(c, candidates=48),
     "cull2": lambda c: replace(c, selection=replace(c.selection, cull_to=2)),
     "screen2": lambda c: replace(c, selection=replace(c.selection, screen_iterations=2)),
+    "pnp2048": lambda c: replace(c, refine=replace(c.refine, max_correspondences=2048)),
 }
 
 

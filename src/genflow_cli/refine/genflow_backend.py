@@ -21,8 +21,8 @@ from .network import GenFlowNet, load_checkpoint
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "genflow.pt"
 # On a CPU the network takes a batch this many crops at a time: a crop costs more in a larger batch, whose
-# activations no longer fit the cache (40 crops as one batch took 1.6x as long as in fives of 8; a GPU
-# takes the whole batch at once)
+# activations no longer fit the cache (benchmarks/network_benchmark.py --tables chunks); a GPU takes the
+# whole batch at once
 CPU_CHUNK = 8
 
 
