@@ -5,9 +5,11 @@ detections (each BOP'19 target's visible box and mask from the ground truth, as 
 whole command's, start-up included, over the images: what a user waits) and the seconds per image
 that the CSV's time column gives (an image's own, in whichever process ran it: with several worker
 processes each image takes longer while more are done at once), and the tree's speed-up over the
-revision in wall time.
+revision in wall time. With `--repeats N` the two alternate N times, a ratio per pair and their
+spread: a shared machine's speed drifts, and does not slow a two-thread process and two one-thread
+ones alike.
 
-    .venv/bin/python benchmarks/speedup.py --base f5efb4f
+    .venv/bin/python benchmarks/speedup.py --base f5efb4f [--repeats 3]
     .venv/bin/python benchmarks/speedup.py --base f5efb4f --datasets ../shared/data/lmo-dev out/heldout202 --images 5
 
 Pause other work on the machine first: two processes on two cores slow each other several times.
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -62,6 +65,7 @@ def main() -> None:
     parser.add_argument("--datasets", type=Path, nargs="+", default=[LMO_DEV, HELDOUT])
     parser.add_argument("--images", type=int, default=None, help="only the first N target images of each dataset")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "speedup")
+    parser.add_argument("--repeats", type=int, default=1, help="runs of each version, alternating: a ratio per pair")
     parser.add_argument("bop_csv", nargs=argparse.REMAINDER, help="options for both versions' bop-csv, after --")
     args = parser.parse_args()
     extra = [a for a in args.bop_csv if a != "--"]
@@ -69,8 +73,9 @@ def main() -> None:
         make_heldout(HELDOUT)
     table = Table(title=f"genflow bop-csv {' '.join(extra)}: {args.base} against the working tree, GT boxes and masks "
                         f"({cpu_model()}, {datetime.date.today()})")
-    for col in ("dataset", "version", "images", "AR_MSSD", "AR_MSPD", "mean", "wall s/image", "CSV s/image", "speed-up (wall)"):
+    for col in ("dataset", "run", "version", "images", "AR_MSSD", "AR_MSPD", "mean", "wall s/image", "CSV s/image", "speed-up (wall)"):
         table.add_column(col, justify="right")
+    ratios: dict[str, list[float]] = {}
     with checked_out(args.base) as base:
         for path in args.datasets:
             dataset = BopDataset(path)
@@ -79,14 +84,21 @@ def main() -> None:
             detections = out / "gt_detections.json"
             write_gt_detections(dataset, detections, with_masks=True, images=args.images)
             n = len(target_images(dataset, args.images))
-            rows = []
-            for label, src, cwd in ((args.base, base / "src", base), ("working tree", ROOT / "src", ROOT)):
-                csv, wall = bop_csv(src, cwd, path, detections, out / label.replace(" ", "_"), extra)
-                rows.append((label, *figures(csv, dataset, args.images), wall / n))
-            for label, mssd, mspd, seconds, wall in rows:
-                table.add_row(path.name, label, str(n), f"{mssd:.3f}", f"{mspd:.3f}", f"{(mssd + mspd) / 2:.3f}", f"{wall:.1f}",
-                              f"{seconds:.1f}", f"{rows[0][4] / wall:.2f}x")
-    Console(width=150).print(table)
+            for run in range(1, args.repeats + 1):
+                rows = []
+                for label, src, cwd in ((args.base, base / "src", base), ("working tree", ROOT / "src", ROOT)):
+                    csv, wall = bop_csv(src, cwd, path, detections, out / label.replace(" ", "_"), extra)
+                    rows.append((label, *figures(csv, dataset, args.images), wall / n))
+                for label, mssd, mspd, seconds, wall in rows:
+                    table.add_row(path.name, str(run), label, str(n), f"{mssd:.3f}", f"{mspd:.3f}", f"{(mssd + mspd) / 2:.3f}",
+                                  f"{wall:.1f}", f"{seconds:.1f}", f"{rows[0][4] / wall:.2f}x")
+                ratios.setdefault(path.name, []).append(rows[0][4] / rows[1][4])
+    console = Console(width=160)
+    console.print(table)
+    if args.repeats > 1:
+        for name, values in ratios.items():
+            console.print(f"{name}: speed-up {min(values):.2f}x to {max(values):.2f}x, median {statistics.median(values):.2f}x "
+                          f"over {len(values)} pairs")
 
 
 if __name__ == "__main__":
