@@ -52,6 +52,7 @@ class GenFlowBackend:
             torch.as_tensor(batch.K, device=device),
             torch.as_tensor(batch.poses, device=device),
         )
-        step = CPU_CHUNK if device.type == "cpu" else len(batch.K)
-        lasts = [self.net(*(x[i:i + step] for x in inputs)).updates[-1] for i in range(0, len(batch.K), step)]
+        n = max(len(batch.K), 1)  # an empty batch goes through once, as it always did
+        step = CPU_CHUNK if device.type == "cpu" else n
+        lasts = [self.net(*(x[i:i + step] for x in inputs)).updates[-1] for i in range(0, n, step)]
         return FlowEstimate(*(torch.cat([getattr(u, name) for u in lasts]).cpu() for name in ("flow", "certainty", "sensitivity")))
