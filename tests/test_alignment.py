@@ -25,14 +25,17 @@ def _renders(count: int, seed: int = 0):
 
 
 def _reference(field: EdgeField, rgb: np.ndarray, mask: np.ndarray) -> float:
-    """The score's definition, one render at a time with OpenCV's filters."""
+    """The score's definition, one render at a time with OpenCV's filters; the gradient in float64,
+    as the score takes it from integer differences (float32's arctan2 may put some of the many exact
+    multiples of 45 degrees on the other side of an orientation bin's border: a fresh environment's,
+    numpy 2.4 and OpenCV 5.1, did)."""
     grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
     grey[~mask] = 0
     blurred = cv2.GaussianBlur(grey, (3, 3), 0)
     ys, xs = np.nonzero(cv2.Canny(blurred, alignment.CANNY_LOW, alignment.CANNY_HIGH))
     if len(xs) == 0:
         return 0.0
-    theta = np.mod(np.arctan2(cv2.Sobel(blurred, cv2.CV_32F, 0, 1)[ys, xs], cv2.Sobel(blurred, cv2.CV_32F, 1, 0)[ys, xs]), np.pi)
+    theta = np.mod(np.arctan2(cv2.Sobel(blurred, cv2.CV_64F, 0, 1)[ys, xs], cv2.Sobel(blurred, cv2.CV_64F, 1, 0)[ys, xs]), np.pi)
     d = np.minimum(field.distance[alignment._orientation_bin(theta), ys, xs], 10 * alignment.EDGE_SIGMA_PX)
     return float(np.exp(-(d**2) / (2 * alignment.EDGE_SIGMA_PX**2)).mean())
 
