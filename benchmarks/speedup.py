@@ -69,7 +69,8 @@ def main() -> None:
     parser.add_argument("bop_csv", nargs=argparse.REMAINDER, help="options for both versions' bop-csv, after --")
     args = parser.parse_args()
     extra = [a for a in args.bop_csv if a != "--"]
-    if HELDOUT in args.datasets and not HELDOUT.exists():
+    datasets = [p.resolve() for p in args.datasets]  # the base runs in its worktree: a relative path would miss
+    if HELDOUT.resolve() in datasets and not HELDOUT.exists():
         make_heldout(HELDOUT)
     table = Table(title=f"genflow bop-csv {' '.join(extra)}: {args.base} against the working tree, GT boxes and masks "
                         f"({cpu_model()}, {datetime.date.today()})")
@@ -77,7 +78,7 @@ def main() -> None:
         table.add_column(col, justify="right")
     ratios: dict[str, list[float]] = {}
     with checked_out(args.base) as base:
-        for path in args.datasets:
+        for path in datasets:
             dataset = BopDataset(path)
             out = args.out / path.name
             out.mkdir(parents=True, exist_ok=True)
