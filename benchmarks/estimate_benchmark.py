@@ -135,10 +135,9 @@ def main() -> None:
         keep = target_images(dataset, args.images)
         report = evaluate(results, dataset, [t for t in dataset.targets() if (t.scene_id, t.im_id) in keep])
         fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
-        images = len({(r.scene_id, r.im_id) for r in results})
-        seconds = sum({(r.scene_id, r.im_id): r.time for r in results}.values()) / images  # an image's time in its worker
+        per_image = {(r.scene_id, r.im_id): r.time for r in results}  # an image's time in its worker
         table.add_row("default" if hyps is None else str(hyps), fmt(report.ar_mssd), fmt(report.ar_mspd), fmt(report.ar_vsd), fmt(report.ar),
-                      f"{wall / images:.1f}", f"{seconds:.1f}")
+                      f"{wall / len(per_image):.1f}", f"{sum(per_image.values()) / len(per_image):.1f}")
         Console().print(table)
 
 

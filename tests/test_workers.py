@@ -1,8 +1,8 @@
 """`bop-csv --workers N` (and `estimate`'s over a folder): the images on N local processes of one
-thread each. The serial run's rows and poses; a process killed under an image (the image retried, nothing lost or written twice); an
-image that always kills its process (reported and skipped, the others written); Ctrl-C (the run
-stops at once, the images done kept, a rerun finishes them); the defaults; and one-line errors for
-options no worker can start with."""
+thread each. The serial run's rows and poses; a process killed under an image (the image retried,
+nothing lost or written twice); an image that always kills its process (reported and skipped, the
+others written); Ctrl-C (the run stops at once, the images done kept, a rerun finishes them); the
+defaults; and one-line errors for options no worker can start with."""
 
 from __future__ import annotations
 

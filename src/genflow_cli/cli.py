@@ -144,8 +144,6 @@ def estimate(
     config = PipelineConfig.from_options(backend=backend, iterations=iterations, checkpoint=checkpoint, hypotheses=hypotheses, scorer=scorer,
                                          coarse_checkpoint=coarse_checkpoint, refine_in_mask=refine_in_mask, coarse_search=coarse_search,
                                          templates=templates, device=device)
-    if workers is not None and workers < 1:
-        raise InputError(None, "--workers must be at least 1")
     library = MeshLibrary(meshes, mesh_units)
     jobs = [j for j in prepare_jobs(images, camera, detections, library, depth) if j.detections]
     if workers == 1 or (workers is None and len(jobs) == 1):  # here, on every core's threads
