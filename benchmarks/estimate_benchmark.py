@@ -37,7 +37,8 @@ from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.detections import Detection, write_detections
 from genflow_cli.io.meshes import MeshLibrary
 from genflow_cli.io.results import read_results
-from genflow_cli.synth.detector_masks import grown, rough_mask
+from genflow_cli.geometry.camera import grown
+from genflow_cli.synth.detector_masks import rough_mask
 from machine import cpu_model
 
 ROOT = Path(__file__).resolve().parents[1]

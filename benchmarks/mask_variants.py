@@ -26,7 +26,8 @@ import cv2
 import numpy as np
 
 from genflow_cli.build import make_refiner
-from genflow_cli.synth.detector_masks import grown, rough_mask
+from genflow_cli.geometry.camera import grown
+from genflow_cli.synth.detector_masks import rough_mask
 from genflow_cli.eval import evaluate
 from genflow_cli.geometry.se3 import perturb_pose
 from genflow_cli.io.bop import BopDataset
@@ -71,6 +72,9 @@ def snap_mask(image, mask, ratio):
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * abs(s) + 1,) * 2)
     out = (cv2.erode if s > 0 else cv2.dilate)(mask.astype(np.uint8), k) > 0
     return out if out.any() else mask
+
+
+OFFSET_PICKS = []
 
 
 def install(name):
@@ -125,6 +129,32 @@ def install(name):
             if masks is not None:
                 masks = [None if m is None else snap_mask(image, m, ratio) for m in masks]
             return orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, masks, final_certainty)
+        refmod.Refiner.refine = refine
+    elif kind == "polish":  # then N more iterations in the whole crop (no mask)
+        n, = params
+        orig_refine = refmod.Refiner.refine
+        def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False, final_scores=True):
+            res = orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, masks, False, False)
+            return orig_refine(self, image, K, models, res.poses, depth, gt_poses, int(n), None, final_certainty, final_scores)
+        refmod.Refiner.refine = refine
+    elif kind == "offsets":  # refine within the mask grown by -R..R px; keep the one the whole crop rates best
+        r, cue = int(params[0]), int(params[1])  # cue 0 certainty, 1 alignment score, 2 both, 3 oracle-free ties
+        orig_refine = refmod.Refiner.refine
+        def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False, final_scores=True):
+            if masks is None or all(m is None for m in masks):
+                return orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, masks, final_certainty, final_scores)
+            results = []
+            for d in range(-r, r + 1):
+                ms = [None if m is None else (grown(m, d) if grown(m, d).any() else m) for m in masks]
+                res = orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, ms, False, False)
+                rated = orig_refine(self, image, K, models, res.poses, depth, gt_poses, 0, None, True, True)
+                cues = [rated.final_certainty, rated.scores]
+                results.append((res, cues[cue] if cue < 2 else np.mean(cues, 0)))
+            fits = np.stack([f for _, f in results])
+            best = fits.argmax(0)
+            poses_out = np.stack([results[b][0].poses[i] for i, b in enumerate(best)])
+            OFFSET_PICKS.extend(best - r)
+            return orig_refine(self, image, K, models, poses_out, depth, gt_poses, 0, masks, final_certainty, final_scores)
         refmod.Refiner.refine = refine
     else:
         raise SystemExit(f"unknown variant {name}")
@@ -201,3 +231,6 @@ for spec in args.margins:
     rep = evaluate(rows, ds, vsd=False)
     fig = pose_figures(rows, ds)
     print(f"{args.variant:24s} mask {spec:>6s} MSSD {rep.ar_mssd:.3f} MSPD {rep.ar_mspd:.3f} mean {(rep.ar_mssd+rep.ar_mspd)/2:.3f} ADD {fig['add']:.3f} rot {fig['rot']:.1f} t {fig['trans']:.1f}mm  {time.time()-t0:.0f}s", flush=True)
+    if OFFSET_PICKS:
+        print("  picked offsets:", np.bincount(np.array(OFFSET_PICKS) + 10, minlength=21)[5:16], flush=True)
+        OFFSET_PICKS.clear()

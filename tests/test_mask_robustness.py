@@ -19,7 +19,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from genflow_cli.synth.detector_masks import detector_like, grown, rough_mask  # noqa: E402
+from genflow_cli.geometry.camera import grown  # noqa: E402
+from genflow_cli.synth.detector_masks import detector_like, rough_mask  # noqa: E402
 
 EXAMPLE = ROOT / "examples" / "lmo"
 

@@ -287,3 +287,23 @@ def test_within_a_mask_the_sensor_depth_refuses_a_flow_that_pulls_the_object_nea
     result = refiner.refine(rgb, K, [drill], truth[None], depth, gt_poses=nearer[None], masks=[mask])
     assert np.linalg.norm(result.poses[0][:3, 3] - truth[:3, 3]) < 5.0
     assert rotation_error_deg(result.poses[0][:3, :3], truth[:3, :3]) < 2.0
+
+
+def test_a_network_trained_with_a_mask_band_sees_the_mask_grown_by_it(scene):
+    """`mask_band_px`: the crop is blanked outside the detection's mask grown by the band the network
+    was trained with, so that clutter just outside a mask a few pixels too small is still shown."""
+    from genflow_cli.geometry.camera import grown
+
+    image, K, models, truth, _ = scene
+    mask = np.zeros(image.shape[:2], bool)
+    centre = (K[:2, :2] @ (truth[0, :3, 3][:2] / truth[0, 2, 3]) + K[:2, 2]).astype(int)
+    mask[centre[1] - 20: centre[1] + 20, centre[0] - 20: centre[0] + 20] = True
+    plain = Refiner(OracleBackend(), RefineConfig(crop_size=128))
+    shown = {}
+    for band in (0, 6):
+        banded = Refiner(OracleBackend(), RefineConfig(crop_size=128, mask_band_px=band))
+        batch = banded._batch(image, None, K, models[:1], truth[:1], truth[:1], [mask])
+        shown[band] = batch.observed[0].any(-1).sum()
+        expected = plain._batch(image, None, K, models[:1], truth[:1], truth[:1], [grown(mask, band)])
+        np.testing.assert_array_equal(batch.observed, expected.observed)
+    assert shown[6] > 1.2 * shown[0]

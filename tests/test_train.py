@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from cli_helpers import assert_one_line_error, genflow
+from genflow_cli.refine.genflow_backend import GenFlowBackend
 from genflow_cli.refine.network import load_checkpoint, read_checkpoint
 from genflow_cli.train.data import ValidationSet
 from genflow_cli.train.refiner import TrainConfig, learning_rate, pose_weight
@@ -72,12 +73,14 @@ def test_train_command_writes_a_loadable_checkpoint_and_resumes(tmp_path):
     assert steps[-1] == 3
 
     (tmp_path / "h.log.jsonl").write_text('{"step": 99}\n')  # an earlier run's log at the new run's name
-    result = genflow("train", "refiner", "--out", tmp_path / "h.pt", "--from", out, *TINY[2:], "--steps", "1")
+    result = genflow("train", "refiner", "--out", tmp_path / "h.pt", "--from", out, *TINY[2:], "--steps", "1", "--mask-band", "3")
     assert result.returncode == 0, result.stderr
     logged = [json.loads(line)["step"] for line in (tmp_path / "h.log.jsonl").read_text().splitlines()]
     assert 99 not in logged and logged[-1] == 1  # a new run starts its own log
     started = read_checkpoint(tmp_path / "h.pt")
     assert started["step"] == 1 and started["steps_before"] == 3  # the network's training, all of it, is on record
+    assert first["config"]["mask_band_px"] == 0 and started["config"]["mask_band_px"] == 3  # what the network was trained to see
+    assert GenFlowBackend(tmp_path / "h.pt").mask_band_px == 3
     gap = max((second["state_dict"][k].float() - started["state_dict"][k].float()).abs().max() for k in second["state_dict"])
     assert 0 < gap < 1e-3  # one warm-up step away from the weights it started from, not a new network
 
@@ -86,6 +89,7 @@ def test_train_command_bad_input_is_one_line(tmp_path):
     assert_one_line_error(genflow("train", "refiner", "--out", tmp_path / "g.pt", "--resume"), "g.train.pt")
     assert_one_line_error(genflow("train", "refiner", "--out", tmp_path / "g.pt", "--preset", "huge"), "preset")
     assert_one_line_error(genflow("train", "refiner", "--out", tmp_path / "g.pt", "--steps", "0"), "--steps")
+    assert_one_line_error(genflow("train", "refiner", "--out", tmp_path / "g.pt", "--mask-band", "-1"), "--mask-band")
 
 
 DDP_WORKER = """

@@ -178,7 +178,7 @@ def test_licence_of_takes_the_last_matching_paragraph():
 def test_masked_samples_are_blanked_outside_a_mask_a_few_pixels_off_the_visible_one():
     """`masked`: the observed crop black outside a detector-like mask (within a few pixels of the
     visible one, not on it); without the feature the clutter around the target stays."""
-    from genflow_cli.synth.detector_masks import grown
+    from genflow_cli.geometry.camera import grown
 
     masked = SampleGenerator(n_procedural=4, seed=0, world=replace(World.procedural(), masked=1.0))
     plain = SampleGenerator(n_procedural=4, seed=0)
@@ -194,3 +194,18 @@ def test_masked_samples_are_blanked_outside_a_mask_a_few_pixels_off_the_visible_
         assert outside.rgb[~grown(outside.mask_visib, 3 * scale + 1)].any()  # the unmasked crop shows its surroundings
     assert off_edge >= 2  # the blank edge is not the true outline
     assert World.without("masked").masked == 0.0 and World.procedural().masked == 0.0
+
+
+def test_with_a_mask_band_the_masked_samples_show_the_target_whole_and_a_ring_of_its_surroundings():
+    """`mask_band_px`: the detector-like mask grown by the band before the blanking, as the refiner
+    blanks a detection's crop for a network trained so: a mask up to 3 px too small hides nothing of
+    the target at a band of 4, and what is shown reaches beyond its outline."""
+
+    banded = SampleGenerator(n_procedural=4, seed=0, world=replace(World.procedural(), masked=1.0, mask_band_px=4))
+    tight = SampleGenerator(n_procedural=4, seed=0, world=replace(World.procedural(), masked=1.0))
+    for seed in range(4):
+        sample, other = banded.sample(np.random.default_rng(seed)), tight.sample(np.random.default_rng(seed))
+        shown = sample.rgb.any(-1)
+        assert (shown & sample.mask_visib).sum() >= 0.98 * sample.mask_visib.sum()  # (a few texels are black)
+        assert shown.sum() > other.rgb.any(-1).sum()
+        assert (shown & ~sample.mask_visib).sum() > 0.05 * sample.mask_visib.sum()

@@ -57,7 +57,8 @@ def with_starts(refiner: Refiner, starts: StartsConfig) -> PoseRefiner:
 def _loop(config: PipelineConfig, device: torch.device) -> Refiner:
     """The loop at the crop its backend asks for (a network's training crop), else the config's."""
     backend = make_backend(config, device)
-    refine = replace(config.refine, crop_size=getattr(backend, "crop_size", config.refine.crop_size))
+    refine = replace(config.refine, crop_size=getattr(backend, "crop_size", config.refine.crop_size),
+                     mask_band_px=getattr(backend, "mask_band_px", config.refine.mask_band_px))
     return Refiner(backend, refine, DepthRefiner(config.refine.depth))
 
 

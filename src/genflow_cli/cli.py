@@ -478,6 +478,7 @@ def train_refiner_command(
     checkpoint_every: int = typer.Option(TrainConfig.checkpoint_every, "--checkpoint-every"),
     max_minutes: float = typer.Option(TrainConfig.max_minutes, "--max-minutes", help="Stop, checkpointed, after this many minutes of wall time (0: run to --steps)."),
     pose_start: int = typer.Option(TrainConfig.pose_start, "--pose-start", help="Steps before the pose loss ramps in (over as many again)."),
+    mask_band: Optional[int] = typer.Option(None, "--mask-band", help="Train the network to see a detection's crop blanked outside its mask grown by this many px (kept in its checkpoint; default: the checkpoint's, else 0)."),
 ) -> None:
     """Train the GenFlow refiner; runs under torchrun for several processes or GPUs.
 
@@ -490,9 +491,11 @@ def train_refiner_command(
         raise InputError(None, "--steps, --batch, --val-size, --val-every and --checkpoint-every must be at least 1, --workers at least 0")
     config = TrainConfig(steps=steps, batch=batch, lr=lr, preset=preset, objects=objects, seed=seed, without=without, workers=workers,
                          val_every=val_every, val_size=val_size, checkpoint_every=checkpoint_every, pose_start=pose_start,
-                         max_minutes=max_minutes)
+                         max_minutes=max_minutes, mask_band=mask_band)
     if resume and start_from is not None:
         raise InputError(start_from, "--from starts a new run; --resume goes on with one: give one of them")
+    if mask_band is not None and mask_band < 0:
+        raise InputError(None, "--mask-band must be at least 0")
     World.without(without)  # a bad feature name: one line before anything starts
     scores = train_refiner(out, config, resume=resume, device=device, console=stderr, start_from=start_from)
     note(f"wrote {out}: " + "  ".join(f"{k} {v:.3f}" for k, v in scores.items()), err=False)

@@ -132,6 +132,7 @@ class RefineConfig:
 
     iterations: int = 5
     crop_size: int = 256  # a network's training crop where the backend has one
+    mask_band_px: int = 0  # a detection's mask grown by this before the blanking: a network's training band where it has one
     max_correspondences: int = 4096  # per object and iteration; more add time, not accuracy
     pnp_iterations: int = 10
     guards: GuardConfig = GuardConfig()

@@ -52,6 +52,14 @@ class Crop:
         return out.astype(bool) if image.dtype == bool else out
 
 
+def grown(mask: np.ndarray, margin: int) -> np.ndarray:
+    """`mask` grown by `margin` pixels (shrunk if negative)."""
+    if margin == 0:
+        return np.asarray(mask, bool)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * abs(margin) + 1,) * 2)
+    return (cv2.dilate if margin > 0 else cv2.erode)(np.asarray(mask, np.uint8), kernel) > 0
+
+
 def blank_outside(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """The image with every pixel outside `mask` set to 0: what the refiner sees of a detection
     that has a mask (the clutter around an object misleads its flow more than anything else)."""

@@ -41,6 +41,7 @@ class GenFlowBackend:
                 raise InputError(path, "no trained GenFlow checkpoint is installed: pass one, or use --backend classical")
             self.net = load_checkpoint(path, self.device)
         self.crop_size = self.net.config.crop_size  # the refiner crops at what the network was trained on
+        self.mask_band_px = self.net.config.mask_band_px  # and blanks outside a mask grown as it was trained
 
     @torch.no_grad()
     def estimate(self, batch: CropBatch) -> FlowEstimate:

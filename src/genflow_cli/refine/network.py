@@ -72,6 +72,7 @@ class GenFlowConfig:
     pnp_stride: int = 4
     lm_steps: int = 3
     crop_size: int = 256  # the crop it is trained at; any multiple of 8 runs
+    mask_band_px: int = 0  # a detection's mask grown by this many image px before the crop is blanked outside it, as trained
 
 
 PRESETS = {

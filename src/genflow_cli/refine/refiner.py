@@ -15,7 +15,7 @@ import torch
 
 from ..config import RefineConfig
 from ..features.alignment import EdgeField, alignment_score
-from ..geometry.camera import blank_outside, crop_around_pose
+from ..geometry.camera import blank_outside, crop_around_pose, grown
 from ..geometry.flow import lift, pixel_grid, project_points
 from ..geometry.pnp import solve_pnp
 from ..io.meshes import ObjectModel
@@ -95,8 +95,9 @@ class Refiner:
         with stage("refine.render"):
             rendered = get_renderer().render_each(models, poses, Ks, self.crop_size)
         masks = [None] * len(crops) if masks is None else masks
+        band = self.config.mask_band_px
         return CropBatch(
-            observed=np.stack([c.apply(image) if m is None else blank_outside(c.apply(image), c.apply(m, nearest=True))
+            observed=np.stack([c.apply(image) if m is None else blank_outside(c.apply(image), c.apply(grown(m, band), nearest=True))
                                for c, m in zip(crops, masks)]),
             rendered_rgb=rendered.rgb,
             rendered_depth=rendered.depth,
@@ -167,7 +168,8 @@ class Refiner:
     ) -> RefineResult:
         """Refine the poses (B, 4, 4) of `models` in one image (RGB, optional depth in mm), for
         `iterations` outer updates (default: the refiner's own). `masks`: per item, None or the
-        detection's (H, W) mask; the refiner then sees the image blanked outside it. With
+        detection's (H, W) mask; the refiner then sees the image blanked outside it (grown by the
+        network's `mask_band_px`). With
         `final_certainty`, the backend also rates the final poses (one more pass, on the crops that
         the alignment score is computed on). Without `final_scores` (and `final_certainty`) the final
         poses are not rendered again: the result's scores are None."""

@@ -12,18 +12,12 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..geometry.camera import grown
+
 ROUGH_PX = 3.0  # a rough boundary moves in and out by up to this many pixels
 ROUGH_SCALE_PX = 3.0  # along the boundary the offset changes over about this many pixels
 MAX_MARGIN_PX = 3  # `detector_like`: grown or shrunk by up to this many pixels
 ROUGH_SHARE = 0.5  # `detector_like`: the share of masks also given a rough boundary
-
-
-def grown(mask: np.ndarray, margin: int) -> np.ndarray:
-    """`mask` grown by `margin` pixels (shrunk if negative)."""
-    if margin == 0:
-        return np.asarray(mask, bool)
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * abs(margin) + 1,) * 2)
-    return (cv2.dilate if margin > 0 else cv2.erode)(np.asarray(mask, np.uint8), kernel) > 0
 
 
 def rough_mask(mask: np.ndarray, rng: np.random.Generator, amplitude: float = ROUGH_PX) -> np.ndarray:

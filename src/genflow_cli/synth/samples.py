@@ -21,7 +21,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from ..geometry.camera import blank_outside, crop_around_pose
+from ..geometry.camera import blank_outside, crop_around_pose, grown
 from ..geometry.se3 import perturb_pose
 from ..io.meshes import ObjectModel, load_mesh
 from ..refine.network import GenFlowConfig
@@ -236,7 +236,8 @@ class SampleGenerator:
         mask_rng = np.random.default_rng(rng.integers(2**63))
         if mask_rng.random() >= self.world.masked:
             return observed
-        return blank_outside(observed, crop.apply(detector_like(shot.instance == target, mask_rng), nearest=True))
+        mask = grown(detector_like(shot.instance == target, mask_rng), self.world.mask_band_px)
+        return blank_outside(observed, crop.apply(mask, nearest=True))
 
     def _view(self, rng: np.random.Generator, scene, target: int, model: ObjectModel):
         """A camera aimed near the target; `occlusion_prob` of the time low and from behind the

@@ -15,7 +15,8 @@ figures stay comparable across runs. The default world adds, where each is avail
             is printed (users' CAD often has no colour)
   masked    a share of samples whose observed crop is blanked outside a detector-like mask of the
             target (synth/detector_masks.py: a few pixels off), as the refiner sees a masked
-            detection at test time
+            detection at test time; a network trained with a band (`train refiner --mask-band`)
+            sees the mask grown by it, so that the blank edge lies outside the object's own
 `--without a,b` on `genflow train` turns features off, for the ablation.
 """
 
@@ -40,6 +41,7 @@ class World:
     clutter: bool = True
     grey_cad: float = GREY_CAD_SHARE  # share of samples
     masked: float = MASKED_SHARE  # share of samples
+    mask_band_px: int = 0  # the masked samples' detector-like mask grown by this before the blanking (the network's own)
 
     @classmethod
     def procedural(cls) -> "World":
@@ -50,6 +52,8 @@ class World:
         from .assets import asset_files, asset_folder
 
         on = [n for n in FEATURES if getattr(self, n.replace("-", "_"))]
+        if self.masked and self.mask_band_px:
+            on[on.index("masked")] += f" (band {self.mask_band_px} px)"
         counts = {k: len(asset_files(k)) for k in ("photos", "textures", "meshes")}
         held = ", ".join(f"{n} {k}" for k, n in counts.items()) if any(counts.values()) else "nothing (`make assets` collects them)"
         return f"training world: {', '.join(on) or 'procedural'}; {asset_folder()} holds {held}"

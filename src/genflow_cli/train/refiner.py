@@ -13,7 +13,7 @@ adds the optimizer for `--resume`, genflow.log.jsonl the log) and torchrun are `
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -44,6 +44,7 @@ class TrainConfig:
     objects: int = 256
     seed: int = 0
     without: str = ""  # world features turned off (synth/world.py), comma-separated
+    mask_band: int | None = None  # the network's mask_band_px from now on (None: the checkpoint's or preset's)
     workers: int = 1
     log_every: int = 10
     checkpoint_every: int = 100
@@ -73,13 +74,19 @@ class _Run(TrainingRun):
                  start_from: Path | None = None):
         super().__init__(out, config, place, console)
         self.start(GenFlowNet, read_checkpoint, PRESETS[config.preset], resume, start_from)
+        if config.mask_band is not None:  # the band is part of what the network is trained to see
+            self.net.config = replace(self.net.config, mask_band_px=config.mask_band)
         if place.main:  # what the samples hold, once the run is known to start
-            console.print(World.without(config.without).describe())
+            console.print(self.world().describe())
         self.validation = ValidationSet.make(config.val_size, self.net.config.crop_size, config.seed) if place.main else None
+
+    def world(self) -> World:
+        """The samples' world: `--without`'s, masked as the network is trained to see a detection."""
+        return replace(World.without(self.config.without), mask_band_px=self.net.config.mask_band_px)
 
     def batches(self):
         c = self.config
-        data = DataConfig(c.batch, c.objects, self.net.config.crop_size, c.seed, World.without(c.without))
+        data = DataConfig(c.batch, c.objects, self.net.config.crop_size, c.seed, self.world())
         return sample_loader(data, c.workers, self.place.rank, self.step)
 
     def train_step(self, batch: dict) -> dict[str, float]:
