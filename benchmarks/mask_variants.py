@@ -74,6 +74,29 @@ def snap_mask(image, mask, ratio):
     return out if out.any() else mask
 
 
+def grabcut_mask(image, mask, band, iterations):
+    if not mask.any():
+        return mask
+    ys, xs = np.nonzero(mask)
+    pad = 4 * band + 8
+    y0, y1 = max(ys.min() - pad, 0), min(ys.max() + pad + 1, mask.shape[0])
+    x0, x1 = max(xs.min() - pad, 0), min(xs.max() + pad + 1, mask.shape[1])
+    m = mask[y0:y1, x0:x1]
+    labels = np.full(m.shape, cv2.GC_BGD, np.uint8)
+    labels[grown(m, band)] = cv2.GC_PR_BGD
+    labels[m] = cv2.GC_PR_FGD
+    labels[grown(m, -band)] = cv2.GC_FGD
+    bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
+    bgr = np.ascontiguousarray(image[y0:y1, x0:x1, ::-1])
+    try:
+        cv2.grabCut(bgr, labels, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
+    except cv2.error:
+        return mask
+    out = np.zeros_like(mask)
+    out[y0:y1, x0:x1] = (labels == cv2.GC_FGD) | (labels == cv2.GC_PR_FGD)
+    return out if out.sum() > 0.5 * mask.sum() else mask
+
+
 OFFSET_PICKS = []
 
 
@@ -129,6 +152,14 @@ def install(name):
             if masks is not None:
                 masks = [None if m is None else snap_mask(image, m, ratio) for m in masks]
             return orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, masks, final_certainty)
+        refmod.Refiner.refine = refine
+    elif kind == "grabcut":  # the mask redrawn by GrabCut, seeded by it: sure inside/outside B px from its edge
+        b, iters = int(params[0]), int(params[1])
+        orig_refine = refmod.Refiner.refine
+        def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False, final_scores=True):
+            if masks is not None:
+                masks = [None if m is None else grabcut_mask(image, m, b, iters) for m in masks]
+            return orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, masks, final_certainty, final_scores)
         refmod.Refiner.refine = refine
     elif kind == "polish":  # then N more iterations in the whole crop (no mask)
         n, = params
