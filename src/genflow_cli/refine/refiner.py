@@ -169,10 +169,10 @@ class Refiner:
         """Refine the poses (B, 4, 4) of `models` in one image (RGB, optional depth in mm), for
         `iterations` outer updates (default: the refiner's own). `masks`: per item, None or the
         detection's (H, W) mask; the refiner then sees the image blanked outside it (grown by the
-        network's `mask_band_px`). With
-        `final_certainty`, the backend also rates the final poses (one more pass, on the crops that
-        the alignment score is computed on). Without `final_scores` (and `final_certainty`) the final
-        poses are not rendered again: the result's scores are None."""
+        network's `mask_band_px`). With `final_certainty`, the backend also rates the final poses
+        (one more pass, on the crops that the alignment score is computed on). Without
+        `final_scores` (and `final_certainty`) the final poses are not rendered again: the result's
+        scores are None."""
         poses = np.array(poses, np.float64).reshape(-1, 4, 4)
         B = len(poses)
         status = [STATUS_OK] * B
