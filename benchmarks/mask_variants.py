@@ -18,7 +18,6 @@ refined objects.
 """
 import argparse
 import pickle
-import sys
 import time
 from pathlib import Path
 
@@ -100,6 +99,16 @@ def grabcut_mask(image, mask, band, iterations):
 OFFSET_PICKS = []
 
 
+def masks_redrawn(redraw):
+    """Patch the refiner to refine within `redraw(image, mask)` instead of each given mask."""
+    orig_refine = refmod.Refiner.refine
+    def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False, final_scores=True):
+        if masks is not None:
+            masks = [None if m is None else redraw(image, m) for m in masks]
+        return orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, masks, final_certainty, final_scores)
+    refmod.Refiner.refine = refine
+
+
 def install(name):
     if name == "base":
         return
@@ -147,20 +156,10 @@ def install(name):
         refmod.correspondences = corr
     elif kind == "snap":  # the mask moved in or out by the offset its boundary's image edges favour
         ratio, = params
-        orig_refine = refmod.Refiner.refine
-        def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False):
-            if masks is not None:
-                masks = [None if m is None else snap_mask(image, m, ratio) for m in masks]
-            return orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, masks, final_certainty)
-        refmod.Refiner.refine = refine
+        masks_redrawn(lambda image, m: snap_mask(image, m, ratio))
     elif kind == "grabcut":  # the mask redrawn by GrabCut, seeded by it: sure inside/outside B px from its edge
         b, iters = int(params[0]), int(params[1])
-        orig_refine = refmod.Refiner.refine
-        def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False, final_scores=True):
-            if masks is not None:
-                masks = [None if m is None else grabcut_mask(image, m, b, iters) for m in masks]
-            return orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, masks, final_certainty, final_scores)
-        refmod.Refiner.refine = refine
+        masks_redrawn(lambda image, m: grabcut_mask(image, m, b, iters))
     elif kind == "polish":  # then N more iterations in the whole crop (no mask)
         n, = params
         orig_refine = refmod.Refiner.refine
@@ -169,14 +168,17 @@ def install(name):
             return orig_refine(self, image, K, models, res.poses, depth, gt_poses, int(n), None, final_certainty, final_scores)
         refmod.Refiner.refine = refine
     elif kind == "offsets":  # refine within the mask grown by -R..R px; keep the one the whole crop rates best
-        r, cue = int(params[0]), int(params[1])  # cue 0 certainty, 1 alignment score, 2 both, 3 oracle-free ties
+        r, cue = int(params[0]), int(params[1])  # cue 0 certainty, 1 alignment score, 2 (or more) their mean
         orig_refine = refmod.Refiner.refine
         def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False, final_scores=True):
             if masks is None or all(m is None for m in masks):
                 return orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, masks, final_certainty, final_scores)
             results = []
+            def offset(m, d):  # a mask shrunk to nothing stays as it was
+                g = grown(m, d)
+                return g if g.any() else m
             for d in range(-r, r + 1):
-                ms = [None if m is None else (grown(m, d) if grown(m, d).any() else m) for m in masks]
+                ms = [None if m is None else offset(m, d) for m in masks]
                 res = orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, ms, False, False)
                 rated = orig_refine(self, image, K, models, res.poses, depth, gt_poses, 0, None, True, True)
                 cues = [rated.final_certainty, rated.scores]

@@ -16,7 +16,7 @@ figures stay comparable across runs. The default world adds, where each is avail
   masked    a share of samples whose observed crop is blanked outside a detector-like mask of the
             target (synth/detector_masks.py: a few pixels off), as the refiner sees a masked
             detection at test time; a network trained with a band (`train refiner --mask-band`)
-            sees the mask grown by it, so that the blank edge lies outside the object's own
+            sees the mask grown by it, so that the blank edge lies outside the object's outline
 `--without a,b` on `genflow train` turns features off, for the ablation.
 """
 
