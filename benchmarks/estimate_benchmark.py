@@ -14,6 +14,7 @@ and the CSV's (an image's time in its worker: with bop-csv's workers, several at
     .venv/bin/python benchmarks/estimate_benchmark.py --images 8   # boxes only, the first 8 target images
     .venv/bin/python benchmarks/estimate_benchmark.py --masks --refine-whole-crop   # the refiner ignores the masks
     .venv/bin/python benchmarks/estimate_benchmark.py --masks --hypotheses 1 10 --backend classical
+    .venv/bin/python benchmarks/estimate_benchmark.py --scorer classical   # boxes scored weights-free, not by the coarse model
     .venv/bin/python benchmarks/estimate_benchmark.py --masks --scorer learned --coarse-checkpoint out/coarse.pt
 """
 
@@ -31,7 +32,7 @@ from rich.console import Console
 from rich.table import Table
 
 from coarse_benchmark import LMO_DEV, detections
-from genflow_cli.config import RefineConfig, SearchConfig
+from genflow_cli.config import SCORERS, PipelineConfig, RefineConfig, SearchConfig
 from genflow_cli.eval import evaluate
 from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.detections import Detection, write_detections
@@ -98,8 +99,8 @@ def main() -> None:
                         help="n per detection, each value a run (default: bop-csv's, which differ with and without templates)")
     parser.add_argument("--backend", default="genflow")
     parser.add_argument("--checkpoint", type=Path, default=None, help="GenFlow checkpoint (default: the shipped one)")
-    parser.add_argument("--scorer", default="classical", choices=["classical", "learned"])
-    parser.add_argument("--coarse-checkpoint", type=Path, default=None, help="coarse model for --scorer learned")
+    parser.add_argument("--scorer", default=PipelineConfig.scorer, choices=SCORERS)
+    parser.add_argument("--coarse-checkpoint", type=Path, default=None, help="coarse model for --scorer learned or auto")
     parser.add_argument("--iterations", type=int, default=RefineConfig.iterations)
     parser.add_argument("--coarse-search", type=int, default=SearchConfig.rounds, help="rounds of the coarse stage's local search (0: none)")
     parser.add_argument("--refine-whole-crop", action="store_true", help="the refiner sees the whole crop, not the image within the mask")

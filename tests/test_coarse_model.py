@@ -157,13 +157,39 @@ def test_scorer_choice_and_its_errors(monkeypatch, tmp_path):
 
     assert make(scorer="classical").__class__.__name__ == "ClassicalScorer"
     assert make(scorer="learned").__class__.__name__ == "LearnedScorer"  # the shipped one
+    auto = make()  # the default
+    assert (type(auto.masked).__name__, type(auto.boxed).__name__) == ("ClassicalScorer", "LearnedScorer")
+    assert auto.crop_size == auto.boxed.crop_size
     monkeypatch.setattr(learned, "DEFAULT_CHECKPOINT", tmp_path / "coarse.pt")
-    with pytest.raises(InputError, match="no trained coarse model is installed.*--scorer classical"):
-        make(scorer="learned")
+    for scorer in ("learned", "auto"):
+        with pytest.raises(InputError, match="no trained coarse model is installed.*--scorer classical"):
+            make(scorer=scorer)
     with pytest.raises(InputError, match="unknown scorer"):
         make(scorer="magic")
-    with pytest.raises(InputError, match="is for --scorer learned"):
+    with pytest.raises(InputError, match="is for --scorer learned or auto"):
         make(scorer="classical", coarse_checkpoint=tmp_path / "c.pt")
+
+
+def test_auto_scores_a_masked_detection_classically_and_a_box_with_the_model(data):
+    """The split is by detection: the same renders get the weights-free scores with a mask and the
+    model's without one, and a CoarseEstimator crops at the model's size for both."""
+    from genflow_cli.coarse.scorer import ClassicalScorer
+    from genflow_cli.coarse.split import SplitScorer
+
+    torch.manual_seed(0)
+    model = LearnedScorer(CoarseNet(TINY))
+    split = SplitScorer(masked=ClassicalScorer(), boxed=model)
+    batch = data.batches[0]
+    rgb, rendered = batch["rgb"][0].numpy(), batch["renders"][0].numpy()
+    renders = Renders(rendered, rendered.any(-1))
+    mask = np.zeros((64, 64), bool)
+    mask[16:48, 16:48] = True
+    np.testing.assert_array_equal(split.score(CoarseView(rgb, mask), renders), ClassicalScorer().score(CoarseView(rgb, mask), renders))
+    np.testing.assert_array_equal(split.score(CoarseView(rgb), renders), model.score(CoarseView(rgb), renders))
+    assert not np.allclose(split.score(CoarseView(rgb, mask), renders), split.score(CoarseView(rgb), renders))
+    assert CoarseEstimator(split).crop_size == 64
+    with pytest.raises(ValueError, match="different crops"):
+        SplitScorer(masked=LearnedScorer(CoarseNet(replace(TINY, input_size=96))), boxed=model)
 
 
 def test_train_command_resumes_and_its_checkpoint_scores_in_estimate(tmp_path):

@@ -18,6 +18,7 @@ import torch
 from .coarse.estimator import CoarseEstimator
 from .coarse.learned import LearnedScorer
 from .coarse.scorer import ClassicalScorer
+from .coarse.split import SplitScorer
 from .config import PipelineConfig, StartsConfig
 from .device import resolve_device
 from .errors import InputError
@@ -38,8 +39,12 @@ def _config(config: PipelineConfig | None, options: dict) -> PipelineConfig:
 
 
 def make_scorer(config: PipelineConfig, device: torch.device) -> Scorer:
-    """The coarse scorer: weights-free, or the learned coarse model (its checkpoint, else the shipped one)."""
-    return LearnedScorer(config.coarse_checkpoint, device) if config.scorer == "learned" else ClassicalScorer()
+    """The coarse scorer: weights-free, the learned coarse model (its checkpoint, else the shipped
+    one), or (auto) the weights-free one for masked detections and the model for boxes."""
+    if config.scorer == "classical":
+        return ClassicalScorer()
+    learned = LearnedScorer(config.coarse_checkpoint, device)
+    return learned if config.scorer == "learned" else SplitScorer(masked=ClassicalScorer(), boxed=learned)
 
 
 def make_backend(config: PipelineConfig, device: torch.device) -> FlowBackend:
@@ -77,7 +82,7 @@ def check_checkpoints(config: PipelineConfig) -> None:
 
     if config.backend == "genflow" and config.checkpoint is not None:
         read_genflow(config.checkpoint)
-    if config.scorer == "learned" and config.coarse_checkpoint is not None:
+    if config.coarse_checkpoint is not None:  # the config allows one only for a scorer that reads it
         read_coarse(config.coarse_checkpoint)
 
 

@@ -151,7 +151,7 @@ class SelectionConfig:
 
 
 DEFAULT_DEVICE = "auto"  # `--device` of every command: CUDA where torch sees it (device.resolve_device)
-SCORERS = ("classical", "learned")
+SCORERS = ("auto", "classical", "learned")
 BACKENDS = ("genflow", "classical", "oracle")
 
 
@@ -159,7 +159,7 @@ BACKENDS = ("genflow", "classical", "oracle")
 class PipelineConfig:
     """Everything `genflow estimate` and `genflow refine` run with."""
 
-    scorer: str = "classical"  # coarse/scorer.py (weights-free) or coarse/learned.py
+    scorer: str = "auto"  # coarse/scorer.py (weights-free), coarse/learned.py, or auto: classical for masks, learned for boxes (coarse/split.py)
     backend: str = "genflow"  # refine/genflow_backend.py; classical (weights-free); oracle (ground truth)
     checkpoint: Path | None = None  # GenFlow weights (None: the shipped ones)
     coarse_checkpoint: Path | None = None  # coarse-model weights for the learned scorer
@@ -176,8 +176,8 @@ class PipelineConfig:
             raise InputError(None, f"unknown backend {self.backend!r}: use one of {', '.join(BACKENDS)}")
         if self.checkpoint is not None and self.backend != "genflow":
             raise InputError(self.checkpoint, "--checkpoint is for --backend genflow")
-        if self.coarse_checkpoint is not None and self.scorer != "learned":
-            raise InputError(self.coarse_checkpoint, "--coarse-checkpoint is for --scorer learned")
+        if self.coarse_checkpoint is not None and self.scorer == "classical":
+            raise InputError(self.coarse_checkpoint, "--coarse-checkpoint is for --scorer learned or auto")
         for name, value, least in (("--hypotheses", min(self.coarse.hypotheses, self.coarse.templates.hypotheses), 1), ("--iterations", self.refine.iterations, 1),
                                    ("--starts", self.refine.starts.count, 1), ("--coarse-search", self.coarse.search.rounds, 0)):
             if value < least:
