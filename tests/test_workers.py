@@ -155,3 +155,20 @@ def test_default_workers_one_per_core_on_a_cpu_as_the_memory_allows_and_one_on_a
     assert workers.default_workers("cpu") == 3
     monkeypatch.setattr(workers, "usable_cores", lambda: 2)
     assert workers.default_workers("cpu") == 2
+
+
+
+def test_ending_the_pool_waits_for_its_manager_thread():
+    """The pool's processes are ended at once, and its manager thread has finished when `_stop`
+    returns: one left running may close its wake-up pipe while the interpreter's exit writes to it,
+    which Python 3.11 prints as "Exception ignored ... Bad file descriptor" (about one run in ten)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, wait
+
+    executor = ProcessPoolExecutor(2, multiprocessing.get_context("spawn"))
+    wait([executor.submit(abs, -i) for i in range(4)])
+    manager, processes = executor._executor_manager_thread, list(executor._processes.values())
+    began = time.perf_counter()
+    workers._stop(executor)
+    assert not manager.is_alive() and not any(p.is_alive() for p in processes)
+    assert time.perf_counter() - began < 5  # not the processes' own exit

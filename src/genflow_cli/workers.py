@@ -229,10 +229,12 @@ class _Pool:
 
 def _stop(executor: ProcessPoolExecutor) -> None:
     """End the pool's processes now: they hold nothing that is not back with the driver, and their
-    own exit (unloading torch) would keep the driver waiting most of a second."""
+    own exit (unloading torch) would keep the driver waiting most of a second. Then wait for the
+    pool's manager thread (milliseconds, its processes gone): left running, it may close its wake-up
+    pipe while the interpreter's exit writes to it, and Python 3.11 prints that as a traceback."""
     for process in (getattr(executor, "_processes", None) or {}).values():  # no public way before Python 3.14
         process.terminate()
-    executor.shutdown(wait=False, cancel_futures=True)
+    executor.shutdown(wait=True, cancel_futures=True)
 
 
 def _crashed(future) -> bool:
