@@ -16,7 +16,8 @@ defaults since 12-20, kept to rebuild docs/benchmarks.md's rows); "search4", "se
 rounds (the first ones: the turns as large); "search8x96": the search before 12-20 (8 rounds of 96 from 15
 degrees); "candidates48": 48 templates rendered; "cull2": each detection's best 2 (not 3) go on after the
 first iteration; "screen2": they go on for 2 iterations (not 3) before its best alone does; "pnp2048": the refiner's PnP
-on 2048 correspondences an object (not 4096); and "+"-joined combinations ("h5+samples64"): the
+on 2048 correspondences an object (not 4096); "screen-updates8", "screen-updates2": the network's inner
+updates in the screening iterations (the default 4 since 12-21; 8 before); and "+"-joined combinations ("h5+samples64"): the
 code of 12-20 before the templates is "no-templates+h10+search8x96".
 """
 
@@ -76,6 +77,8 @@ CHANGES = {  # name -> what it changes in a configuration
     "cull2": lambda c: replace(c, selection=replace(c.selection, cull_to=2)),
     "screen2": lambda c: replace(c, selection=replace(c.selection, screen_iterations=2)),
     "pnp2048": lambda c: replace(c, refine=replace(c.refine, max_correspondences=2048)),
+    "screen-updates8": lambda c: replace(c, selection=replace(c.selection, screen_updates=8)),
+    "screen-updates2": lambda c: replace(c, selection=replace(c.selection, screen_updates=2)),
 }
 
 

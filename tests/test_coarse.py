@@ -165,10 +165,10 @@ def _counted(refiner):
     calls, starts, results = [], [], []
     refine = refiner.refine
 
-    def counting(image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_scores=True):
-        calls.append((len(models), iterations))
+    def counting(image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_scores=True, updates=None):
+        calls.append((len(models), iterations, updates))
         starts.append(np.array(poses))
-        results.append(refine(image, K, models, poses, depth, gt_poses, iterations, masks, final_scores=final_scores))
+        results.append(refine(image, K, models, poses, depth, gt_poses, iterations, masks, final_scores=final_scores, updates=updates))
         return results[-1]
 
     refiner.refine = counting
@@ -178,16 +178,16 @@ def _counted(refiner):
 def test_multi_hypothesis_screens_all_then_culls_then_refines_the_best(scene):
     """All n hypotheses get the first A outer iterations, each detection's best C the rest of the S
     screening ones, only the best the rest: n A + C (S - A) + (K - S) object iterations for a
-    detection instead of n K. Each round goes on from poses the round before ended at, and the pose
-    kept is where the last ended."""
+    detection instead of n K, the screening ones with the network's first U updates. Each round
+    goes on from poses the round before ended at, and the pose kept is where the last ended."""
     selection = SelectionConfig()
-    A, C, S = selection.cull_after, selection.cull_to, selection.screen_iterations
+    A, C, S, U = selection.cull_after, selection.cull_to, selection.screen_iterations, selection.screen_updates
     model, pose, rgb, depth, mask = scene
     iterations = S + 2
     refiner, calls, starts, results = _counted(make_refiner(backend="classical", iterations=iterations, starts=1))
     found = PoseEstimator(CoarseEstimator(config=_n_hypotheses(6)), refiner).estimate(
         rgb, K, [Detection.from_mask(mask, 1)], _Library(model), depth)
-    expected = [(6, A), (min(C, 6), S - A), (1, iterations - S)] if A < S else [(6, S), (1, iterations - S)]
+    expected = [(6, A, U), (min(C, 6), S - A, U), (1, iterations - S, None)] if A < S else [(6, S, U), (1, iterations - S, None)]
     assert calls == expected
     for k in range(1, len(calls)):
         assert all(any(np.array_equal(start, ended) for ended in results[k - 1].poses) for start in starts[k])
@@ -209,7 +209,7 @@ def test_one_hypothesis_is_refined_in_one_go(scene):
     model, pose, rgb, depth, mask = scene
     refiner, calls, _, _ = _counted(make_refiner(backend="classical", iterations=4, starts=1))
     PoseEstimator(CoarseEstimator(config=_n_hypotheses(1)), refiner).estimate(rgb, K, [Detection.from_mask(mask, 1)], _Library(model))
-    assert calls == [(1, 4)]
+    assert calls == [(1, 4, None)]
 
 
 def test_culling_keeps_each_detections_best_fits():

@@ -349,6 +349,13 @@ def test_backend_answers_the_refinement_loop(tmp_path, batch, monkeypatch):
     one_by_one = backend.estimate(crops)
     torch.testing.assert_close(one_by_one.flow, last.flow, atol=1e-4, rtol=0)
     torch.testing.assert_close(one_by_one.weights, last.weights, atol=1e-5, rtol=0)
+    # fewer updates where the batch asks for them (the estimate pipeline's screening)
+    with torch.no_grad():
+        four = net(batch["observed_rgb"], batch["rendered_rgb"], batch["rendered_depth"], batch["K_crop"], batch["pose_init"], updates=4)
+    assert len(four.updates) == 4
+    fewer = backend.estimate(replace(crops, updates=4))
+    torch.testing.assert_close(fewer.flow, four.updates[-1].flow, atol=1e-4, rtol=0)
+    assert (fewer.flow - estimate.flow).abs().max() > 0.01
     # the whole loop runs on it (an untrained network: only that the poses stay finite and rigid)
     model = textured_box()
     K = batch["K_crop"][0].numpy().copy()

@@ -98,7 +98,7 @@ class FixedFits:
         self.backend = SimpleNamespace(guarded=guarded)
         self.calls = []
 
-    def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False, final_scores=True):
+    def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False, final_scores=True, updates=None):
         self.calls.append(len(poses))
         fits = np.resize(self.fits, len(poses))
         return RefineResult(poses, fits, ["ok"] * len(poses), np.zeros(len(poses)), fits, np.zeros(len(poses)))

@@ -147,6 +147,9 @@ class SelectionConfig:
     screen_iterations: int = 3  # the hypotheses get these iterations; each detection's best the rest
     cull_after: int = 1  # all n hypotheses get this many of the screening iterations,
     cull_to: int = 3  # then only each detection's best `cull_to` the others (docs/benchmarks.md, section 8)
+    # the GenFlow network's inner updates in each screening iteration (its N = 8 in the others): as
+    # accurate on lmo-dev and held-out objects, the screening's network time halved (section 8)
+    screen_updates: int = 4
     refine_in_mask: bool = True  # a detection's mask, when it has one, blanks the clutter the refiner sees
 
 

@@ -4,6 +4,8 @@ winner takes all). To spend the refiner's time where it counts, refinement runs 
 get the first `cull_after` outer iterations, each detection's best `cull_to` the rest of the
 `screen_iterations`, and only its best goes on for the rest. A few iterations already tell the good
 hypotheses from the bad, and one tells the hopeless ones (docs/benchmarks.md, sections 2 and 8).
+The screening iterations run the network's first `screen_updates` inner updates only (each is
+trained to stand alone): picking among hypotheses does not need them converged.
 
 "Best" (the fit of `selection.py`) is the mean of the coarse scorer's score in the detection's crop
 (which sees the detection's mask) and the refiner backend's mean certainty over the render in its
@@ -59,25 +61,26 @@ class PoseEstimator:
         within = masks if self.config.refine_in_mask else [None] * len(detections)
         items = np.arange(len(models))  # the hypotheses still refined, as indices into `initial`
         poses = initial
-        for iterations, keep in self._rounds():
+        for iterations, keep, screening in self._rounds():
             refined = [models[i] for i in items]
             result = self.refiner.refine(image, K, refined, poses, depth, iterations=iterations, masks=[within[owners[i]] for i in items],
-                                         final_scores=depth is not None)  # the alignment score is a cue with depth only
+                                         final_scores=depth is not None,  # the alignment score is a cue with depth only
+                                         updates=self.config.screen_updates if screening else None)
             chosen, fits = self._pick(image, K, detections, masks, refined, owners[items], result, depth, keep)
             items, poses = items[chosen], result.poses[chosen]
         return [DetectionPose(det, poses[i], float(det.score * fits[i]), initial[items[i]]) for i, det in enumerate(detections)]
 
-    def _rounds(self) -> list[tuple[int, int]]:
-        """(iterations, hypotheses each detection keeps after them) per round of refinement: all n
-        hypotheses for `cull_after` iterations, each detection's best `cull_to` for the rest of the
-        screening, its best one for the rest of the iterations."""
+    def _rounds(self) -> list[tuple[int, int, bool]]:
+        """(iterations, hypotheses each detection keeps after them, whether they screen) per round
+        of refinement: all n hypotheses for `cull_after` iterations, each detection's best `cull_to`
+        for the rest of the screening, its best one for the rest of the iterations."""
         total = self.refiner.iterations
         c = self.coarse.config
         if max(c.hypotheses, c.templates.hypotheses if c.templates.views else 0) == 1:
-            return [(total, 1)]
+            return [(total, 1, False)]
         screen = min(self.config.screen_iterations, total)
         cull = min(self.config.cull_after, screen)
-        rounds = [(cull, self.config.cull_to if cull < screen else 1), (screen - cull, 1), (total - screen, 1)]
+        rounds = [(cull, self.config.cull_to if cull < screen else 1, True), (screen - cull, 1, True), (total - screen, 1, False)]
         return [r for r in rounds if r[0] > 0]
 
     def _pick(self, image, K, detections, masks, models, owners, result, depth, keep: int = 1) -> tuple[np.ndarray, np.ndarray]:

@@ -75,6 +75,7 @@ class CropBatch:
     observed_depth: np.ndarray | None = None  # (B, S, S) float32 mm, when the input is RGB-D
     gt_poses: np.ndarray | None = None  # (B, 4, 4) ground truth; only the oracle may read it
     masked: np.ndarray | None = None  # (B,) bool: the observed crop is blanked outside a detection's mask
+    updates: int | None = None  # a network backend's inner updates this iteration (None: its own N)
 
     @property
     def rendered_mask(self) -> np.ndarray:
@@ -133,7 +134,7 @@ class PoseRefiner(Protocol):
 
     def refine(self, image: np.ndarray, K: np.ndarray, models: list[ObjectModel], poses: np.ndarray,
                depth: np.ndarray | None = None, gt_poses: np.ndarray | None = None, iterations: int | None = None,
-               masks: list[np.ndarray | None] | None = None, final_scores: bool = True) -> RefineResult: ...
+               masks: list[np.ndarray | None] | None = None, final_scores: bool = True, updates: int | None = None) -> RefineResult: ...
 
 
 # --- the pipeline's outputs ------------------------------------------------------------------------------

@@ -55,5 +55,5 @@ class GenFlowBackend:
         )
         n = max(len(batch.K), 1)  # an empty batch goes through once, as it always did
         step = CPU_CHUNK if device.type == "cpu" else n
-        lasts = [self.net(*(x[i:i + step] for x in inputs)).updates[-1] for i in range(0, n, step)]
+        lasts = [self.net(*(x[i:i + step] for x in inputs), updates=batch.updates).updates[-1] for i in range(0, n, step)]
         return FlowEstimate(*(torch.cat([getattr(u, name) for u in lasts]).cpu() for name in ("flow", "certainty", "sensitivity")))

@@ -148,10 +148,14 @@ class GenFlowNet(nn.Module):
             out.append((torch.tanh(h), torch.relu(ctx)))
         return out
 
-    def forward(self, observed_rgb, rendered_rgb, rendered_depth, K_crop, pose_init) -> GenFlowOutput:
+    def forward(self, observed_rgb, rendered_rgb, rendered_depth, K_crop, pose_init, updates: int | None = None) -> GenFlowOutput:
         """observed_rgb, rendered_rgb (B, 3, S, S) in [0, 1]; rendered_depth (B, S, S) mm, 0 off the
-        object; K_crop (B, 3, 3); pose_init (B, 4, 4) the pose of the render. N updates out."""
+        object; K_crop (B, 3, 3); pose_init (B, 4, 4) the pose of the render. `updates` (default N)
+        out, split between the cascade's modules as N is: every update is trained to stand alone."""
         c = self.config
+        total = c.updates if updates is None else updates
+        if total < 2:
+            raise ValueError(f"the cascade needs at least one update per module, got {total}")
         B, _, S, S2 = rendered_rgb.shape
         if S % 8 or S2 != S:
             raise ValueError(f"crops must be square with a side divisible by 8, got {S} x {S2}")
@@ -175,7 +179,7 @@ class GenFlowNet(nn.Module):
 
         updates: list[GenFlowUpdate] = []
         flow = torch.zeros(B, 2, S // STRIDES[1], S // STRIDES[1], device=depth.device)  # the render is at P^0
-        counts = (c.updates // 2, c.updates - c.updates // 2)
+        counts = (total // 2, total - total // 2)
         for module, level, count in zip(self.cascade, CASCADE_LEVELS, counts):
             h, ctx = contexts[level]
             stride = STRIDES[level]

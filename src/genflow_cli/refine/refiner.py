@@ -89,7 +89,7 @@ class Refiner:
     def crop_size(self) -> int:
         return self.config.crop_size
 
-    def _batch(self, image, depth, K, models, poses, gt_poses, masks=None) -> CropBatch:
+    def _batch(self, image, depth, K, models, poses, gt_poses, masks=None, updates: int | None = None) -> CropBatch:
         crops = [crop_around_pose(m.points, p, K, self.crop_size) for m, p in zip(models, poses)]
         Ks = np.stack([c.K(K) for c in crops])
         with stage("refine.render"):
@@ -106,6 +106,7 @@ class Refiner:
             observed_depth=None if depth is None else np.stack([c.apply(depth, nearest=True) for c in crops]),
             gt_poses=gt_poses,
             masked=np.array([m is not None for m in masks]),
+            updates=updates,
         )
 
     def _scores(self, batch: CropBatch, fields: list[EdgeField], rgb: np.ndarray, rdepth: np.ndarray) -> np.ndarray:
@@ -165,6 +166,7 @@ class Refiner:
         masks: list[np.ndarray | None] | None = None,
         final_certainty: bool = False,
         final_scores: bool = True,
+        updates: int | None = None,
     ) -> RefineResult:
         """Refine the poses (B, 4, 4) of `models` in one image (RGB, optional depth in mm), for
         `iterations` outer updates (default: the refiner's own). `masks`: per item, None or the
@@ -172,7 +174,7 @@ class Refiner:
         network's `mask_band_px`). With `final_certainty`, the backend also rates the final poses
         (one more pass, on the crops that the alignment score is computed on). Without
         `final_scores` (and `final_certainty`) the final poses are not rendered again: the result's
-        scores are None."""
+        scores are None. `updates`: a network backend's inner updates per iteration (None: its N)."""
         poses = np.array(poses, np.float64).reshape(-1, 4, 4)
         B = len(poses)
         status = [STATUS_OK] * B
@@ -185,7 +187,7 @@ class Refiner:
                 break
             sub_models = [models[i] for i in idx]
             batch = self._batch(image, depth, K, sub_models, poses[idx], None if gt_poses is None else gt_poses[idx],
-                                None if masks is None else [masks[i] for i in idx])
+                                None if masks is None else [masks[i] for i in idx], updates)
             candidates, keep, bad, certainty[idx] = self._update(batch, sub_models)
             for i in idx[bad]:
                 status[i] = STATUS_DIVERGED

@@ -65,12 +65,12 @@ class MultiStartRefiner:
         return self.refiner.iterations
 
     def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None,
-               final_scores: bool = True) -> RefineResult:
+               final_scores: bool = True, updates: int | None = None) -> RefineResult:
         """As `Refiner.refine`; the result of each pose is that of its best start (the starts are always
         scored: the scores pick the best)."""
         poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
         if self.backend.guarded:
-            return self.refiner.refine(image, K, models, poses, depth, gt_poses, iterations, masks, final_scores=final_scores)
+            return self.refiner.refine(image, K, models, poses, depth, gt_poses, iterations, masks, final_scores=final_scores, updates=updates)
         n = self.config.count
         starts = np.concatenate([start_poses(p, self.config) for p in poses])
 
@@ -79,7 +79,7 @@ class MultiStartRefiner:
 
         models = each(models)
         truth = None if gt_poses is None else np.repeat(gt_poses, n, 0)
-        result = self.refiner.refine(image, K, models, starts, depth, truth, iterations, each(masks), final_certainty=True)
+        result = self.refiner.refine(image, K, models, starts, depth, truth, iterations, each(masks), final_certainty=True, updates=updates)
         moved = np.linalg.norm(result.poses[:, :3, 3] - np.repeat(poses[:, :3, 3], n, 0), axis=1)
         fits = fit([result.final_certainty, result.scores], moved / np.array([m.diameter for m in models]), self.config.move_prior)
         best = fits.reshape(-1, n).argmax(1) + n * np.arange(len(poses))
