@@ -148,7 +148,7 @@ class SelectionConfig:
     cull_after: int = 1  # all n hypotheses get this many of the screening iterations,
     cull_to: int = 3  # then only each detection's best `cull_to` the others (docs/benchmarks.md, section 8)
     # the GenFlow network's inner updates in each screening iteration (its N = 8 in the others): as
-    # accurate on lmo-dev and held-out objects, the screening's network time halved (section 8)
+    # accurate on lmo-dev and held-out objects, a quarter less network time a crop (section 8)
     screen_updates: int = 4
     refine_in_mask: bool = True  # a detection's mask, when it has one, blanks the clutter the refiner sees
 
@@ -165,7 +165,7 @@ class PipelineConfig:
     scorer: str = "auto"  # coarse/scorer.py (weights-free), coarse/learned.py, or auto: classical for masks, learned for boxes (coarse/split.py)
     backend: str = "genflow"  # refine/genflow_backend.py; classical (weights-free); oracle (ground truth)
     checkpoint: Path | None = None  # GenFlow weights (None: the shipped ones)
-    coarse_checkpoint: Path | None = None  # coarse-model weights for the learned scorer
+    coarse_checkpoint: Path | None = None  # coarse-model weights for the learned and auto scorers (None: the shipped ones)
     device: str = DEFAULT_DEVICE
     coarse: CoarseConfig = CoarseConfig()
     refine: RefineConfig = RefineConfig()
