@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import json
 from pathlib import Path
 
@@ -92,3 +94,5 @@ def test_a_whole_configuration_is_the_same_as_its_options():
         genflow.Estimator(meshes=EX / "models", config=config, hypotheses=3)  # nor one beside a config
     with pytest.raises(InputError, match="unknown backend 'GenFlow'"):
         genflow.PipelineConfig(backend="GenFlow")  # a config made directly is checked as the CLI's options are
+    with pytest.raises(InputError, match="screen_updates must be at least 2"):
+        genflow.PipelineConfig(selection=replace(genflow.PipelineConfig().selection, screen_updates=1))

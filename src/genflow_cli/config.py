@@ -185,6 +185,8 @@ class PipelineConfig:
                                    ("--starts", self.refine.starts.count, 1), ("--coarse-search", self.coarse.search.rounds, 0)):
             if value < least:
                 raise InputError(None, f"{name} must be {'at least 1' if least else '0 or more'}")
+        if self.selection.screen_updates < 2:  # not an option of the CLI: named as the config names it
+            raise InputError(None, "selection.screen_updates must be at least 2: one update for each module of the network's cascade")
 
     @classmethod
     def from_options(cls, *, backend: str = backend, checkpoint=None, iterations: int = RefineConfig.iterations,
