@@ -102,10 +102,10 @@ OFFSET_PICKS = []
 def masks_redrawn(redraw):
     """Patch the refiner to refine within `redraw(image, mask)` instead of each given mask."""
     orig_refine = refmod.Refiner.refine
-    def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False, final_scores=True):
+    def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False, final_scores=True, updates=None):
         if masks is not None:
             masks = [None if m is None else redraw(image, m) for m in masks]
-        return orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, masks, final_certainty, final_scores)
+        return orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, masks, final_certainty, final_scores, updates)
     refmod.Refiner.refine = refine
 
 
@@ -163,23 +163,23 @@ def install(name):
     elif kind == "polish":  # then N more iterations in the whole crop (no mask)
         n, = params
         orig_refine = refmod.Refiner.refine
-        def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False, final_scores=True):
-            res = orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, masks, False, False)
-            return orig_refine(self, image, K, models, res.poses, depth, gt_poses, int(n), None, final_certainty, final_scores)
+        def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False, final_scores=True, updates=None):
+            res = orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, masks, False, False, updates)
+            return orig_refine(self, image, K, models, res.poses, depth, gt_poses, int(n), None, final_certainty, final_scores, updates)
         refmod.Refiner.refine = refine
     elif kind == "offsets":  # refine within the mask grown by -R..R px; keep the one the whole crop rates best
         r, cue = int(params[0]), int(params[1])  # cue 0 certainty, 1 alignment score, 2 (or more) their mean
         orig_refine = refmod.Refiner.refine
-        def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False, final_scores=True):
+        def refine(self, image, K, models, poses, depth=None, gt_poses=None, iterations=None, masks=None, final_certainty=False, final_scores=True, updates=None):
             if masks is None or all(m is None for m in masks):
-                return orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, masks, final_certainty, final_scores)
+                return orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, masks, final_certainty, final_scores, updates)
             results = []
             def offset(m, d):  # a mask shrunk to nothing stays as it was
                 g = grown(m, d)
                 return g if g.any() else m
             for d in range(-r, r + 1):
                 ms = [None if m is None else offset(m, d) for m in masks]
-                res = orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, ms, False, False)
+                res = orig_refine(self, image, K, models, poses, depth, gt_poses, iterations, ms, False, False, updates)
                 rated = orig_refine(self, image, K, models, res.poses, depth, gt_poses, 0, None, True, True)
                 cues = [rated.final_certainty, rated.scores]
                 results.append((res, cues[cue] if cue < 2 else np.mean(cues, 0)))
@@ -187,7 +187,7 @@ def install(name):
             best = fits.argmax(0)
             poses_out = np.stack([results[b][0].poses[i] for i, b in enumerate(best)])
             OFFSET_PICKS.extend(best - r)
-            return orig_refine(self, image, K, models, poses_out, depth, gt_poses, 0, masks, final_certainty, final_scores)
+            return orig_refine(self, image, K, models, poses_out, depth, gt_poses, 0, masks, final_certainty, final_scores, updates)
         refmod.Refiner.refine = refine
     else:
         raise SystemExit(f"unknown variant {name}")

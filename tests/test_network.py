@@ -82,8 +82,8 @@ def synthetic_batch(size: int = 64, n: int = 2, seed: int = 0) -> dict:
     }
 
 
-def run(net, batch):
-    return net(batch["observed_rgb"], batch["rendered_rgb"], batch["rendered_depth"], batch["K_crop"], batch["pose_init"])
+def run(net, batch, updates=None):
+    return net(batch["observed_rgb"], batch["rendered_rgb"], batch["rendered_depth"], batch["K_crop"], batch["pose_init"], updates=updates)
 
 
 def loss_of(outputs, batch):
@@ -351,7 +351,7 @@ def test_backend_answers_the_refinement_loop(tmp_path, batch, monkeypatch):
     torch.testing.assert_close(one_by_one.weights, last.weights, atol=1e-5, rtol=0)
     # fewer updates where the batch asks for them (the estimate pipeline's screening)
     with torch.no_grad():
-        four = net(batch["observed_rgb"], batch["rendered_rgb"], batch["rendered_depth"], batch["K_crop"], batch["pose_init"], updates=4)
+        four = run(net, batch, updates=4)
     assert len(four.updates) == 4
     fewer = backend.estimate(replace(crops, updates=4))
     torch.testing.assert_close(fewer.flow, four.updates[-1].flow, atol=1e-4, rtol=0)
