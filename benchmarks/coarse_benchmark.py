@@ -42,6 +42,7 @@ from genflow_cli.coarse.scorer import ClassicalScorer, mask_iou
 from genflow_cli.config import CoarseConfig, SearchConfig, TemplateConfig
 from genflow_cli.eval import evaluate
 from genflow_cli.eval.symmetries import symmetry_transformations
+from genflow_cli.geometry.camera import grown
 from genflow_cli.geometry.se3 import rotation_error_deg
 from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.images import read_rgb
@@ -106,8 +107,10 @@ class LearnedAndMask:
         return p if view.mask is None else (p + mask_iou(renders.mask, view.mask)) / 2
 
 
-def detections(dataset: BopDataset, meshes: MeshLibrary, with_masks: bool):
-    """(scene_id, im_id, image, K, gt instance, box, mask or None) per BOP'19 target instance."""
+def detections(dataset: BopDataset, meshes: MeshLibrary, with_masks: bool, margin: int = 0):
+    """(scene_id, im_id, image, K, gt instance, box, mask or None) per BOP'19 target instance; with
+    `margin`, the masks grown by that many px (shrunk if negative) and the box their extent, as a
+    worse detector's."""
     out = []
     targets = {(t.scene_id, t.im_id) for t in dataset.targets()}
     for scene_id, im_id in sorted(targets):
@@ -122,7 +125,11 @@ def detections(dataset: BopDataset, meshes: MeshLibrary, with_masks: bool):
         for i, (g, info) in enumerate(zip(gts, infos)):
             if info.visib_fract < 0.1:
                 continue
-            out.append((scene_id, im_id, image, camera.K, g, info.bbox_visib, None if instance is None else instance == i))
+            box, mask = info.bbox_visib, None if instance is None else grown(instance == i, margin)
+            if margin and mask is not None and mask.any():
+                ys, xs = np.nonzero(mask)
+                box = (xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1)
+            out.append((scene_id, im_id, image, camera.K, g, box, mask if mask is None or mask.any() else None))
     return out
 
 
@@ -183,6 +190,7 @@ def main() -> None:
     parser.add_argument("--dataset", type=Path, default=LMO_DEV)
     parser.add_argument("--masks", action="store_true", help="give the detections visible masks")
     parser.add_argument("--variants", nargs="+", default=["default", "gmm", "grid576"], choices=sorted(VARIANTS))
+    parser.add_argument("--mask-margin", type=int, default=0, help="with --masks: grow them by this many px (shrink if negative), the box their extent")
     parser.add_argument("--limit", type=int, default=None, help="only the first N instances")
     parser.add_argument("--coarse-checkpoint", type=Path, default=None, help="coarse model for the learned variant")
     parser.add_argument("--seed", type=int, default=0, help="the random draws of the GMM and the search")
@@ -190,9 +198,9 @@ def main() -> None:
     dataset = BopDataset(args.dataset)
     meshes = MeshLibrary(dataset.models_dir())
     symmetries = {obj_id: symmetry_transformations(info) for obj_id, info in dataset.models_info().items()}
-    dets = detections(dataset, meshes, args.masks)[: args.limit]
+    dets = detections(dataset, meshes, args.masks, args.mask_margin)[: args.limit]
     table = Table(title=f"coarse estimation, {args.dataset.name}, {len(dets)} detections from GT boxes"
-                        f"{' and masks' if args.masks else ''} ({cpu_model()}, {datetime.date.today()})")
+                        f"{f' and masks (grown {args.mask_margin:+d} px)' if args.masks else ''} ({cpu_model()}, {datetime.date.today()})")
     for col in ("variant", "top-1 close", "any of top n close", "any close", "any rot < 15", "any t < 0.1 d", "AR_MSSD top-1", "AR_MSPD top-1", "renders/det", "s/det"):
         table.add_column(col, justify="right")
     for name in args.variants:

@@ -18,8 +18,8 @@ from genflow_cli.coarse.search import distinct, local_search
 from genflow_cli.coarse.translation import translations_from_box
 from genflow_cli.config import CoarseConfig, RefineConfig, SearchConfig, SelectionConfig, TemplateConfig
 from genflow_cli.estimate import PoseEstimator
-from genflow_cli.geometry.camera import crop_around_box
-from genflow_cli.geometry.poses import extreme_points, rotation_angle_deg
+from genflow_cli.geometry.camera import crop_around_box, grown
+from genflow_cli.geometry.poses import along_line_of_sight, extreme_points, rotation_angle_deg
 from genflow_cli.geometry.se3 import perturb_pose, rotation_error_deg
 from genflow_cli.io.detections import Detection
 from genflow_cli.refine.refiner import Refiner
@@ -158,6 +158,32 @@ def test_estimate_from_a_detection_to_the_pose_with_depth(scene):
     assert rotation_error_deg(result.pose[:3, :3], pose[:3, :3]) < 5.0
     assert np.linalg.norm(result.pose[:3, 3] - pose[:3, 3]) < 0.05 * model.diameter
     assert 0 < result.score <= 0.5  # the detection's score times the pose's
+
+
+def test_hypotheses_whose_box_depth_the_sensor_contradicts_are_slid_onto_it(scene):
+    """A box a few pixels too large around a small object fits it far too near; the sensor's depth
+    within the mask puts it back. A depth within `depth_slide_share` is the refiner's to correct."""
+    model, pose, _, depth, mask = scene
+    coarse = CoarseEstimator()
+    box = Detection.from_mask(mask, 1).bbox
+    near, close = (along_line_of_sight(pose, (share - 1) * pose[2, 3]) for share in (0.6, 0.9))
+    slid = coarse.onto_depth(np.stack([near, close]), model, K, box, grown(mask, 3), depth)
+    assert abs(slid[0, 2, 3] - pose[2, 3]) < 0.02 * pose[2, 3]  # from 40% off
+    np.testing.assert_allclose(slid[0, :3, :3], pose[:3, :3])  # along the line of sight: turned no more
+    np.testing.assert_allclose(slid[1], close)  # 10% off: kept
+    unread = coarse.onto_depth(near[None], model, K, box, mask, np.zeros_like(depth))
+    np.testing.assert_allclose(unread[0], near)  # no reading, no move
+
+
+def test_the_coarse_stage_places_a_loose_mask_by_the_sensors_depth(scene):
+    model, pose, rgb, depth, mask = scene
+    loose = grown(mask, 25)  # its box fits the object 40-50% too near
+    box = Detection.from_mask(loose, 1).bbox
+    coarse = CoarseEstimator(config=_n_hypotheses(3))
+    boxed = coarse.best(rgb, K, model, box, loose).poses
+    placed = coarse.best(rgb, K, model, box, loose, depth).poses
+    assert np.all(boxed[:, 2, 3] < 0.8 * pose[2, 3])
+    assert np.all(np.abs(placed[:, 2, 3] - pose[2, 3]) < 0.1 * pose[2, 3])  # any rotation's surface is within its size
 
 
 def _counted(refiner):

@@ -50,7 +50,7 @@ class PoseEstimator:
             model = meshes.get(det.obj_id)
             mask = det.mask(image.shape[:2])
             masks.append(mask)
-            top = self.coarse.best(image, K, model, det.bbox, mask)
+            top = self.coarse.best(image, K, model, det.bbox, mask, depth)
             models += [model] * len(top.poses)
             starts.append(top.poses)
             owners += [i] * len(top.poses)

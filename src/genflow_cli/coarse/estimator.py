@@ -12,6 +12,9 @@ and scored, and the local search climbs from those.
 Each step's hypotheses (the M, the GMM's M, each round of the search) are rendered in one batch, in
 one crop around the detection's box, and scored in one call. The crop is the scorer's `crop_size`
 where it has one (the size the learned model was trained at), else the config's.
+
+With the sensor's depth and a mask, the top n whose box-fitted depth the sensor contradicts are slid
+onto the sensor's depth before they go (`onto_depth`).
 """
 
 from __future__ import annotations
@@ -21,8 +24,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import CoarseConfig
-from ..geometry.camera import crop_around_box
-from ..geometry.poses import extreme_points, pose_matrix
+from ..geometry.camera import crop_around_box, grown
+from ..geometry.poses import along_line_of_sight, extreme_points, pose_matrix
 from ..io.meshes import ObjectModel, PerModel
 from ..render import get_renderer
 from ..stages import CoarseView, Hypotheses, Renders, Scorer
@@ -33,7 +36,7 @@ from .rotations import spacing_deg, super_fibonacci
 from .scorer import ClassicalScorer
 from .search import distinct, local_search
 from .templates import line_of_sight, onboard
-from .translation import translations_from_box
+from .translation import depth_gap, translations_from_box
 
 
 @dataclass
@@ -83,9 +86,36 @@ class CoarseEstimator:
         need fewer), else the config's."""
         return self.config.templates.hypotheses if self.templated(mask) else self.config.hypotheses
 
-    def best(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None = None) -> Hypotheses:
-        """What the refiner starts from: the `count` best hypotheses, distinct (`top_distinct`)."""
-        return top_distinct(self.hypotheses(image, K, model, bbox_xywh, mask), self.count(mask), self.config.distinct_deg)
+    def best(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None = None,
+             depth: np.ndarray | None = None) -> Hypotheses:
+        """What the refiner starts from: the `count` best hypotheses, distinct (`top_distinct`); with
+        the sensor's depth and a mask, each slid along its line of sight onto the depth within the mask."""
+        top = top_distinct(self.hypotheses(image, K, model, bbox_xywh, mask), self.count(mask), self.config.distinct_deg)
+        if depth is None or mask is None:
+            return top
+        return Hypotheses(self.onto_depth(top.poses, model, K, bbox_xywh, mask, depth), top.scores)
+
+    def onto_depth(self, poses: np.ndarray, model: ObjectModel, K: np.ndarray, bbox_xywh, mask: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """The poses, each moved along its line of sight by the median gap between the sensor's depth
+        and its render within the mask's inner part (a detector's mask edge may lie on the
+        background) where that gap is more than `depth_slide_share` of its distance. The box sets a
+        hypothesis' depth from its size, and a box a few pixels too large around a small or thin
+        object puts it far nearer than the sensor shows it, farther than the refiner's depth step
+        reaches; a smaller gap is left to that step: sliding every hypothesis cost the held-out
+        synthetic objects (docs/benchmarks.md, section 4)."""
+        c = self.config
+        crop = crop_around_box(bbox_xywh, self.crop_size)
+        inner = crop.apply(grown(mask, -c.depth_erosion_px), nearest=True)
+        region = inner if inner.sum() >= c.depth_min_pixels else crop.apply(mask, nearest=True)
+        observed = crop.apply(depth.astype(np.float32), nearest=True)
+        with stage("coarse.render"):
+            rendered = get_renderer().render(self._prepared(model)[1], poses, crop.K(K), self.crop_size, self.crop_size).depth
+        out = poses.copy()
+        for i, r in enumerate(rendered):
+            gap = depth_gap(r, observed, region, c.depth_min_pixels)
+            if gap is not None and abs(gap) > c.depth_slide_share * poses[i][2, 3]:
+                out[i] = along_line_of_sight(poses[i], gap)
+        return out
 
     def score_poses(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None, poses: np.ndarray) -> np.ndarray:
         """(P,) the scorer's scores of given poses (refined hypotheses) in the detection's crop."""

@@ -48,3 +48,10 @@ def translations_from_box(points: np.ndarray, rotations: np.ndarray, bbox_xywh, 
         shift = centre - (boxes[:, :2] + boxes[:, 2:]) / 2  # pixels the projection's box is off-centre
         t[:, :2] += shift * t[:, 2:] / [fx, fy]
     return t
+
+
+def depth_gap(rendered: np.ndarray, observed: np.ndarray, region: np.ndarray, min_pixels: int) -> float | None:
+    """The median (observed - rendered) depth, mm, over the pixels of `region` where both are known:
+    how far the sensor's surface lies behind a render (None where fewer than `min_pixels` tell)."""
+    both = region & (rendered > 0) & (observed > 0)
+    return float(np.median(observed[both] - rendered[both])) if both.sum() >= min_pixels else None
