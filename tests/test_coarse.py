@@ -184,6 +184,10 @@ def test_the_coarse_stage_places_a_loose_mask_by_the_sensors_depth(scene):
     placed = coarse.best(rgb, K, model, box, loose, depth).poses
     assert np.all(boxed[:, 2, 3] < 0.8 * pose[2, 3])
     assert np.all(np.abs(placed[:, 2, 3] - pose[2, 3]) < 0.1 * pose[2, 3])  # any rotation's surface is within its size
+    unread = coarse.best(rgb, K, model, box).poses  # a box alone: its pixels stand for the mask
+    assert np.any(unread[:, 2, 3] < 0.8 * pose[2, 3])
+    box_alone = coarse.best(rgb, K, model, box, None, depth).poses
+    assert np.all(np.abs(box_alone[:, 2, 3] - pose[2, 3]) < 0.2 * pose[2, 3])  # those further off slid, the others kept
 
 
 def _counted(refiner):
@@ -349,3 +353,18 @@ def test_a_textured_models_proxy_keeps_its_texture_without_smearing_it_across_se
     assert both.sum() / (full.mask | light.mask).sum() > 0.97
     seams, carried = (np.abs(full.rgb[both].astype(int) - r.rgb[both]).mean() for r in (light, worse))
     assert seams < 0.85 * carried  # measured: 5.0 against 6.8
+
+
+def test_a_box_alone_gets_half_its_hypotheses_from_the_second_scorer(scene):
+    model, _, rgb, _, mask = scene
+    config = _n_hypotheses(4)
+    box = Detection.from_mask(mask, 1).bbox
+    pooled = CoarseEstimator(_FlatScorer(), config, box_second=ClassicalScorer())
+    own = CoarseEstimator(_FlatScorer(), config).best(rgb, K, model, box).poses
+    second = CoarseEstimator(ClassicalScorer(), config).best(rgb, K, model, box).poses
+    poses = pooled.best(rgb, K, model, box).poses
+    assert len(poses) == 4
+    np.testing.assert_allclose(poses[:2], own[:2])
+    np.testing.assert_allclose(poses[2:], second[:2])
+    np.testing.assert_allclose(pooled.best(rgb, K, model, box, mask).poses,  # a masked detection: its own scorer's alone
+                               CoarseEstimator(_FlatScorer(), config).best(rgb, K, model, box, mask).poses)

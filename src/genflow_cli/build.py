@@ -93,4 +93,5 @@ def build_pose_estimator(config: PipelineConfig | None = None, **options) -> Pos
         raise InputError(None, "the oracle backend is for `genflow refine --dataset` only")
     device = resolve_device(config.device)
     # one start per hypothesis: the n hypotheses are the estimate's starts
-    return PoseEstimator(CoarseEstimator(make_scorer(config, device), config.coarse), _loop(config, device), config.selection)
+    second = ClassicalScorer() if config.scorer == "auto" else None  # a box alone: half its hypotheses the weights-free scorer's
+    return PoseEstimator(CoarseEstimator(make_scorer(config, device), config.coarse, second), _loop(config, device), config.selection)

@@ -169,7 +169,7 @@ BACKENDS = ("genflow", "classical", "oracle")
 class PipelineConfig:
     """Everything `genflow estimate` and `genflow refine` run with."""
 
-    scorer: str = "auto"  # coarse/scorer.py (weights-free), coarse/learned.py, or auto: classical for masks, learned for boxes (coarse/split.py)
+    scorer: str = "auto"  # coarse/scorer.py (weights-free), coarse/learned.py, or auto: classical for masks; for boxes half the hypotheses learned, half classical (coarse/split.py, CoarseEstimator.box_second)
     backend: str = "genflow"  # refine/genflow_backend.py; classical (weights-free); oracle (ground truth)
     checkpoint: Path | None = None  # GenFlow weights (None: the shipped ones)
     coarse_checkpoint: Path | None = None  # coarse-model weights for the learned and auto scorers (None: the shipped ones)

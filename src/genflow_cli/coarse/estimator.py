@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import CoarseConfig
-from ..geometry.camera import crop_around_box, grown
+from ..geometry.camera import box_mask, crop_around_box, grown
 from ..geometry.poses import along_line_of_sight, extreme_points, pose_matrix
 from ..io.meshes import ObjectModel, PerModel
 from ..render import get_renderer
@@ -43,6 +43,9 @@ from .translation import depth_gap, translations_from_box
 class CoarseEstimator:
     scorer: Scorer = field(default_factory=ClassicalScorer)
     config: CoarseConfig = field(default_factory=CoarseConfig)
+    # a box alone also gets the best of this scorer's own hypotheses, half of its n (`--scorer auto`:
+    # the weights-free scorer beside the coarse model; see `best`)
+    box_second: Scorer | None = None
 
     def __post_init__(self):
         self.crop_size = getattr(self.scorer, "crop_size", self.config.crop_size)  # a network's: what it was trained at
@@ -56,24 +59,25 @@ class CoarseEstimator:
         mask_crop = None if mask is None else crop.apply(mask.astype(np.uint8), nearest=True) > 0
         return CoarseView(crop.apply(image), mask_crop), crop.K(K)
 
-    def hypotheses(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None = None) -> Hypotheses:
+    def hypotheses(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None = None,
+                   scorer: Scorer | None = None) -> Hypotheses:
         """All hypotheses for a detection (box, optional full-image mask): the templates' candidates
         where there is a mask and the config has templates, else 2M (M without the GMM); and those
-        of the local search."""
-        c = self.config
+        of the local search; ranked and searched by `scorer` (default: the estimator's)."""
+        c, scorer = self.config, scorer or self.scorer
         rng = np.random.default_rng(c.seed)
         view, K_crop = self._view(image, K, bbox_xywh, mask)
         templated = self.templated(mask)
         rotations = self._candidates(model, mask, bbox_xywh, K) if templated else self.grid
         poses = self._poses(model, rotations, bbox_xywh, K)
-        scores = self._score(view, model, poses, K_crop)
+        scores = self._score(view, model, poses, K_crop, scorer)
         if c.gmm and not templated:
             best = np.argsort(-scores, kind="stable")[: c.top_k]
             sampled = gmm_rotations(poses[best, :3, :3], c.rotations, self.sigma_deg, rng)
             more = self._poses(model, sampled, bbox_xywh, K)
-            poses, scores = np.concatenate([poses, more]), np.concatenate([scores, self._score(view, model, more, K_crop)])
+            poses, scores = np.concatenate([poses, more]), np.concatenate([scores, self._score(view, model, more, K_crop, scorer)])
         poses, scores = local_search(poses, scores, lambda rotations: self._poses(model, rotations, bbox_xywh, K),
-                                     lambda drawn: self._score(view, model, drawn, K_crop), c.search, rng)
+                                     lambda drawn: self._score(view, model, drawn, K_crop, scorer), c.search, rng)
         order = np.argsort(-scores, kind="stable")
         return Hypotheses(poses[order], scores[order])
 
@@ -88,17 +92,28 @@ class CoarseEstimator:
 
     def best(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None = None,
              depth: np.ndarray | None = None) -> Hypotheses:
-        """What the refiner starts from: the `count` best hypotheses, distinct (`top_distinct`); with
-        the sensor's depth and a mask, each slid along its line of sight onto the depth within the mask."""
-        top = top_distinct(self.hypotheses(image, K, model, bbox_xywh, mask), self.count(mask), self.config.distinct_deg)
-        if depth is None or mask is None:
+        """What the refiner starts from: the `count` best hypotheses, distinct (`top_distinct`); for a
+        box alone with a `box_second` scorer, the best n - n // 2 of this scorer's and the best n // 2
+        of that one's (each finds turns the other misses: docs/benchmarks.md, section 6); with the
+        sensor's depth, each slid onto it where it contradicts the box (`onto_depth`)."""
+        n, apart = self.count(mask), self.config.distinct_deg
+        top = top_distinct(self.hypotheses(image, K, model, bbox_xywh, mask), n - (n // 2 if self.pooled(mask) else 0), apart)
+        if self.pooled(mask) and n > 1:
+            more = top_distinct(self.hypotheses(image, K, model, bbox_xywh, mask, self.box_second), n // 2, apart)
+            top = Hypotheses(np.concatenate([top.poses, more.poses]), np.concatenate([top.scores, more.scores]))
+        if depth is None:
             return top
-        return Hypotheses(self.onto_depth(top.poses, model, K, bbox_xywh, mask, depth), top.scores)
+        region = mask if mask is not None else box_mask(bbox_xywh, depth.shape)
+        return Hypotheses(self.onto_depth(top.poses, model, K, bbox_xywh, region, depth), top.scores)
+
+    def pooled(self, mask: np.ndarray | None) -> bool:
+        """Whether a detection's hypotheses come from two scorers (a box alone, with `box_second`)."""
+        return mask is None and self.box_second is not None
 
     def onto_depth(self, poses: np.ndarray, model: ObjectModel, K: np.ndarray, bbox_xywh, mask: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """The poses, each moved along its line of sight by the median gap between the sensor's depth
         and its render within the mask's inner part (a detector's mask edge may lie on the
-        background) where that gap is more than `depth_slide_share` of its distance. The box sets a
+        background; a box alone: the box) where that gap is more than `depth_slide_share` of its distance. The box sets a
         hypothesis' depth from its size, and a box a few pixels too large around a small or thin
         object puts it far nearer than the sensor shows it, farther than the refiner's depth step
         reaches; a smaller gap is left to that step: sliding every hypothesis cost the held-out
@@ -134,12 +149,12 @@ class CoarseEstimator:
     def _poses(self, model: ObjectModel, rotations: np.ndarray, bbox, K) -> np.ndarray:
         return pose_matrix(rotations, translations_from_box(self._prepared(model)[0], rotations, bbox, K, model.diameter))
 
-    def _score(self, view: CoarseView, model: ObjectModel, poses: np.ndarray, K_crop) -> np.ndarray:
+    def _score(self, view: CoarseView, model: ObjectModel, poses: np.ndarray, K_crop, scorer: Scorer | None = None) -> np.ndarray:
         S = self.crop_size
         with stage("coarse.render"):
             out = get_renderer().render(self._prepared(model)[1], poses, K_crop, S, S)
         with stage("coarse.score"):
-            return self.scorer.score(view, Renders(out.rgb, out.mask))
+            return (scorer or self.scorer).score(view, Renders(out.rgb, out.mask))
 
 
 def top_distinct(hyps: Hypotheses, n: int, separation_deg: float = 0.0) -> Hypotheses:

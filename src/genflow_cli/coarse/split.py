@@ -2,8 +2,10 @@
 
 Each kind of detection is rated by the scorer that measures best on it (docs/benchmarks.md, section
 6): a mask's IoU ranks a masked detection's hypotheses better than the coarse model does, and the
-coarse model ranks a box's better than edges and colour do. Both score in the same crop, so their
-crop sizes must agree.
+coarse model ranks a box's better than edges and colour do on real photos. Both score in the same
+crop, so their crop sizes must agree. (A box alone also gets half its hypotheses from the
+weights-free scorer's own search, `CoarseEstimator.box_second`: the model often settles on an
+object's half-turn, which edges and colour tell apart.)
 """
 
 from __future__ import annotations

@@ -60,6 +60,14 @@ def grown(mask: np.ndarray, margin: int) -> np.ndarray:
     return (cv2.dilate if margin > 0 else cv2.erode)(np.asarray(mask, np.uint8), kernel) > 0
 
 
+def box_mask(bbox_xywh, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool: the pixels of a box (x, y, w, h), clipped to the image."""
+    x, y, w, h = (int(round(float(v))) for v in bbox_xywh)
+    out = np.zeros(shape[:2], bool)
+    out[max(y, 0): max(y + h, 0), max(x, 0): max(x + w, 0)] = True
+    return out
+
+
 def blank_outside(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """The image with every pixel outside `mask` set to 0: what the refiner sees of a detection
     that has a mask (the clutter around an object misleads its flow more than anything else)."""
