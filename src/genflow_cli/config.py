@@ -65,10 +65,10 @@ class CoarseConfig:
     templates: TemplateConfig = TemplateConfig()
     search: SearchConfig = SearchConfig()
     distinct_deg: float = 30.0  # the n hypotheses for the refiner are this far apart
-    # with depth and a mask (estimator.onto_depth): a hypothesis whose box-fitted depth is more than
+    # with depth (estimator.onto_depth): a hypothesis whose box-fitted depth is more than
     # `depth_slide_share` of its distance off the sensor's is slid onto it (0.15 and less cost the
     # held-out synthetic objects; docs/benchmarks.md, section 4); the sensor is read `depth_erosion_px`
-    # inside the mask's edge, where `depth_min_pixels` have a reading
+    # inside the edge of the mask (or of the box alone), where `depth_min_pixels` have a reading
     depth_slide_share: float = 0.2
     depth_erosion_px: int = 3
     depth_min_pixels: int = 20

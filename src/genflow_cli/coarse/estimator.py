@@ -13,8 +13,9 @@ Each step's hypotheses (the M, the GMM's M, each round of the search) are render
 one crop around the detection's box, and scored in one call. The crop is the scorer's `crop_size`
 where it has one (the size the learned model was trained at), else the config's.
 
-With the sensor's depth and a mask, the top n whose box-fitted depth the sensor contradicts are slid
-onto the sensor's depth before they go (`onto_depth`).
+A box alone, with a second scorer (`box_second`; `--scorer auto`), gets the best half of its n
+from each scorer's own search. With the sensor's depth, the top n whose box-fitted depth the sensor
+contradicts within the mask (or the box alone) are slid onto it before they go (`onto_depth`).
 """
 
 from __future__ import annotations
@@ -94,8 +95,9 @@ class CoarseEstimator:
              depth: np.ndarray | None = None) -> Hypotheses:
         """What the refiner starts from: the `count` best hypotheses, distinct (`top_distinct`); for a
         box alone with a `box_second` scorer, the best n - n // 2 of this scorer's and the best n // 2
-        of that one's (each finds turns the other misses: docs/benchmarks.md, section 6); with the
-        sensor's depth, each slid onto it where it contradicts the box (`onto_depth`)."""
+        of that one's (each finds turns the other misses: docs/benchmarks.md, section 6; each half
+        keeps its own scorer's scores); with the sensor's depth, each slid onto it where it
+        contradicts the box (`onto_depth`)."""
         n, apart = self.count(mask), self.config.distinct_deg
         top = top_distinct(self.hypotheses(image, K, model, bbox_xywh, mask), n - (n // 2 if self.pooled(mask) else 0), apart)
         if self.pooled(mask) and n > 1:
@@ -113,11 +115,11 @@ class CoarseEstimator:
     def onto_depth(self, poses: np.ndarray, model: ObjectModel, K: np.ndarray, bbox_xywh, mask: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """The poses, each moved along its line of sight by the median gap between the sensor's depth
         and its render within the mask's inner part (a detector's mask edge may lie on the
-        background; a box alone: the box) where that gap is more than `depth_slide_share` of its distance. The box sets a
-        hypothesis' depth from its size, and a box a few pixels too large around a small or thin
-        object puts it far nearer than the sensor shows it, farther than the refiner's depth step
-        reaches; a smaller gap is left to that step: sliding every hypothesis cost the held-out
-        synthetic objects (docs/benchmarks.md, section 4)."""
+        background; for a box alone the caller passes the box's pixels) where that gap is more than
+        `depth_slide_share` of its distance. The box sets a hypothesis' depth from its size, and a
+        box a few pixels too large around a small or thin object puts it far nearer than the sensor
+        shows it, farther than the refiner's depth step reaches; a smaller gap is left to that step:
+        sliding every hypothesis cost the held-out synthetic objects (docs/benchmarks.md, section 4)."""
         c = self.config
         crop = crop_around_box(bbox_xywh, self.crop_size)
         inner = crop.apply(grown(mask, -c.depth_erosion_px), nearest=True)
