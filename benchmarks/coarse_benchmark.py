@@ -45,6 +45,7 @@ from genflow_cli.eval.symmetries import symmetry_transformations
 from genflow_cli.geometry.camera import grown
 from genflow_cli.geometry.se3 import rotation_error_deg
 from genflow_cli.io.bop import BopDataset
+from genflow_cli.io.detections import mask_box
 from genflow_cli.io.images import read_rgb
 from genflow_cli.io.meshes import MeshLibrary
 from genflow_cli.io.results import PoseEstimate
@@ -126,10 +127,11 @@ def detections(dataset: BopDataset, meshes: MeshLibrary, with_masks: bool, margi
             if info.visib_fract < 0.1:
                 continue
             box, mask = info.bbox_visib, None if instance is None else grown(instance == i, margin)
-            if margin and mask is not None and mask.any():
-                ys, xs = np.nonzero(mask)
-                box = (xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1)
-            out.append((scene_id, im_id, image, camera.K, g, box, mask if mask is None or mask.any() else None))
+            if mask is not None and not mask.any():
+                mask = None  # shrunk to nothing: the box alone
+            elif margin and mask is not None:
+                box = mask_box(mask)
+            out.append((scene_id, im_id, image, camera.K, g, box, mask))
     return out
 
 

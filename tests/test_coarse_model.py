@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from scipy.spatial.transform import Rotation
 
 from cli_helpers import assert_one_line_error, genflow
-from genflow_cli.build import make_scorer
+from genflow_cli.build import make_coarse, make_scorer
 from genflow_cli.coarse.estimator import CoarseEstimator
 from genflow_cli.coarse.learned import LearnedScorer
 from genflow_cli.coarse.network import CoarseNet, CoarseNetConfig, load_checkpoint, read_checkpoint, save_checkpoint
@@ -168,6 +168,14 @@ def test_scorer_choice_and_its_errors(monkeypatch, tmp_path):
         make(scorer="magic")
     with pytest.raises(InputError, match="is for --scorer learned or auto"):
         make(scorer="classical", coarse_checkpoint=tmp_path / "c.pt")
+
+
+def test_auto_alone_gives_a_box_the_weights_free_scorers_share_of_hypotheses():
+    def second(**options):
+        return make_coarse(PipelineConfig.from_options(**options), torch.device("cpu")).box_second
+
+    assert type(second()).__name__ == "ClassicalScorer"  # auto, the default
+    assert second(scorer="classical") is None and second(scorer="learned") is None
 
 
 def test_auto_scores_a_masked_detection_classically_and_a_box_with_the_model(data):

@@ -1,6 +1,6 @@
 """The stages for a configuration (config.py): the one place that knows which class a name stands for.
 
-    PipelineConfig ─► make_scorer ─► CoarseEstimator ┐
+    PipelineConfig ─► make_scorer ─► make_coarse ────┐
                    ─► make_backend ─► Refiner ───────┴► PoseEstimator   (`genflow estimate`)
                                       └► with_starts ─► MultiStartRefiner (`genflow refine`)
 
@@ -45,6 +45,13 @@ def make_scorer(config: PipelineConfig, device: torch.device) -> Scorer:
         return ClassicalScorer()
     learned = LearnedScorer(config.coarse_checkpoint, device)
     return learned if config.scorer == "learned" else SplitScorer(masked=ClassicalScorer(), boxed=learned)
+
+
+def make_coarse(config: PipelineConfig, device: torch.device) -> CoarseEstimator:
+    """The coarse stage with the config's scorer; with auto, a box alone also gets half its
+    hypotheses from the weights-free scorer's own search (`CoarseEstimator.box_second`)."""
+    second = ClassicalScorer() if config.scorer == "auto" else None
+    return CoarseEstimator(make_scorer(config, device), config.coarse, second)
 
 
 def make_backend(config: PipelineConfig, device: torch.device) -> FlowBackend:
@@ -93,5 +100,4 @@ def build_pose_estimator(config: PipelineConfig | None = None, **options) -> Pos
         raise InputError(None, "the oracle backend is for `genflow refine --dataset` only")
     device = resolve_device(config.device)
     # one start per hypothesis: the n hypotheses are the estimate's starts
-    second = ClassicalScorer() if config.scorer == "auto" else None  # a box alone: half its hypotheses the weights-free scorer's
-    return PoseEstimator(CoarseEstimator(make_scorer(config, device), config.coarse, second), _loop(config, device), config.selection)
+    return PoseEstimator(make_coarse(config, device), _loop(config, device), config.selection)

@@ -99,18 +99,15 @@ class CoarseEstimator:
         keeps its own scorer's scores); with the sensor's depth, each slid onto it where it
         contradicts the box (`onto_depth`)."""
         n, apart = self.count(mask), self.config.distinct_deg
-        top = top_distinct(self.hypotheses(image, K, model, bbox_xywh, mask), n - (n // 2 if self.pooled(mask) else 0), apart)
-        if self.pooled(mask) and n > 1:
-            more = top_distinct(self.hypotheses(image, K, model, bbox_xywh, mask, self.box_second), n // 2, apart)
+        seconds = n // 2 if mask is None and self.box_second is not None else 0  # the second scorer's share
+        top = top_distinct(self.hypotheses(image, K, model, bbox_xywh, mask), n - seconds, apart)
+        if seconds:
+            more = top_distinct(self.hypotheses(image, K, model, bbox_xywh, mask, self.box_second), seconds, apart)
             top = Hypotheses(np.concatenate([top.poses, more.poses]), np.concatenate([top.scores, more.scores]))
         if depth is None:
             return top
         region = mask if mask is not None else box_mask(bbox_xywh, depth.shape)
         return Hypotheses(self.onto_depth(top.poses, model, K, bbox_xywh, region, depth), top.scores)
-
-    def pooled(self, mask: np.ndarray | None) -> bool:
-        """Whether a detection's hypotheses come from two scorers (a box alone, with `box_second`)."""
-        return mask is None and self.box_second is not None
 
     def onto_depth(self, poses: np.ndarray, model: ObjectModel, K: np.ndarray, bbox_xywh, mask: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """The poses, each moved along its line of sight by the median gap between the sensor's depth
