@@ -73,15 +73,17 @@ def write_gt_detections(dataset: BopDataset, out: Path, with_masks: bool, margin
     return len(found)
 
 
-def gt_jobs(dataset: BopDataset, out: Path, images: int | None = None):
-    """(mesh library, bop-csv's jobs, BOP'19 targets) for GT boxes and visible masks written into
-    `out` (made): the in-process pipeline benchmarks' common start."""
+def gt_jobs(dataset: BopDataset, out: Path, images: int | None = None, with_masks: bool = True, margin: int = 0,
+            rough: bool = False):
+    """(mesh library, bop-csv's jobs, BOP'19 targets) for GT boxes and visible masks (or boxes alone,
+    or masks made worse: `write_gt_detections`) written into `out` (made): the in-process pipeline
+    benchmarks' common start."""
     from genflow_cli.pipeline import prepare_bop_jobs
 
     library = MeshLibrary(dataset.models_dir())
     out.mkdir(parents=True, exist_ok=True)
     detections = out / "gt_detections.json"
-    write_gt_detections(dataset, detections, with_masks=True, images=images)
+    write_gt_detections(dataset, detections, with_masks=with_masks, margin=margin, rough=rough, images=images)
     jobs = prepare_bop_jobs(dataset, detections, library)
     done = {(j.scene_id, j.im_id) for j in jobs}
     return library, jobs, [t for t in dataset.targets() if (t.scene_id, t.im_id) in done]

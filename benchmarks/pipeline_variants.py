@@ -2,12 +2,14 @@
 process: which trade of accuracy for time to make.
 
 On a BOP dataset (default lmo-dev) from ground-truth boxes and visible masks (estimate_benchmark.py
---masks), with the dataset's depth where it has it (bop-csv's default), once per variant; prints per
+--masks; or boxes alone, or the masks grown or made rough, as its options make them), with the
+dataset's depth where it has it (bop-csv's default) unless --rgb, once per variant; prints per
 variant AR_MSSD, AR_MSPD, their mean, the seconds per image (all of it, and the coarse and refine
 stages'), the same images and detections for every variant.
 
     .venv/bin/python benchmarks/pipeline_variants.py                                  # default, no-templates
     .venv/bin/python benchmarks/pipeline_variants.py --variants default h5 samples64 --dataset out/heldout202
+    .venv/bin/python benchmarks/pipeline_variants.py --variants default no-region --dataset out/heldout202 --rgb   # without its depth
 
 Variants: "default" (PipelineConfig()); "no-templates" (the 2M, as before onboarding templates);
 "h5", "h3", "h10": hypotheses a detection (with and without templates); "samples64", "samples48":
@@ -18,7 +20,8 @@ degrees); "candidates48": 48 templates rendered; "cull2": each detection's best 
 first iteration; "screen2": they go on for 2 iterations (not 3) before its best alone does; "pnp2048": the refiner's PnP
 on 2048 correspondences an object (not 4096); "screen-updates8", "screen-updates2": the network's inner
 updates in the screening iterations (the default 4 since 12-21; 8 before); "classical", "coarse96",
-"coarse64": the weights-free scorer, at the default 128 px or a smaller coarse crop; and "+"-joined combinations ("h5+samples64"): the
+"coarse64": the weights-free scorer, at the default 128 px or a smaller coarse crop; "no-region": the pick
+without the colour-region cue (features/region.py); and "+"-joined combinations ("h5+samples64"): the
 code of 12-20 before the templates is "no-templates+h10+search8x96".
 """
 
@@ -80,6 +83,7 @@ CHANGES = {  # name -> what it changes in a configuration
     "pnp2048": lambda c: replace(c, refine=replace(c.refine, max_correspondences=2048)),
     "screen-updates8": lambda c: replace(c, selection=replace(c.selection, screen_updates=8)),
     "screen-updates2": lambda c: replace(c, selection=replace(c.selection, screen_updates=2)),
+    "no-region": lambda c: replace(c, selection=replace(c.selection, region_cue=False)),
     "classical": lambda c: replace(c, scorer="classical"),
     "coarse96": lambda c: _coarse(replace(c, scorer="classical"), crop_size=96),
     "coarse64": lambda c: _coarse(replace(c, scorer="classical"), crop_size=64),
@@ -100,13 +104,20 @@ def main() -> None:
     parser.add_argument("--dataset", type=Path, default=LMO_DEV)
     parser.add_argument("--images", type=int, default=None, help="only the first N target images")
     parser.add_argument("--variants", nargs="+", default=["default", "no-templates"])
+    parser.add_argument("--rgb", action="store_true", help="leave the dataset's depth unread: the RGB pipeline")
+    parser.add_argument("--boxes", action="store_true", help="GT boxes alone, no masks")
+    parser.add_argument("--mask-margin", type=int, default=0, help="the masks grown by this many pixels (shrunk if negative)")
+    parser.add_argument("--rough-masks", action="store_true", help="the masks given a rough boundary, 1-3 px off (estimate_benchmark's)")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "pipeline_variants")
     args = parser.parse_args()
     configs = {name: variant(name) for name in args.variants}
     dataset = BopDataset(args.dataset)
     out = args.out / args.dataset.name
-    library, jobs, targets = gt_jobs(dataset, out, args.images)
-    table = Table(title=f"bop-csv pipeline variants, {args.dataset.name}: {len(jobs)} images, GT boxes and masks "
+    library, jobs, targets = gt_jobs(dataset, out, args.images, not args.boxes, args.mask_margin, args.rough_masks)
+    if args.rgb:
+        jobs = [replace(job, depth_path=None) for job in jobs]
+    given = "GT boxes alone" if args.boxes else "GT boxes and masks" + (f" grown {args.mask_margin} px" if args.mask_margin else "") + (", rough" if args.rough_masks else "")
+    table = Table(title=f"bop-csv pipeline variants, {args.dataset.name}{' (RGB)' if args.rgb else ''}: {len(jobs)} images, {given} "
                         f"({cpu_model()}, {datetime.date.today()})")
     for col in ("variant", "AR_MSSD", "AR_MSPD", "mean", "s/image", "coarse s/image", "refine s/image"):
         table.add_column(col, justify="right")

@@ -37,16 +37,18 @@ from refine_benchmark import LMO_DEV
 
 
 class CachedCoarse:
-    """A CoarseEstimator whose `best` hypotheses are remembered per detection (image, model, box, mask)."""
+    """A CoarseEstimator whose `best` hypotheses are remembered per detection (image, model, box, mask;
+    the depth is the image's)."""
 
     def __init__(self, coarse):
-        self.coarse, self.config, self.score_poses = coarse, coarse.config, coarse.score_poses
+        self.coarse, self.config = coarse, coarse.config
+        self.rendered, self.score_poses = coarse.rendered, coarse.score_poses
         self._best = {}
 
-    def best(self, image, K, model, bbox_xywh, mask=None):
+    def best(self, image, K, model, bbox_xywh, mask=None, depth=None):
         key = (image.tobytes(), model.obj_id, tuple(bbox_xywh), None if mask is None else mask.tobytes())
         if key not in self._best:
-            self._best[key] = self.coarse.best(image, K, model, bbox_xywh, mask)
+            self._best[key] = self.coarse.best(image, K, model, bbox_xywh, mask, depth)
         return self._best[key]
 
 

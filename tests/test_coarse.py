@@ -279,9 +279,34 @@ def test_the_refined_hypothesis_the_network_is_most_certain_of_is_kept(scene):
     starts = coarse.best(rgb, K, model, detection.bbox, detection.mask()).poses  # what the estimate refines
     farthest = int(np.argmax(starts[:, 2, 3]))
     assert farthest != 0  # the flat scorer's first pick would be a different one
-    found = PoseEstimator(coarse, Refiner(_StillBackend(), RefineConfig(iterations=4))).estimate(
+    found = PoseEstimator(coarse, Refiner(_StillBackend(), RefineConfig(iterations=4)), SelectionConfig(region_cue=False)).estimate(
         rgb, K, [detection], _Library(model))
     np.testing.assert_allclose(found[0].pose, starts[farthest], atol=1e-6)
+
+
+class _EvenBackend(_StillBackend):
+    """Zero flow, the same certainty for every pose: the backend cannot choose either."""
+
+    def estimate(self, batch):
+        mask = torch.as_tensor(batch.rendered_mask, dtype=torch.float32)
+        return FlowEstimate(torch.zeros(*mask.shape, 2), 0.5 * mask, mask)  # (a mean of 0.5s is exact: a true tie)
+
+
+@pytest.mark.parametrize("region_cue", [True, False])
+def test_when_neither_scorer_nor_backend_can_choose_the_silhouette_that_splits_the_boxs_colours_is_kept(scene, region_cue):
+    """A box alone: the flat scorer's hypotheses are turns at the box's depth; the colour-region cue
+    keeps the one whose silhouette covers the object best, without it the first is kept."""
+    model, pose, rgb, depth, mask = scene
+    detection = Detection(None, None, 1, Detection.from_mask(mask, 1).bbox)
+    coarse = CoarseEstimator(_FlatScorer(), _n_hypotheses(6))
+    starts = coarse.best(rgb, K, model, detection.bbox).poses
+    silhouettes = get_renderer().render(model, starts, K, W, H).mask
+    iou = (silhouettes & mask).sum((1, 2)) / (silhouettes | mask).sum((1, 2))
+    assert int(np.argmax(iou)) != 0
+    found = PoseEstimator(coarse, Refiner(_EvenBackend(), RefineConfig(iterations=2)), SelectionConfig(region_cue=region_cue)).estimate(
+        rgb, K, [detection], _Library(model))
+    kept = int(np.argmin([np.abs(found[0].pose - s).max() for s in starts]))
+    assert kept == (int(np.argmax(iou)) if region_cue else 0)
 
 
 class _WatchingBackend(_StillBackend):

@@ -251,6 +251,6 @@ def test_the_shipped_model_ranks_the_truth_above_other_viewpoints():
         rotations = np.concatenate([d.pose_gt[None, :3, :3], Rotation.random(48, random_state=rng).as_matrix()])
         poses = np.tile(np.eye(4), (len(rotations), 1, 1))
         poses[:, :3, :3], poses[:, :3, 3] = rotations, data.sampler.box_translations(d, rotations)
-        scores = estimator.score_poses(d.rgb, d.K, model, d.bbox, None, poses)
+        scores = estimator.score_poses(*estimator.rendered(d.rgb, d.K, model, d.bbox, None, poses))
         beaten.append(np.mean(scores[0] > scores[1:]))
     assert np.mean(beaten) > 0.9, beaten  # the shipped model: 0.99; ImageNet weights alone: 0.32

@@ -158,6 +158,9 @@ class SelectionConfig:
     # accurate on lmo-dev and held-out objects, a quarter less network time a crop (section 8)
     screen_updates: int = 4
     refine_in_mask: bool = True  # a detection's mask, when it has one, blanks the clutter the refiner sees
+    # without depth the pick also weighs how well each refined pose's silhouette splits the box's
+    # colours (features/region.py; docs/benchmarks.md, section 2)
+    region_cue: bool = True
 
 
 DEFAULT_DEVICE = "auto"  # `--device` of every command: CUDA where torch sees it (device.resolve_device)

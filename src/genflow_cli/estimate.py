@@ -8,10 +8,14 @@ The screening iterations run the network's first `screen_updates` inner updates 
 trained to stand alone): picking among hypotheses does not need them converged.
 
 "Best" (the fit of `selection.py`) is the mean of the coarse scorer's score in the detection's crop
-(which sees the detection's mask) and the refiner backend's mean certainty over the render in its
-last iteration (how much of the render the network could match: low for a pose far from the truth);
-with depth also the refiner's alignment score, whose depth agreement tells apart poses that share a
-silhouette. Without depth the alignment score is edges only, and adding it picked worse poses.
+(which sees the detection's mask), the refiner backend's mean certainty over the render in its
+last iteration (how much of the render the network could match: low for a pose far from the truth)
+and a third cue. With depth it is the refiner's alignment score, whose depth agreement tells apart
+poses that share a silhouette. Without depth the alignment score is edges only, and adding it picked
+worse poses; there it is how well the pose's silhouette splits the colours of the detection's box
+(`features/region.py`: no mask needed, and it tells apart poses whose silhouettes a mask rates
+alike). Beside the depth the colours added nothing on held-out objects and cost some with rough
+masks (docs/benchmarks.md, section 2).
 
 Where a detection has a mask, the refiner sees the image blanked outside it (`refine_in_mask`): the
 clutter around an object misleads its flow most (section 4; a mask grown by a few pixels lets much
@@ -29,6 +33,7 @@ import numpy as np
 
 from .coarse.estimator import CoarseEstimator
 from .config import SelectionConfig
+from .features.region import box_region, region_separation
 from .io.meshes import MeshLibrary
 from .selection import best_in_groups, fit
 from .stages import Detection, DetectionPose, PoseRefiner
@@ -89,8 +94,11 @@ class PoseEstimator:
         fits = np.empty(len(owners))
         for i, det in enumerate(detections):
             mine = np.flatnonzero(owners == i)
-            cues = [self.coarse.score_poses(image, K, models[mine[0]], det.bbox, masks[i], result.poses[mine]), result.certainty[mine]]
+            view, renders = self.coarse.rendered(image, K, models[mine[0]], det.bbox, masks[i], result.poses[mine])
+            cues = [self.coarse.score_poses(view, renders), result.certainty[mine]]
             if depth is not None:
                 cues.append(np.clip(result.scores[mine], 0, 1))
+            elif self.config.region_cue:
+                cues.append(region_separation(view.rgb, renders.mask, box_region(view.box, view.rgb.shape[0])))
             fits[mine] = fit(cues)
         return best_in_groups(fits, owners, len(detections), keep)

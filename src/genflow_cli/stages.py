@@ -36,6 +36,7 @@ class CoarseView:
 
     rgb: np.ndarray  # (S, S, 3) uint8
     mask: np.ndarray | None = None  # (S, S) bool
+    box: tuple[float, float, float, float] | None = None  # the detection's box (x, y, w, h) in crop pixels
 
 
 @dataclass

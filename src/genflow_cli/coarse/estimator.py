@@ -58,7 +58,7 @@ class CoarseEstimator:
     def _view(self, image: np.ndarray, K: np.ndarray, bbox_xywh, mask: np.ndarray | None):
         crop = crop_around_box(bbox_xywh, self.crop_size)
         mask_crop = None if mask is None else crop.apply(mask.astype(np.uint8), nearest=True) > 0
-        return CoarseView(crop.apply(image), mask_crop), crop.K(K)
+        return CoarseView(crop.apply(image), mask_crop, crop.box(bbox_xywh)), crop.K(K)
 
     def hypotheses(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None = None,
                    scorer: Scorer | None = None) -> Hypotheses:
@@ -131,10 +131,17 @@ class CoarseEstimator:
                 out[i] = along_line_of_sight(poses[i], gap)
         return out
 
-    def score_poses(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None, poses: np.ndarray) -> np.ndarray:
-        """(P,) the scorer's scores of given poses (refined hypotheses) in the detection's crop."""
+    def rendered(self, image: np.ndarray, K: np.ndarray, model: ObjectModel, bbox_xywh, mask: np.ndarray | None,
+                 poses: np.ndarray) -> tuple[CoarseView, Renders]:
+        """The detection's crop and given poses (refined hypotheses) rendered in it: what the
+        scorer rates them on (`score_poses`), and the pick's other cues too."""
         view, K_crop = self._view(image, K, bbox_xywh, mask)
-        return self._score(view, model, poses, K_crop)
+        return view, self._render(model, poses, K_crop)
+
+    def score_poses(self, view: CoarseView, renders: Renders) -> np.ndarray:
+        """(P,) the scorer's scores of poses `rendered` in the detection's crop."""
+        with stage("coarse.score"):
+            return self.scorer.score(view, renders)
 
     def _candidates(self, model: ObjectModel, mask: np.ndarray, bbox_xywh, K) -> np.ndarray:
         """(C, 3, 3) camera-frame rotations of the templates that match the mask best, distinct."""
@@ -148,12 +155,16 @@ class CoarseEstimator:
     def _poses(self, model: ObjectModel, rotations: np.ndarray, bbox, K) -> np.ndarray:
         return pose_matrix(rotations, translations_from_box(self._prepared(model)[0], rotations, bbox, K, model.diameter))
 
-    def _score(self, view: CoarseView, model: ObjectModel, poses: np.ndarray, K_crop, scorer: Scorer | None = None) -> np.ndarray:
+    def _render(self, model: ObjectModel, poses: np.ndarray, K_crop) -> Renders:
         S = self.crop_size
         with stage("coarse.render"):
             out = get_renderer().render(self._prepared(model)[1], poses, K_crop, S, S)
+        return Renders(out.rgb, out.mask)
+
+    def _score(self, view: CoarseView, model: ObjectModel, poses: np.ndarray, K_crop, scorer: Scorer | None = None) -> np.ndarray:
+        renders = self._render(model, poses, K_crop)
         with stage("coarse.score"):
-            return (scorer or self.scorer).score(view, Renders(out.rgb, out.mask))
+            return (scorer or self.scorer).score(view, renders)
 
 
 def top_distinct(hyps: Hypotheses, n: int, separation_deg: float = 0.0) -> Hypotheses:

@@ -43,6 +43,12 @@ class Crop:
         A = self.A
         return (np.asarray(uv, np.float64) - A[:2, 2]) * scale
 
+    def box(self, bbox_xywh) -> tuple[float, float, float, float]:
+        """A full-image box (x, y, w, h) in crop pixels."""
+        x, y, w, h = (float(v) for v in bbox_xywh)
+        (x0, y0), (x1, y1) = (np.array([[x, y, 1.0], [x + w, y + h, 1.0]]) @ self.A.T)[:, :2]
+        return float(x0), float(y0), float(x1 - x0), float(y1 - y0)
+
     def apply(self, image: np.ndarray, nearest: bool = False) -> np.ndarray:
         """Cut and resize an image (RGB, depth or mask); outside the image is 0. Depth and masks
         take `nearest=True` so that no value is blended across an object's border."""

@@ -67,7 +67,7 @@ def validate_coarse(net: CoarseNet, data: CoarseValidationSet, device="cpu") -> 
         rot.append(rotation_error_deg(hyps.poses[0, :3, :3], d.pose_gt[:3, :3]))
         ideal = d.pose_gt.copy()
         ideal[:3, 3] = data.sampler.box_translations(d, ideal[None, :3, :3])[0]
-        score = estimator.score_poses(d.rgb, d.K, model, d.bbox, None, ideal[None])[0]
+        score = estimator.score_poses(*estimator.rendered(d.rgb, d.K, model, d.bbox, None, ideal[None]))[0]
         ranks.append(1 + int((hyps.scores > score).sum()))
     scores = {"top1": float(np.mean(top1)), "top10": float(np.mean(top10)), "rot_deg": float(np.median(rot)),
               "pos_rank": float(np.mean(ranks))}

@@ -1,0 +1,51 @@
+"""How well a silhouette splits the image's colours around a detection: the region term of
+region-based pose trackers (PWP3D, Prisacariu and Reid 2012; RBOT), as a cue, not an energy to descend.
+
+Within a region (the detection's box, grown a little), the colours under a pose's silhouette and
+those beside it make two histograms; each pixel's posterior of belonging to the object is
+h_in(c) / (h_in(c) + h_out(c)) of its colour c, the histograms normalised (equal priors, so that a
+small silhouette is not favoured for its area). The cue is the mean posterior each pixel gives to
+the side it is on, in [0.5, 1] for any split: high when the silhouette follows the object's outline
+and the object's colours differ from what surrounds it, lower when it cuts the object or takes in
+background. It needs neither the detection's mask nor the CAD's colours, so it also tells apart
+poses whose silhouettes a mask rates alike, and poses of untextured models.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry.camera import box_mask
+
+BINS = 8  # per RGB channel: 512 colours, coarse enough for a few thousand pixels to fill
+REGION_GROWTH = 1.2  # the region is the box grown by this factor about its centre: the outline's both sides
+EPSILON = 1e-3  # added to every histogram bin: a colour seen on one side only is not certain
+
+
+def colour_codes(rgb: np.ndarray) -> np.ndarray:
+    """(..., ) int: each RGB pixel's bin of the BINS^3 histogram."""
+    q = rgb.astype(np.int32) * BINS // 256
+    return (q[..., 0] * BINS + q[..., 1]) * BINS + q[..., 2]
+
+
+def region_separation(rgb: np.ndarray, silhouettes: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """(H,) the mean posterior of its own side over the `region` (S, S) pixels of the image `rgb`
+    (S, S, 3), for each silhouette (H, S, S); 0.5 where the region is empty."""
+    codes = colour_codes(rgb)[region]
+    out = np.full(len(silhouettes), 0.5)
+    if codes.size == 0:
+        return out
+    for i, silhouette in enumerate(silhouettes):
+        inside = silhouette[region]
+        h_in = np.bincount(codes[inside], minlength=BINS**3) + EPSILON
+        h_out = np.bincount(codes[~inside], minlength=BINS**3) + EPSILON
+        p_in, p_out = h_in / h_in.sum(), h_out / h_out.sum()
+        posterior = p_in / (p_in + p_out)
+        out[i] = (posterior[codes[inside]].sum() + (1 - posterior[codes[~inside]]).sum()) / codes.size
+    return out
+
+
+def box_region(box_xywh, size: int, growth: float = REGION_GROWTH) -> np.ndarray:
+    """(size, size) bool: a box (x, y, w, h) of a size x size crop, grown by `growth` about its centre."""
+    x, y, w, h = (float(v) for v in box_xywh)
+    return box_mask((x + w * (1 - growth) / 2, y + h * (1 - growth) / 2, w * growth, h * growth), (size, size))
