@@ -5,10 +5,11 @@ Within a region (the detection's box, grown a little), the colours under a pose'
 those beside it make two histograms; each pixel's posterior of belonging to the object is
 h_in(c) / (h_in(c) + h_out(c)) of its colour c, the histograms normalised (equal priors, so that a
 small silhouette is not favoured for its area). The cue is the mean posterior each pixel gives to
-the side it is on, in [0.5, 1] for any split: high when the silhouette follows the object's outline
-and the object's colours differ from what surrounds it, lower when it cuts the object or takes in
-background. It needs neither the detection's mask nor the CAD's colours, so it also tells apart
-poses whose silhouettes a mask rates alike, and poses of untextured models.
+the side it is on, 0.5 where the two sides' colours are alike and near 1 where the silhouette
+follows the object's outline and the object's colours differ from what surrounds it; lower when it
+cuts the object or takes in background. It reads the photo alone, neither the detection's mask nor
+the CAD's colours: it also tells apart poses whose silhouettes a mask rates alike, and serves
+untextured models as well as textured ones.
 """
 
 from __future__ import annotations
