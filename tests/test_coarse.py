@@ -309,6 +309,16 @@ def test_when_neither_scorer_nor_backend_can_choose_the_silhouette_that_splits_t
     assert kept == (int(np.argmax(iou)) if region_cue else 0)
 
 
+def test_with_depth_the_colours_are_not_a_cue(scene):
+    """Beside the sensor's depth the region cue cost held-out objects (docs/benchmarks.md, section 2)."""
+    model, pose, rgb, depth, mask = scene
+    detection = Detection(None, None, 1, Detection.from_mask(mask, 1).bbox)
+    found = [PoseEstimator(CoarseEstimator(_FlatScorer(), _n_hypotheses(4)), Refiner(_EvenBackend(), RefineConfig(iterations=2)),
+                           SelectionConfig(region_cue=cue)).estimate(rgb, K, [detection], _Library(model), depth)[0] for cue in (True, False)]
+    np.testing.assert_array_equal(found[0].pose, found[1].pose)
+    assert found[0].score == found[1].score
+
+
 class _WatchingBackend(_StillBackend):
     """Keeps each observed crop it is given, with the part of the full image's `mask` it shows."""
 
