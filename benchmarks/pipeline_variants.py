@@ -20,8 +20,8 @@ degrees); "candidates48": 48 templates rendered; "cull2": each detection's best 
 first iteration; "screen2": they go on for 2 iterations (not 3) before its best alone does; "pnp2048": the refiner's PnP
 on 2048 correspondences an object (not 4096); "screen-updates8", "screen-updates2": the network's inner
 updates in the screening iterations (the default 4 since 12-21; 8 before); "classical", "coarse96",
-"coarse64": the weights-free scorer, at the default 128 px or a smaller coarse crop; "no-region": the pick
-without the colour-region cue (features/region.py); and "+"-joined combinations ("h5+samples64"): the
+"coarse64": the weights-free scorer, at the default 128 px or a smaller coarse crop; "no-region", "region1": the pick
+without the colour-region cue (features/region.py) or with it at the other cues' full weight; and "+"-joined combinations ("h5+samples64"): the
 code of 12-20 before the templates is "no-templates+h10+search8x96".
 """
 
@@ -83,7 +83,8 @@ CHANGES = {  # name -> what it changes in a configuration
     "pnp2048": lambda c: replace(c, refine=replace(c.refine, max_correspondences=2048)),
     "screen-updates8": lambda c: replace(c, selection=replace(c.selection, screen_updates=8)),
     "screen-updates2": lambda c: replace(c, selection=replace(c.selection, screen_updates=2)),
-    "no-region": lambda c: replace(c, selection=replace(c.selection, region_cue=False)),
+    "no-region": lambda c: replace(c, selection=replace(c.selection, region_weight=0.0)),
+    "region1": lambda c: replace(c, selection=replace(c.selection, region_weight=1.0)),
     "classical": lambda c: replace(c, scorer="classical"),
     "coarse96": lambda c: _coarse(replace(c, scorer="classical"), crop_size=96),
     "coarse64": lambda c: _coarse(replace(c, scorer="classical"), crop_size=64),

@@ -279,7 +279,7 @@ def test_the_refined_hypothesis_the_network_is_most_certain_of_is_kept(scene):
     starts = coarse.best(rgb, K, model, detection.bbox, detection.mask()).poses  # what the estimate refines
     farthest = int(np.argmax(starts[:, 2, 3]))
     assert farthest != 0  # the flat scorer's first pick would be a different one
-    found = PoseEstimator(coarse, Refiner(_StillBackend(), RefineConfig(iterations=4)), SelectionConfig(region_cue=False)).estimate(
+    found = PoseEstimator(coarse, Refiner(_StillBackend(), RefineConfig(iterations=4)), SelectionConfig(region_weight=0.0)).estimate(
         rgb, K, [detection], _Library(model))
     np.testing.assert_allclose(found[0].pose, starts[farthest], atol=1e-6)
 
@@ -292,8 +292,8 @@ class _EvenBackend(_StillBackend):
         return FlowEstimate(torch.zeros(*mask.shape, 2), 0.5 * mask, mask)  # (a mean of 0.5s is exact: a true tie)
 
 
-@pytest.mark.parametrize("region_cue", [True, False])
-def test_when_neither_scorer_nor_backend_can_choose_the_silhouette_that_splits_the_boxs_colours_is_kept(scene, region_cue):
+@pytest.mark.parametrize("region_weight", [SelectionConfig.region_weight, 0.0])
+def test_when_neither_scorer_nor_backend_can_choose_the_silhouette_that_splits_the_boxs_colours_is_kept(scene, region_weight):
     """A box alone: the flat scorer's hypotheses are turns at the box's depth; the colour-region cue
     keeps the one whose silhouette covers the object best, without it the first is kept."""
     model, pose, rgb, depth, mask = scene
@@ -303,10 +303,10 @@ def test_when_neither_scorer_nor_backend_can_choose_the_silhouette_that_splits_t
     silhouettes = get_renderer().render(model, starts, K, W, H).mask
     iou = (silhouettes & mask).sum((1, 2)) / (silhouettes | mask).sum((1, 2))
     assert int(np.argmax(iou)) != 0
-    found = PoseEstimator(coarse, Refiner(_EvenBackend(), RefineConfig(iterations=2)), SelectionConfig(region_cue=region_cue)).estimate(
+    found = PoseEstimator(coarse, Refiner(_EvenBackend(), RefineConfig(iterations=2)), SelectionConfig(region_weight=region_weight)).estimate(
         rgb, K, [detection], _Library(model))
     kept = int(np.argmin([np.abs(found[0].pose - s).max() for s in starts]))
-    assert kept == (int(np.argmax(iou)) if region_cue else 0)
+    assert kept == (int(np.argmax(iou)) if region_weight else 0)
 
 
 def test_with_depth_the_colours_are_not_a_cue(scene):
@@ -314,7 +314,7 @@ def test_with_depth_the_colours_are_not_a_cue(scene):
     model, pose, rgb, depth, mask = scene
     detection = Detection(None, None, 1, Detection.from_mask(mask, 1).bbox)
     found = [PoseEstimator(CoarseEstimator(_FlatScorer(), _n_hypotheses(4)), Refiner(_EvenBackend(), RefineConfig(iterations=2)),
-                           SelectionConfig(region_cue=cue)).estimate(rgb, K, [detection], _Library(model), depth)[0] for cue in (True, False)]
+                           SelectionConfig(region_weight=w)).estimate(rgb, K, [detection], _Library(model), depth)[0] for w in (1.0, 0.0)]
     np.testing.assert_array_equal(found[0].pose, found[1].pose)
     assert found[0].score == found[1].score
 

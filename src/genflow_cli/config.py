@@ -159,8 +159,9 @@ class SelectionConfig:
     screen_updates: int = 4
     refine_in_mask: bool = True  # a detection's mask, when it has one, blanks the clutter the refiner sees
     # without depth the pick also weighs how well each refined pose's silhouette splits the box's
-    # colours (features/region.py; docs/benchmarks.md, section 2)
-    region_cue: bool = True
+    # colours (features/region.py), at this share of the other cues' weight (0: not at all; at 1 it
+    # cost held-out objects within rough masks: docs/benchmarks.md, section 2)
+    region_weight: float = 0.5
 
 
 DEFAULT_DEVICE = "auto"  # `--device` of every command: CUDA where torch sees it (device.resolve_device)

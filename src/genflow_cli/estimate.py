@@ -14,8 +14,8 @@ and a third cue. With depth it is the refiner's alignment score, whose depth agr
 poses that share a silhouette. Without depth the alignment score is edges only, and adding it picked
 worse poses; there it is how well the pose's silhouette splits the colours of the detection's box
 (`features/region.py`: no mask needed, and it tells apart poses whose silhouettes a mask rates
-alike). Beside the depth the colours added nothing on held-out objects and cost some with rough
-masks (docs/benchmarks.md, section 2).
+alike), at half the others' weight: at their full weight it cost held-out objects within rough
+masks, and beside the depth it added nothing and cost some (docs/benchmarks.md, section 2).
 
 Where a detection has a mask, the refiner sees the image blanked outside it (`refine_in_mask`): the
 clutter around an object misleads its flow most (section 4; a mask grown by a few pixels lets much
@@ -95,10 +95,12 @@ class PoseEstimator:
         for i, det in enumerate(detections):
             mine = np.flatnonzero(owners == i)
             view, renders = self.coarse.rendered(image, K, models[mine[0]], det.bbox, masks[i], result.poses[mine])
-            cues = [self.coarse.score_poses(view, renders), result.certainty[mine]]
+            cues, weights = [self.coarse.score_poses(view, renders), result.certainty[mine]], [1.0, 1.0]
             if depth is not None:
                 cues.append(np.clip(result.scores[mine], 0, 1))
-            elif self.config.region_cue:
+                weights.append(1.0)
+            elif self.config.region_weight > 0:
                 cues.append(region_separation(view.rgb, renders.mask, box_region(view.box, view.rgb.shape[0])))
-            fits[mine] = fit(cues)
+                weights.append(self.config.region_weight)
+            fits[mine] = fit(cues, weights=weights)
         return best_in_groups(fits, owners, len(detections), keep)

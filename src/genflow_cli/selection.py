@@ -15,7 +15,8 @@ the depth uncertainty of an initial pose (`max_jump_depth` of its distance: the 
   The guarded backend can so never make a pose worse by the alignment score.
 
 Picking among refined poses (`fit`, `best_in_groups`): the fit is the mean of the caller's cues (each
-about [0, 1]: the backend's certainty, the alignment score, the coarse scorer's score), less a prior
+about [0, 1]: the backend's certainty, the alignment score, the coarse scorer's score, the colours'
+split; a cue may weigh less than the others), less a prior
 against ending far from where the pose started. A guarded backend's poses are not picked from
 several starts (refine/starts.py): a start's result would replace the given pose, so it would have
 to pass the update's guard against it, a small step that raises the score; starts 15 degrees or
@@ -71,10 +72,11 @@ def depth_refuses_flow(depth: DepthConfig, flow_score: float, current_score: flo
     return flow_score < current_score - depth.veto_margin
 
 
-def fit(cues: list[np.ndarray], moved: np.ndarray | None = None, move_prior: float = 0.0) -> np.ndarray:
-    """The mean of the cues, less `move_prior` per squared `moved` (a distance as a share of the
-    object's diameter, from where the pose started)."""
-    out = np.mean(cues, 0)
+def fit(cues: list[np.ndarray], moved: np.ndarray | None = None, move_prior: float = 0.0,
+        weights: list[float] | None = None) -> np.ndarray:
+    """The mean of the cues (weighted by `weights`, if given), less `move_prior` per squared `moved`
+    (a distance as a share of the object's diameter, from where the pose started)."""
+    out = np.average(cues, 0, weights)
     return out if moved is None else out - move_prior * moved**2
 
 
