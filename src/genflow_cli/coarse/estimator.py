@@ -138,10 +138,10 @@ class CoarseEstimator:
         view, K_crop = self._view(image, K, bbox_xywh, mask)
         return view, self._render(model, poses, K_crop)
 
-    def score_poses(self, view: CoarseView, renders: Renders) -> np.ndarray:
-        """(P,) the scorer's scores of poses `rendered` in the detection's crop."""
+    def score_poses(self, view: CoarseView, renders: Renders, scorer: Scorer | None = None) -> np.ndarray:
+        """(P,) the scores of poses `rendered` in the detection's crop, by `scorer` (default: the estimator's)."""
         with stage("coarse.score"):
-            return self.scorer.score(view, renders)
+            return (scorer or self.scorer).score(view, renders)
 
     def _candidates(self, model: ObjectModel, mask: np.ndarray, bbox_xywh, K) -> np.ndarray:
         """(C, 3, 3) camera-frame rotations of the templates that match the mask best, distinct."""
@@ -162,9 +162,7 @@ class CoarseEstimator:
         return Renders(out.rgb, out.mask)
 
     def _score(self, view: CoarseView, model: ObjectModel, poses: np.ndarray, K_crop, scorer: Scorer | None = None) -> np.ndarray:
-        renders = self._render(model, poses, K_crop)
-        with stage("coarse.score"):
-            return (scorer or self.scorer).score(view, renders)
+        return self.score_poses(view, self._render(model, poses, K_crop), scorer)
 
 
 def top_distinct(hyps: Hypotheses, n: int, separation_deg: float = 0.0) -> Hypotheses:
