@@ -166,3 +166,47 @@ def test_errors_name_the_file(tmp_path):
         MeshLibrary(tmp_path)
     with pytest.raises(InputError, match="unknown mesh unit"):
         MeshLibrary(EXAMPLE_MODELS, units="inch")
+
+
+def write_ascii_ply(path: Path, vertices, faces) -> Path:
+    lines = ["ply", "format ascii 1.0", f"element vertex {len(vertices)}", "property float x", "property float y",
+             "property float z", f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    lines += [" ".join(map(str, v)) for v in vertices] + [" ".join(map(str, [len(f), *f])) for f in faces]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.mark.parametrize("bad", [5941, 4, -1])
+def test_a_face_past_the_vertices_is_refused_in_every_format(tmp_path, bad):
+    """trimesh's PLY reader takes a face index past the vertices (sampling the surface then failed
+    with an IndexError) or a negative one (numpy counts it from the end); its OBJ and OFF readers refuse them."""
+    square = [(0, 0, 0), (50, 0, 0), (50, 50, 0), (0, 50, 0)]
+    ply = write_ascii_ply(tmp_path / "obj_000001.ply", square, [(0, 1, 2), (0, 2, bad)])
+    with pytest.raises(InputError, match=rf"face 1 indexes vertex {bad}, but the mesh has 4 vertices \(0 to 3\)") as err:
+        load_mesh(ply)
+    assert err.value.path == ply
+    binary = tmp_path / "obj_000002.ply"
+    trimesh.Trimesh(vertices=square, faces=[(0, 1, 2), (0, 2, 3)], process=False).export(binary)
+    data = bytearray(binary.read_bytes())
+    data[-4:] = np.int32(bad).tobytes()  # the last face's last index
+    binary.write_bytes(bytes(data))
+    with pytest.raises(InputError, match=f"face 1 indexes vertex {bad}"):
+        load_mesh(binary)
+    obj = tmp_path / "obj_000003.obj"
+    obj.write_text("v 0 0 0\nv 50 0 0\nv 50 50 0\nf 1 2 9\n")
+    with pytest.raises(InputError, match="obj_000003.obj"):
+        load_mesh(obj)
+    off = tmp_path / "obj_000004.off"
+    off.write_text("OFF\n3 1 0\n0 0 0\n50 0 0\n50 50 0\n3 0 1 9\n")
+    with pytest.raises(InputError, match="obj_000004.off"):
+        load_mesh(off)
+
+
+def test_a_mesh_without_extent_is_refused(tmp_path):
+    """All vertices at one point: diameter 0 mm, an object with nothing to render (estimate wrote t = 0, 0, 0)."""
+    point = write_ascii_ply(tmp_path / "obj_000001.ply", [(10, 20, 30)] * 3, [(0, 1, 2)])
+    with pytest.raises(InputError, match="mesh diameter is 0 mm") as err:
+        load_mesh(point)
+    assert err.value.path == point
+    with pytest.raises(InputError, match="mesh diameter is 0 mm"):
+        load_mesh(point)  # from the mesh cache too

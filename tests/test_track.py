@@ -215,3 +215,107 @@ def test_track_refuses_pictures_into_its_frames_and_an_empty_start(sequence, tmp
                                       "--detections", str(empty), "--out", str(tmp_path / "o.csv")])
     assert isinstance(result.exception, InputError) and "no object to track in the first frame" in str(result.exception)
     assert not (tmp_path / "o.csv").exists()
+
+
+@pytest.fixture
+def world(tmp_path):
+    """The example's first object as a user's folders (cli_helpers.small_world), its frames 3 to 5
+    copies of the example's image."""
+    from cli_helpers import small_world
+
+    w = small_world(tmp_path / "world")
+    for folder in ("rgb", "depth"):
+        for name in ("000004.png", "000005.png"):
+            (w[folder] / name).write_bytes((w[folder] / "000003.png").read_bytes())
+    return w
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Bad input must stop `track` before any work: building the networks fails the test."""
+    from genflow_cli import cli
+
+    def work(*args, **kwargs):
+        raise AssertionError("track began work before checking its input")
+
+    monkeypatch.setattr(cli, "make_refiner", work)
+    monkeypatch.setattr(cli, "build_pose_estimator", work)
+
+
+def track_args(w, out, frames=None, depth=None, init=None):
+    return ["track", frames or w["rgb"], "--meshes", w["models"], "--camera", w["camera"], "--init", init or w["init"],
+            "--out", out, *(["--depth", depth] if depth else []), "--backend", "classical", "--iterations", "1"]
+
+
+def small_frames(w, tmp):
+    """An image folder whose middle frame is 320x240."""
+    import cv2
+
+    frames = tmp / "frames"
+    frames.mkdir()
+    for name in ("000003.png", "000004.png", "000005.png"):
+        (frames / name).write_bytes(w["image"].read_bytes())
+    cv2.imwrite(str(frames / "000004.png"), cv2.resize(cv2.imread(str(w["image"])), (320, 240)))
+    return {"frames": frames}, ("000004.png", "image is 320x240 but the camera (camera.json) is 640x480")
+
+
+def small_video(w, tmp):
+    """A video of 320x240 frames."""
+    import cv2
+
+    video = tmp / "clip.mp4"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (320, 240))
+    for _ in range(3):
+        writer.write(cv2.resize(cv2.imread(str(w["image"])), (320, 240)))
+    writer.release()
+    return {"frames": video}, ("clip.mp4", "image is 320x240 but the camera (camera.json) is 640x480")
+
+
+def small_depth(w, tmp):
+    """A depth folder whose middle depth image is 320x240."""
+    import cv2
+
+    depth = w["depth"] / "000004.png"
+    cv2.imwrite(str(depth), cv2.resize(cv2.imread(str(depth), cv2.IMREAD_ANYDEPTH), (320, 240)))
+    return {"depth": w["depth"]}, ("000004.png", "depth image is 320x240 but its RGB image is 640x480")
+
+
+@pytest.mark.parametrize("case", [small_frames, small_video, small_depth])
+def test_track_checks_every_frame_and_depth_image_against_the_camera(world, tmp_path, no_work, case):
+    """As `estimate` does, before any work: an image folder's every image, a video's stream, each
+    depth image (the camera is 640x480)."""
+    from cli_helpers import assert_one_line_error, genflow_here
+
+    given, words = case(world, tmp_path)
+    out = tmp_path / "o.csv"
+    assert_one_line_error(genflow_here(*track_args(world, out, **given)), *words)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("z", [-1112.8, 0.0])
+def test_track_refuses_an_init_pose_not_in_front_of_the_camera(world, tmp_path, no_work, z):
+    """As `refine` and `render` do: an object at or behind the camera projects to nothing."""
+    from cli_helpers import assert_one_line_error, genflow_here
+
+    row = world["init"].read_text().splitlines()[1].split(",")
+    t = row[5].split()
+    row[5] = " ".join([*t[:2], str(z)])
+    init = tmp_path / "init.csv"
+    init.write_text("scene_id,im_id,obj_id,score,R,t,time\n" + ",".join(row) + "\n")
+    out = tmp_path / "o.csv"
+    assert_one_line_error(genflow_here(*track_args(world, out, init=init)),
+                          "init.csv", "line 2", f"t's z is {z:g} mm", "in front of the camera (z > 0)")
+    assert not out.exists()
+
+
+def test_track_writes_the_scene_its_init_names(world, tmp_path):
+    """Frames of a folder have no scene of their own: the rows are the --init rows' scene (scene 2 of
+    LM-O here), so that they meet that scene's ground truth."""
+    from cli_helpers import genflow_here
+
+    assert {r.scene_id for r in read_results(world["init"])} == {2}
+    out = tmp_path / "o.csv"
+    result = genflow_here(*track_args(world, out))
+    assert result.returncode == 0, result.stderr
+    rows = read_results(out)
+    assert [(r.scene_id, r.im_id) for r in rows] == [(2, 3), (2, 4), (2, 5)]

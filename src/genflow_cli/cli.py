@@ -377,9 +377,9 @@ def track(
     import json
 
     from .io.outputs import check_output_file, check_output_folder, write_atomic
-    from .io.results import PoseEstimate, read_results, write_results
+    from .io.results import PoseEstimate, read_result_rows, write_results
     from .pipeline import image_names_path
-    from .track import Overlays, Tracker, TrackConfig, dataset_frames, first_frame_poses, folder_frames
+    from .track import Overlays, Tracker, TrackConfig, dataset_frames, first_frame_poses, folder_frames, scene_of
     from .track import number_in as _frame_number
 
     if (frames is None) == (dataset is None):
@@ -390,6 +390,7 @@ def track(
         raise InputError(None, "--iterations must be at least 1 and --lost-certainty within 0..1")
     if backend == "oracle":
         raise InputError(None, "the oracle backend needs ground truth: it is for `genflow refine --dataset` only")
+    rows_in = [row for _, row in read_result_rows(init, in_front=True)] if init is not None else None
     if dataset is not None:
         bop = BopDataset(dataset)
         library = MeshLibrary(meshes or bop.models_dir(), mesh_units)
@@ -398,7 +399,7 @@ def track(
         if meshes is None or camera is None:
             raise InputError(None, "FRAMES needs --meshes and --camera")
         library = MeshLibrary(meshes, mesh_units)
-        sequence, scene_id, inputs = folder_frames(frames, camera, depth), 0, [frames, camera, depth]
+        sequence, scene_id, inputs = folder_frames(frames, camera, depth), scene_of(rows_in or []), [frames, camera, depth]
     check_output_file(out, {"an input": [*inputs, init, detections, meshes]}, (".csv",))
     check_output_file(image_names_path(out), {"an input": [*inputs, init, detections, meshes]})
     if viz is not None:
@@ -407,7 +408,6 @@ def track(
         check_output_folder(viz)
     if video is not None:
         check_output_file(video, {"an input": inputs}, (".mp4",))
-    rows_in = read_results(init) if init is not None else None
     by_image = {}
     if detections is not None:
         for det in load_detections(detections):  # a frame's: those naming its file, else its number

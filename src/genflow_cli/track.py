@@ -22,9 +22,9 @@ import cv2
 import numpy as np
 
 from .errors import InputError
-from .io.bop import BopDataset, camera_of, read_camera_file
+from .io.bop import BopDataset, CameraInfo, camera_of, check_image_size, read_camera_file
 from .io.detections import Detection
-from .io.images import list_images, read_depth, read_rgb
+from .io.images import check_depth, check_image, list_images, read_depth, read_rgb
 from .io.meshes import MeshLibrary
 from .io.outputs import check_not_input
 from .viz import colour_for, draw_contours, object_masks, write_picture
@@ -81,32 +81,58 @@ def number_in(name: str) -> int | None:
 
 def folder_frames(images: Path, camera: Path, depth: Path | None = None) -> Iterator[Frame]:
     """The images of a folder in name order (or the frames of a video file), each with its camera
-    (one camera.json, or a scene_camera.json keyed by the frames' numbers) and depth PNG of the same name."""
-    cameras = read_camera_file(camera)
+    (one camera.json, or a scene_camera.json keyed by the frames' numbers) and depth PNG of the same
+    name. All is checked now, as `estimate` checks it, and read as the frames are iterated: every
+    image whole and of its camera's size (a video: its stream's frame size), every depth image 16-bit
+    and of its image's size."""
+    cameras, camera = read_camera_file(camera), Path(camera)
     if Path(images).suffix.lower() in VIDEO_SUFFIXES:
-        yield from _video_frames(Path(images), cameras, camera)
-        return
+        check_image_size(Path(images), _video_size(Path(images)), camera_of(cameras, 0, camera), camera)
+        return _video_frames(Path(images), cameras, camera)
     paths = list_images(images)
     ids = [number_in(p.name) if number_in(p.name) is not None else k for k, p in enumerate(paths)]
     if len(set(ids)) < len(ids):
         twice = next(p for p, i in zip(paths, ids) if ids.count(i) > 1)
         raise InputError(twice, f"another frame has its number {number_in(twice.name)}: name the frames uniquely")
-    for index, path in enumerate(paths):
-        number = number_in(path.name)
-        info = camera_of(cameras, number, camera)
-        d = None
-        if depth is not None:
-            found = [p for p in Path(depth).glob(path.stem + ".*")]
-            if not found:
-                raise InputError(Path(depth), f"no depth image named {path.stem}.* for {path.name}")
-            d = read_depth(found[0], info.depth_scale)
-        yield Frame(index, number if number is not None else index, path.name, read_rgb(path), info.K, d)
+    infos = [camera_of(cameras, number_in(p.name), camera) for p in paths]
+    depths = [_checked_files(p, info, camera, depth) for p, info in zip(paths, infos)]
+    return _image_frames(paths, ids, infos, depths)
+
+
+def _checked_files(image: Path, info: CameraInfo, camera: Path, depth: Path | None) -> Path | None:
+    """A frame's files checked as `estimate` checks them: its image whole and of its camera's size,
+    its depth image (in `depth`, of the same name) 16-bit and of the same size. Returns the depth
+    image, None without a depth folder."""
+    size = check_image(image)
+    check_image_size(image, size, info, camera)
+    if depth is None:
+        return None
+    found = [p for p in Path(depth).glob(image.stem + ".*")]
+    if not found:
+        raise InputError(Path(depth), f"no depth image named {image.stem}.* for {image.name}")
+    check_depth(found[0], size)
+    return found[0]
+
+
+def _image_frames(paths: list[Path], ids: list[int], infos: list[CameraInfo], depths: list[Path | None]) -> Iterator[Frame]:
+    for index, (path, im_id, info, depth) in enumerate(zip(paths, ids, infos, depths)):
+        d = None if depth is None else read_depth(depth, info.depth_scale)
+        yield Frame(index, im_id, path.name, read_rgb(path), info.K, d)
+
+
+def _video_size(video: Path) -> tuple[int, int]:
+    """(width, height) of a video's frames, from its stream, without decoding a frame."""
+    capture = cv2.VideoCapture(str(video))
+    try:
+        if not capture.isOpened():
+            raise InputError(video, "cannot open the video (OpenCV found no decoder for it)")
+        return int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)), int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
+    finally:
+        capture.release()
 
 
 def _video_frames(video: Path, cameras, camera_path: Path) -> Iterator[Frame]:
     capture = cv2.VideoCapture(str(video))
-    if not capture.isOpened():
-        raise InputError(video, "cannot open the video (OpenCV found no decoder for it)")
     index = 0
     try:
         while True:
@@ -194,6 +220,14 @@ def first_frame_poses(init: Path, rows, im_id: int) -> list[tuple[int, np.ndarra
         raise InputError(init, f"no pose for the first frame (im_id {im_id}); its rows are for im_id "
                                f"{', '.join(str(i) for i in sorted({r.im_id for r in rows})[:5])}")
     return [(r.obj_id, r.pose) for r in mine]
+
+
+def scene_of(rows) -> int:
+    """The scene_id of frames that have none of their own (a folder's, a video's): the one the
+    initial poses' rows name, where they agree on one (a BOP scene's frames, whose ground truth
+    names it), else 0."""
+    scenes = {r.scene_id for r in rows}
+    return scenes.pop() if len(scenes) == 1 else 0
 
 
 class Overlays:

@@ -176,6 +176,8 @@ def load_mesh(path: str | Path, obj_id: int = 0, units: str = DEFAULT_UNITS,
         if cache is not None and arrays["texture"] is None:
             write_arrays(cache, **{name: arrays[name] for name in CACHED})
     diameter = float(arrays["diameter"])
+    if not 0 < diameter < np.inf:
+        raise InputError(path, f"mesh diameter is {diameter:g} mm: an object needs vertices a finite, positive distance apart")
     lo, hi = PLAUSIBLE_DIAMETER_MM
     if not lo <= diameter <= hi:
         log.warning(
@@ -210,6 +212,18 @@ def _cache_file(path: Path, units: str) -> Path | None:
     return cache_folder(MESHES_ENV, "meshes") / f"{key}.npz"
 
 
+def _check_faces(path: Path, faces: np.ndarray, n_vertices: int) -> None:
+    """Every face must index vertices the file has, whatever its format: trimesh's OBJ and OFF
+    readers refuse a face past the vertices, its PLY reader takes it (and a negative index, which
+    numpy counts from the end)."""
+    outside = np.flatnonzero(((faces < 0) | (faces >= n_vertices)).any(axis=1))
+    if len(outside):
+        face = faces[outside[0]]
+        vertex = int(face[(face < 0) | (face >= n_vertices)][0])
+        raise InputError(path, f"face {outside[0]} indexes vertex {vertex}, but the mesh has {n_vertices} vertices "
+                               f"(0 to {n_vertices - 1})")
+
+
 def _parse(path: Path, units: str) -> dict:
     """The arrays of an `ObjectModel` (CACHED's, and uv and texture: None where untextured)."""
     try:
@@ -222,6 +236,7 @@ def _parse(path: Path, units: str) -> dict:
     vertices = np.asarray(mesh.vertices, np.float32) * UNIT_TO_MM[units]
     if not np.isfinite(vertices).all():
         raise InputError(path, "mesh has non-finite vertex coordinates")
+    _check_faces(path, mesh.faces, len(vertices))
     uv, texture, colour = _texture_of(mesh)
     colors = _vertex_colors(mesh)
     if colors is None:
