@@ -1,6 +1,6 @@
 """`genflow bop-csv` on a small generated BOP dataset: file name, BOP'19 instance filtering, BOP'24
-mode, resume, and an image cut short refused before the run, one that does not decode skipped while
-the rest is written."""
+mode, resume, and an image cut short (found before the run) or one that does not decode (when its
+turn comes) skipped while the rest is written."""
 
 from __future__ import annotations
 
@@ -44,22 +44,21 @@ def test_bop24_mode_keeps_every_detection_and_names_the_dataset(dataset, tmp_pat
     assert len(read_results(tmp_path / "genflow_mine-test.csv")) == 6
 
 
-def test_an_image_cut_short_stops_the_run_before_it_starts_and_one_that_does_not_decode_is_skipped(dataset, tmp_path):
+def test_an_image_cut_short_or_that_does_not_decode_is_skipped_and_the_rest_written(dataset, tmp_path):
     broken = tmp_path / "synthset"
     shutil.copytree(dataset, broken)
     image = next((broken / "test" / "000000" / "rgb").iterdir())
     whole = image.read_bytes()
-    image.write_bytes(whole[:100])  # header intact, the rest gone: found by the checks, nothing computed
-    assert_one_line_error(genflow("bop-csv", broken, "--detections", broken / "detections.json", "--out-dir", tmp_path / "cut"),
-                          image.name, "cut short")
-    assert not (tmp_path / "cut" / "genflow_synthset-test.csv").exists()
-
-    image.write_bytes(whole)
-    damage_png_pixels(image)  # looks whole, does not decode: found when its turn comes
-    result = genflow("bop-csv", broken, "--detections", broken / "detections.json", "--out-dir", tmp_path / "out", *FAST)
-    assert result.returncode == 1
-    assert "skipped" in result.stderr and image.name in result.stderr
-    assert len({r.im_id for r in read_results(tmp_path / "out" / "genflow_synthset-test.csv")}) == 1
+    for name, damage, words in (
+        ("cut", lambda: image.write_bytes(whole[:100]), "cut short"),  # header intact, the rest gone: found by the checks
+        ("garbled", lambda: (image.write_bytes(whole), damage_png_pixels(image)), "decode"),  # looks whole: found when its turn comes
+    ):
+        damage()
+        result = genflow("bop-csv", broken, "--detections", broken / "detections.json", "--out-dir", tmp_path / name, *FAST)
+        assert result.returncode == 1, result.stderr
+        said = " ".join(result.stderr.split())  # the log's lines are wrapped
+        assert "skipped" in said and image.name in said and words in said
+        assert len({r.im_id for r in read_results(tmp_path / name / "genflow_synthset-test.csv")}) == 1
 
 
 def test_bad_method_name_is_one_line(dataset, tmp_path):

@@ -276,6 +276,10 @@ CASES = [
     # -- detections: they come from another program
     Case("detection score NaN", lambda w, t: estimate(w, t, detections=detections(t, set_det(score=float("nan")))),
          ("detections.json", "detection 0", "finite")),
+    Case("detection score a percentage", lambda w, t: estimate(w, t, detections=detections(t, set_det(score=95))),
+         ("detections.json", "detection 0", "score 95 is above 1", "scores must be in (0, 1]")),
+    Case("box csv score above 1", lambda w, t: estimate(w, t, detections=text_file(t, "d.csv", "image,obj_id,x,y,w,h,score\n000003.png,1,1,1,5,5,1.5\n")),
+         ("d.csv", "line 2", "score 1.5 is above 1", "scores must be in (0, 1]")),
     Case("detection mask of another size", lambda w, t: estimate(w, t, detections=detections(t, set_det(
         segmentation={"counts": [100, 20, 119880], "size": [300, 400]}))), ("detection 0", "mask is 400x300, image 640x480")),
     Case("detection mask runs too long", lambda w, t: estimate(w, t, detections=detections(t, set_det(
@@ -303,7 +307,7 @@ CASES = [
     Case("dataset mask of another size", lambda w, t: bop_csv(w, t, detections=detections(
         t, set_det(segmentation={"counts": [5, 5], "size": [2, 5]}))), ("detection 0", "mask is 5x2")),
 
-    # -- images and depth: found before the run, not when their turn comes
+    # -- images and depth: found before the run, not when their turn comes (one image of several: skipped, test_faults_runs.py)
     Case("image cut short", lambda w, t: estimate(w, t, images=images_with(t, "000003.png", (EXAMPLE / "rgb" / "000003.png").read_bytes()[:5000])),
          ("000003.png", "cut short")),
     Case("image header only", lambda w, t: estimate(w, t, images=images_with(t, "000003.png", (EXAMPLE / "rgb" / "000003.png").read_bytes()[:60])),
@@ -327,12 +331,6 @@ CASES = [
          ("depth", "no depth image for 000003.png")),
     Case("depth folder missing", lambda w, t: estimate(w, t, depth=t / "nodepth"), ("nodepth", "depth folder not found")),
     Case("refine depth RGB", lambda w, t: refine(w, t, depth=depth_with(t, png(example_rgb()))), ("'RGB' pixels",)),
-    Case("dataset image cut short", lambda w, t: bop_csv(w, t, bop=bop_with(w, t, lambda s: (s / "rgb" / "000004.png").write_bytes(
-        (s / "rgb" / "000004.png").read_bytes()[:9000]))), ("000004.png", "cut short")),
-    Case("dataset depth 8-bit", lambda w, t: bop_csv(w, t, bop=bop_with(w, t, lambda s: (s / "depth" / "000005.png").write_bytes(
-        png(np.zeros((480, 640), np.uint8))))), ("000005.png", "'L' pixels")),
-    Case("dataset depth of another size", lambda w, t: bop_csv(w, t, bop=bop_with(w, t, lambda s: (s / "depth" / "000003.png").write_bytes(
-        png(np.zeros((48, 64), np.uint16))))), ("depth image is 64x48",)),
 
     # -- meshes and models_info.json
     Case("models_info a list", lambda w, t: estimate(w, t, meshes=models_with(t, info="[1, 2]")), ("models_info.json", "keyed by obj_id")),

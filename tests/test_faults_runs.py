@@ -1,7 +1,8 @@
 """Faults during runs, tried the way machines break things (issue 22): a crash in the middle of an
 image's rows, a full disk, a second run on the same folder, Ctrl-C, an image or a pose that goes wrong
-late, detections that are not fit to become poses. Nothing written may be lost, nothing wrong may be
-written, and a rerun of `bop-csv` must end with every image exactly once.
+late, one bad image among many, detections that are not fit to become poses, depth without readings.
+Nothing written may be lost, nothing wrong may be written, and a rerun of `bop-csv` must end with
+every image exactly once.
 
 The networks are stood in for by `Stub` (the ground-truth pose for every detection, and faults on
 cue), so that each case costs a second; one test runs the real pipeline, one a real SIGINT.
@@ -41,12 +42,14 @@ class Stub:
         self.faults = {int(k.lstrip("_")): f for k, f in faults.items()}
         self.images = 0
         self.boxes = []
+        self.depths = []
 
     def estimate(self, image, K, detections, meshes, depth=None):
         from genflow_cli.stages import DetectionPose
 
         self.images += 1
         self.boxes += [tuple(d.bbox) for d in detections]
+        self.depths.append(depth)
         pose = self.faults.get(self.images, lambda: GT_POSE)()
         return [DetectionPose(d, pose, 0.5 * d.score, GT_POSE) for d in detections]
 
@@ -341,7 +344,8 @@ def test_a_full_disk_leaves_render_and_eval_outputs_as_they_were(world, tmp_path
 
 
 # ----------------------------------------------------------------------------------------------
-# what goes wrong late costs its image alone: reported, skipped, exit 1, the rest written
+# a bad image, found before the run or late, costs that image alone: reported, skipped, exit 1, the
+# rest written (a picture that cannot be written costs not even the image's poses)
 # ----------------------------------------------------------------------------------------------
 
 
@@ -368,6 +372,124 @@ def test_an_image_that_does_not_decode_is_skipped_and_the_run_goes_on(world, tmp
     result = bop_csv(world, out)
     assert result.returncode == 1 and "000004.png) skipped: " in result.stderr and "decode" in result.stderr
     assert_whole(out / CSV, images=(3, 5))
+
+
+def bop_damaged(w, tmp, damage):
+    """The world with a copy of its BOP dataset changed by `damage(scene folder)`."""
+    root = tmp / "bop"
+    shutil.copytree(w["bop"], root, symlinks=True)
+    damage(root / "test" / "000002")
+    return {**w, "bop": root}
+
+
+def cut_short(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[:9000])
+
+
+def without_camera_of_image_4(scene: Path) -> None:
+    cameras = json.loads((scene / "scene_camera.json").read_text())
+    del cameras["4"]
+    (scene / "scene_camera.json").write_text(json.dumps(cameras))
+
+
+def png(array) -> bytes:
+    import cv2
+
+    return cv2.imencode(".png", array)[1].tobytes()
+
+
+@pytest.mark.parametrize("damage, words", [
+    (lambda scene: cut_short(scene / "rgb" / "000004.png"), "000004.png: image file is damaged or cut short"),
+    (lambda scene: (scene / "rgb" / "000004.png").unlink(), "000004.png: image file not found"),
+    (without_camera_of_image_4, "scene_camera.json: no entry for image 4"),
+    (lambda scene: (scene / "depth" / "000004.png").write_bytes(png(np.zeros((480, 640), np.uint8))), "'L' pixels"),
+    (lambda scene: (scene / "depth" / "000004.png").write_bytes(png(np.zeros((48, 64), np.uint16))), "depth image is 64x48"),
+], ids=["image cut short", "image missing", "image not in scene_camera.json", "depth 8-bit", "depth of another size"])
+def test_a_bad_image_of_a_dataset_is_reported_and_skipped_and_the_rest_written(world, tmp_path, stub, damage, words):
+    """Found before the run, and yet one bad file of thousands must not cost the submission."""
+    out = tmp_path / "out"
+    result = bop_csv(bop_damaged(world, tmp_path, damage), out)
+    assert result.returncode == 1, result.stderr
+    (line,) = [line for line in result.stderr.splitlines() if "skipped" in line]
+    assert "scene 2 image 4 (000004.png) skipped: " in line and words in line
+    assert stub.images == 2
+    assert_whole(out / CSV, images=(3, 5))
+
+
+def test_when_every_image_of_a_dataset_is_bad_the_run_does_not_start(world, tmp_path, stub):
+    out = tmp_path / "out"
+    result = bop_csv(bop_damaged(world, tmp_path, lambda scene: [cut_short(p) for p in (scene / "rgb").iterdir()]), out)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    lines = result.stderr.splitlines()
+    assert [n for n in (3, 4, 5) if any(f"{n:06d}.png: image file is damaged" in line for line in lines)] == [3, 4, 5]
+    assert lines[-1].startswith("genflow: error: ") and "none of the 3 images can be run (the lines above say why)" in lines[-1]
+    assert stub.images == 0 and not out.exists()
+
+
+def test_an_image_cut_short_in_a_folder_is_reported_and_skipped_and_the_rest_written(world, tmp_path, stub):
+    images, _ = two_images(world, tmp_path)
+    shutil.copy(world["image"], images / "000005.png")
+    cut_short(images / "000005.png")
+    detection = json.loads(world["detections"].read_text())[0]
+    detections = tmp_path / "three.json"
+    detections.write_text(json.dumps([dict(detection, image_id=i) for i in (3, 4, 5)]))
+    out = tmp_path / "poses.csv"
+    result = estimate(world, out, images, detections)
+    assert result.returncode == 1, result.stderr
+    (line,) = [line for line in result.stderr.splitlines() if "skipped" in line]
+    assert "scene 2 image 5 (000005.png) skipped: " in line and "cut short" in line
+    assert [r.im_id for r in read_results(out)] == [3, 4]
+    assert f"wrote {out}: 2 of 3 images" in result.stderr
+
+
+def test_an_image_of_a_dataset_without_its_depth_runs_on_rgb_with_a_warning(world, tmp_path, stub):
+    out = tmp_path / "out"
+    result = bop_csv(bop_damaged(world, tmp_path, lambda scene: (scene / "depth" / "000004.png").unlink()), out)
+    assert result.returncode == 0, result.stderr
+    (line,) = [line for line in result.stderr.splitlines() if "without depth" in line]
+    assert "depth: no depth image 000004" in line and "scene 2 image 4" in line
+    assert [d is None for d in stub.depths] == [False, True, False]
+    assert_whole(out / CSV)
+
+
+def test_bop24_targets_without_the_flag_are_read_as_bop24(world, tmp_path, stub):
+    targets = tmp_path / "test_targets_bop24.json"
+    targets.write_text(json.dumps([{"scene_id": 2, "im_id": i} for i in (3, 4, 5)]))
+    out = tmp_path / "out"
+    result = bop_csv(world, out, "--targets", targets)
+    assert result.returncode == 0, result.stderr
+    assert "BOP'24 targets (no obj_id)" in result.stderr
+    assert_whole(out / CSV)
+
+
+@pytest.mark.parametrize("suffix", [".tif", ".tiff"])
+def test_float_depth_without_a_reading_is_no_reading(world, tmp_path, stub, suffix):
+    """NaN and infinities, as RGB-D SDKs write float TIFFs where the sensor saw nothing, are 0 as in
+    a 16-bit PNG: left in, they spoil every pose fitted to the depth."""
+    import cv2
+
+    depth = cv2.imread(str(world["depth"] / "000003.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
+    depth[:10], depth[10:20] = np.nan, np.inf
+    folder = tmp_path / "float_depth"
+    folder.mkdir()
+    assert cv2.imwrite(str(folder / f"000003{suffix}"), depth)
+    result = estimate(world, tmp_path / "poses.csv", None, None, "--depth", folder)
+    assert result.returncode == 0, result.stderr
+    (seen,) = stub.depths
+    assert np.isfinite(seen).all() and not seen[:20].any()
+    assert np.array_equal(seen[20:], depth[20:])
+
+
+def test_a_picture_that_cannot_be_written_is_reported_and_the_poses_are_kept(world, tmp_path, stub):
+    images, detections = two_images(world, tmp_path)
+    out, viz = tmp_path / "poses.csv", tmp_path / "viz"
+    with disk_full_after(20000):  # room for the results, not for a picture
+        result = estimate(world, out, images, detections, "--viz", viz)
+    assert result.returncode == 0, result.stderr
+    lines = [line for line in result.stderr.splitlines() if "the poses are kept" in line]
+    assert [line.split(":")[0] for line in lines] == [str(viz / "000002_000003.png"), str(viz / "000002_000004.png")]
+    assert all("cannot write" in line for line in lines)
+    assert [r.im_id for r in read_results(out)] == [3, 4]
 
 
 def test_refine_scores_are_clipped_and_a_nan_refinement_is_not_written(world, tmp_path, monkeypatch):

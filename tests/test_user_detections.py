@@ -76,3 +76,12 @@ def test_images_without_numbers_keep_their_names_beside_the_results(tmp_path):
     names = json.loads((tmp_path / "poses.images.json").read_text())
     assert names == [{"scene_id": 0, "im_id": 0, "file_name": "kitchen.png"}]
     assert out.read_text().splitlines()[1].startswith("0,0,")
+
+
+def test_an_image_without_a_number_gets_an_id_no_numbered_image_has(tmp_path):
+    """Its place in the folder (2 here) would be 000002.png's id: two images' rows and pictures alike."""
+    images = _folder(tmp_path, "000002.png", "000003.png", "my photo.png")
+    dets = tmp_path / "d.json"
+    dets.write_text(json.dumps(_entries(image_id=3)))
+    jobs = prepare_jobs(images, EX / "camera.json", dets, MeshLibrary(EX / "models"))
+    assert [(j.path.name, j.im_id) for j in jobs] == [("000002.png", 2), ("000003.png", 3), ("my photo.png", 4)]

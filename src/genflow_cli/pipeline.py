@@ -1,14 +1,16 @@
 """Runs over many images: gathers and checks every input before the first pose is computed.
 
-A run that would fail on image 900 because the camera file lacks its K, because a detection names
-an object without a mesh, or because an image file is cut short, fails here instead, in a second,
-with one line naming the file; so do outputs that could not be written or would overwrite an input.
-What can only go wrong later (pixels that do not decode, a pose that comes out non-finite) costs its
-image alone: it is reported and skipped, and the run exits 1 at the end.
+A run that would fail on image 900 because a detection names an object without a mesh, or because
+its camera file is malformed, fails here instead, in a second, with one line naming the file; so do
+outputs that could not be written or would overwrite an input. An image whose own file is missing or
+cut short, or that the camera file lacks, is found here too, but costs that image alone, as what can
+only go wrong later does (pixels that do not decode, a pose that comes out non-finite): it is
+reported and skipped, the rest is written, and the run exits 1 at the end.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 from dataclasses import dataclass, field, replace
@@ -37,18 +39,20 @@ log = logging.getLogger("genflow")
 
 @dataclass
 class ImageJob:
-    """One image to process: where it is, its camera, its depth (if any) and its detections."""
+    """One image to process: where it is, its camera, its depth (if any) and its detections; or,
+    where its files cannot be run, why (`fault`)."""
 
     path: Path
     scene_id: int
     im_id: int
-    camera: CameraInfo
+    camera: CameraInfo | None  # None in a job with a fault
     depth_path: Path | None = None
     detections: list[Detection] = field(default_factory=list)
     initial: list[PoseEstimate] = field(default_factory=list)  # refine: the poses to start from
     truth: list[np.ndarray | None] = field(default_factory=list)  # refine: GT pose per initial pose, if known
     inst_counts: dict[int, int] | None = None  # bop-csv, BOP'19: estimates to keep per object
     sources: tuple[Path, ...] = ()  # the files its camera, detections and poses came from (outputs must not be these)
+    fault: InputError | None = None  # why the image cannot be run (its file missing or unfit): the run reports and skips it
 
     @property
     def K(self) -> np.ndarray:
@@ -67,23 +71,38 @@ def _im_id(path: Path) -> int | None:
 
 def image_names_path(out: Path) -> Path:
     """Beside OUT.csv, OUT.images.json: which file each im_id of the CSV is, written where some
-    image's name has no number (its im_id is then its place in the folder)."""
+    image's name has no number (its im_id is then one that `_image_ids` gives it)."""
     return out.with_name(out.stem + ".images.json")
+
+
+def _image_ids(paths: list[Path]) -> list[int]:
+    """Each image's id: its file's number, else (a name without one) one after the largest number
+    of the run, so that no two images share an id: their rows and pictures are told apart by it."""
+    numbers = [_im_id(p) for p in paths]
+    spare = itertools.count(max((n for n in numbers if n is not None), default=-1) + 1)
+    return [next(spare) if n is None else n for n in numbers]
 
 
 def _unnumbered(jobs: list[ImageJob]) -> bool:
     return any(_im_id(j.path) is None for j in jobs)
 
 
-def _checked_job(image: Path, scene_id: int, im_id: int, camera: CameraInfo, camera_path: Path, depth: Path | None,
-                 detections: list[Detection], **fields) -> ImageJob:
-    """The job of an image whose file is whole and of its camera's size, and whose depth image (if
-    any) is 16-bit and of the same size (all that can be known before its pixels are read), with the
-    detections that a pose can be made from; `fields`: the rest of the ImageJob."""
-    size = check_image(image)
-    check_image_size(image, size, camera, camera_path)
-    if depth is not None:
-        check_depth(depth, size)
+def _checked_job(image: Path, scene_id: int, im_id: int, find, detections: list[Detection], **fields) -> ImageJob:
+    """The job of an image whose own files are fit: `find()` gives its camera, the camera's file
+    (for messages) and its depth image (or None); the image must be whole and of its camera's size,
+    its depth image (if any) 16-bit and of the same size (all that can be known before its pixels
+    are read); the detections kept are those that a pose can be made from. Where one of its files is
+    missing or unfit, or the camera file lacks it, the job carries that fault instead, for the run to
+    report and skip: one bad image of thousands must not cost the others. `fields`: the rest of the
+    ImageJob."""
+    try:
+        camera, camera_path, depth = find()
+        size = check_image(image)
+        check_image_size(image, size, camera, camera_path)
+        if depth is not None:
+            check_depth(depth, size)
+    except InputError as fault:
+        return ImageJob(image, scene_id, im_id, None, detections=detections, fault=fault, **fields)
     return ImageJob(image, scene_id, im_id, camera, depth, detections=usable_detections(detections, *size), **fields)
 
 
@@ -91,19 +110,49 @@ def _folder_job(image: Path, scene_id: int, im_id: int, cameras, camera_path: Pa
                 detections: list[Detection], **fields) -> ImageJob:
     """`_checked_job` of an image of a folder: its camera by its file's number (`read_camera_file`'s
     `cameras`), its depth image of the same name in `depth_dir`."""
-    camera = camera_of(cameras, _im_id(image), camera_path)
-    depth = None if depth_dir is None else _depth_for(depth_dir, image)
-    return _checked_job(image, scene_id, im_id, camera, camera_path, depth, detections, **fields)
+
+    def find():
+        depth = None if depth_dir is None else _depth_for(depth_dir, image)
+        return camera_of(cameras, _im_id(image), camera_path), camera_path, depth
+
+    return _checked_job(image, scene_id, im_id, find, detections, **fields)
 
 
 def _dataset_job(dataset: BopDataset, scene_id: int, im_id: int, image: Path, use_depth: bool,
                  detections: list[Detection], **fields) -> ImageJob:
     """`_checked_job` of an image of a BOP dataset: its camera from scene_camera.json, its depth image
-    where the dataset has one and `use_depth`."""
-    camera = dataset.image_camera(scene_id, im_id)
-    depth = dataset.depth_path(scene_id, im_id) if use_depth and dataset.has_depth(scene_id, im_id) else None
+    where the dataset has one and `use_depth`. The camera files that the scene's images share are
+    read first, outside the image's checks: a fault in one of them is the run's, not each image's."""
     camera_path = dataset.scene_dir(scene_id) / "scene_camera.json"
-    return _checked_job(image, scene_id, im_id, camera, camera_path, depth, detections, **fields)
+    dataset.scene_camera(scene_id)
+    if (dataset.root / "camera.json").is_file():
+        dataset.camera()
+
+    def find():
+        depth = _dataset_depth(dataset, scene_id, im_id) if use_depth else None
+        return dataset.image_camera(scene_id, im_id), camera_path, depth
+
+    return _checked_job(image, scene_id, im_id, find, detections, **fields)
+
+
+def _dataset_depth(dataset: BopDataset, scene_id: int, im_id: int) -> Path | None:
+    """An image's depth image; None where the dataset has none for it, which is reported where its
+    scene has depth (the image then runs on RGB alone, which a user should know of)."""
+    if dataset.has_depth(scene_id, im_id):
+        return dataset.depth_path(scene_id, im_id)
+    depth_dir = dataset.scene_dir(scene_id) / "depth"
+    if depth_dir.is_dir():
+        log.warning("%s: no depth image %06d: scene %d image %d runs without depth", depth_dir, im_id, scene_id, im_id)
+    return None
+
+
+def _dataset_image(dataset: BopDataset, scene_id: int, im_id: int) -> Path:
+    """A target image's file; where the dataset lacks it, the name it would have (rgb/IMID.png),
+    which `_checked_job` finds missing: the image is then skipped, not the run."""
+    try:
+        return dataset.image_path(scene_id, im_id)
+    except InputError:
+        return dataset.scene_dir(scene_id) / "rgb" / f"{im_id:06d}.png"
 
 
 def _depth_folder(depth: str | Path | None) -> Path | None:
@@ -113,7 +162,7 @@ def _depth_folder(depth: str | Path | None) -> Path | None:
 
 
 def _depth_for(depth_dir: Path, image: Path) -> Path:
-    for candidate in (depth_dir / image.name, depth_dir / f"{image.stem}.png", depth_dir / f"{image.stem}.tif"):
+    for candidate in (depth_dir / image.name, *(depth_dir / f"{image.stem}{suffix}" for suffix in (".png", ".tif", ".tiff"))):
         if candidate.is_file():
             return candidate
     raise InputError(depth_dir, f"no depth image for {image.name} (expected {image.stem}.png)")
@@ -147,6 +196,19 @@ def check_meshes(obj_ids: set[int], meshes: MeshLibrary, source: Path) -> None:
 def _no_usable_detections(path: Path, jobs: list[ImageJob]) -> None:
     if not any(j.detections for j in jobs):
         raise InputError(path, "every detection for these images was skipped (the lines above say why)")
+
+
+def _no_fit_images(path: Path, jobs: list[ImageJob]) -> None:
+    """A run none of whose images (of those it has work for) can be run fails before it starts: with
+    the image's own line where the run has one, else with a line after each image's."""
+    wanted = [j for j in jobs if j.objects]
+    if not wanted or any(j.fault is None for j in wanted):
+        return
+    if len(wanted) == 1:
+        raise wanted[0].fault
+    for job in wanted:
+        log.error("%s", job.fault)
+    raise InputError(path, f"none of the {len(wanted)} images can be run (the lines above say why)")
 
 
 def prepare_jobs(
@@ -184,11 +246,10 @@ def prepare_jobs(
     scene_id = _scene_id(used, detections_path)
     depth_dir = _depth_folder(depth)
 
-    jobs = []
-    for index, image in enumerate(image_paths):
-        im_id = _im_id(image)
-        jobs.append(_folder_job(image, scene_id, index if im_id is None else im_id, cameras, camera_path, depth_dir,
-                                matched.get(image, []), sources=(camera_path, detections_path)))
+    jobs = [_folder_job(image, scene_id, im_id, cameras, camera_path, depth_dir, matched.get(image, []),
+                        sources=(camera_path, detections_path))
+            for image, im_id in zip(image_paths, _image_ids(image_paths))]
+    _no_fit_images(Path(images), jobs)
     _no_usable_detections(detections_path, jobs)
     return jobs
 
@@ -236,6 +297,7 @@ def prepare_refine_folder(
                                f"{_ids(by_im_id)}, matched to images by their file's number")
     if len(jobs) < len(by_im_id):
         log.info("poses of %d images are for other images than these and are left out", len(by_im_id) - len(jobs))
+    _no_fit_images(Path(images), jobs)
     return jobs
 
 
@@ -289,13 +351,15 @@ def prepare_refine_dataset(dataset: BopDataset, init: str | Path, meshes: MeshLi
         jobs.append(_dataset_job(dataset, scene_id, im_id, image, use_depth, found.get((scene_id, im_id), []),
                                  initial=rows, truth=[_nearest_truth(e, gts) for e in rows],
                                  sources=_dataset_sources(dataset, scene_id, init, detections)))
+    _no_fit_images(dataset.split_dir, jobs)
     return jobs
 
 
 def prepare_bop_jobs(dataset: BopDataset, detections: str | Path, meshes: MeshLibrary, targets: str | Path | None = None,
                      bop24: bool = False, use_depth: bool = True) -> list[ImageJob]:
     """One job per target image of a BOP dataset that has detections. BOP'19 (default): the targets'
-    objects only, and per object the inst_count best estimates; BOP'24: every detection's estimate."""
+    objects only, and per object the inst_count best estimates; BOP'24 (or targets in its form, which
+    name no objects to keep): every detection's estimate."""
     detections_path = Path(detections)
     _check_split(dataset)
     if targets is not None:
@@ -306,6 +370,9 @@ def prepare_bop_jobs(dataset: BopDataset, detections: str | Path, meshes: MeshLi
         if not targets_path.is_file():
             raise InputError(targets_path, "targets file not found (give --targets)")
         target_list = dataset.targets("bop24" if bop24 else "bop19")
+    if not bop24 and all(t.obj_id is None for t in target_list):
+        log.warning("%s: BOP'24 targets (no obj_id): every detection's estimate is kept, as with --bop24", targets_path)
+        bop24 = True
     by_image: dict[tuple[int, int], dict[int, int]] = {}
     for t in target_list:
         counts = by_image.setdefault((t.scene_id, t.im_id), {})
@@ -320,15 +387,20 @@ def prepare_bop_jobs(dataset: BopDataset, detections: str | Path, meshes: MeshLi
         if not dets:
             continue
         check_meshes({d.obj_id for d in dets}, meshes, detections_path)
-        jobs.append(_dataset_job(dataset, scene_id, im_id, dataset.image_path(scene_id, im_id), use_depth, dets,
+        jobs.append(_dataset_job(dataset, scene_id, im_id, _dataset_image(dataset, scene_id, im_id), use_depth, dets,
                                  inst_counts=None if bop24 else counts,
                                  sources=_dataset_sources(dataset, scene_id, detections_path, targets_path)))
     if not jobs:
         raise InputError(detections_path, f"no detection is for any of the {len(by_image)} target images: the detections are "
                                           f"for scenes {_ids(s for s, _ in found)}, the targets for scenes {_ids(s for s, _ in by_image)}"
                                           f" (images {_ids(i for _, i in by_image)}); are they of another dataset or split?")
+    _no_fit_images(dataset.split_dir, jobs)
     _no_usable_detections(detections_path, jobs)
     return jobs
+
+
+def _report_skipped(job: ImageJob, why) -> None:
+    log.error("scene %d image %d (%s) skipped: %s", job.scene_id, job.im_id, job.path.name, why)
 
 
 def viz_path(viz: str | Path, job: ImageJob) -> Path:
@@ -424,11 +496,12 @@ def run_jobs(jobs: list[ImageJob], meshes: MeshLibrary, label: str, results, out
              viz: str | Path | None = None, fmt: str = FORMAT) -> int:
     """Write the rows that `results(jobs) -> iterator of (job, rows or the exception it raised)`
     makes for the jobs (`in_process(work)` here, `cluster.on_ray(...)` on a Ray cluster, in any
-    order), committing each image's rows as soon as they come. One image that failed is reported and
-    skipped; with `resume`, images that the CSV already holds are not asked for. The rows go out in
-    `fmt` (csv or json). Ctrl-C stops the run with the images done kept (the KeyboardInterrupt says
-    where). The progress bar counts objects and names the stage at work (of work done in this
-    process); the end is a table of the time by stage. Returns the number of images written."""
+    order), committing each image's rows as soon as they come. One image that failed, or whose job
+    carries a fault, is reported and skipped; with `resume`, images that the CSV already holds are
+    not asked for. The rows go out in `fmt` (csv or json). Ctrl-C stops the run with the images done
+    kept (the KeyboardInterrupt says where). The progress bar counts objects and names the stage at
+    work (of work done in this process); the end is a table of the time by stage. Returns the number
+    of images written."""
     import time
 
     out = Path(out)
@@ -441,6 +514,10 @@ def run_jobs(jobs: list[ImageJob], meshes: MeshLibrary, label: str, results, out
     with _writer(out, jobs, resume, fmt) as writer, _progress(label) as progress:
         todo = [job for job in jobs if (job.scene_id, job.im_id) not in writer.done]
         written = len(jobs) - len(todo)
+        for job in todo:
+            if job.fault is not None:
+                _report_skipped(job, job.fault)
+        todo = [job for job in todo if job.fault is None]
         total = sum(j.objects for j in jobs)
         task = progress.add_task(label, total=total, completed=total - sum(j.objects for j in todo), now="")
         stage.on_enter = lambda name: progress.update(task, now=name)
@@ -449,7 +526,7 @@ def run_jobs(jobs: list[ImageJob], meshes: MeshLibrary, label: str, results, out
             for job, rows in results(todo):
                 progress.advance(task, job.objects)
                 if isinstance(rows, Exception):
-                    log.error("scene %d image %d (%s) skipped: %s", job.scene_id, job.im_id, job.path.name, rows)
+                    _report_skipped(job, rows)
                     continue
                 writer.commit(rows, (job.scene_id, job.im_id))
                 drawn.append((job, rows))
@@ -464,8 +541,19 @@ def run_jobs(jobs: list[ImageJob], meshes: MeshLibrary, label: str, results, out
     if spent and not quiet():
         stderr.print(summary(spent, time.perf_counter() - started))
     if viz is not None:
-        write_run_index(viz, f"genflow {label}", [(viz_path(viz, j), j.path.name, rows) for j, rows in drawn], meshes.names)
+        shown = [(viz_path(viz, j), j.path.name, rows) for j, rows in drawn]
+        _write_viz(write_run_index, viz, f"genflow {label}", shown, meshes.names)
     return written
+
+
+def _write_viz(write, *args) -> None:
+    """`write(*args)`: a --viz file (an image's picture, the index page), where one that cannot be
+    written (a full disk) is reported and the run goes on: the pictures are for a person to look
+    at, the poses are what the run is for, and they must not be lost with a picture."""
+    try:
+        write(*args)
+    except InputError as exc:
+        log.error("%s; the poses are kept", exc)
 
 
 def detection_masks(job: ImageJob, models, poses: np.ndarray, image_shape: tuple[int, int]) -> list[np.ndarray | None]:
@@ -501,7 +589,7 @@ def run_refine(jobs: list[ImageJob], meshes: MeshLibrary, refiner, out: str | Pa
                 for e, pose, score in zip(job.initial, result.poses, result.scores)]
         if viz is not None:
             labels = [Label(r.obj_id, r.score, meshes.names.get(r.obj_id)) for r in rows]
-            draw_refinement(image, job.K, models, poses, result.poses, viz_path(viz, job), labels)
+            _write_viz(draw_refinement, image, job.K, models, poses, result.poses, viz_path(viz, job), labels)
         return rows
 
     return run_jobs(jobs, meshes, "refine", in_process(work), out, viz=viz, fmt=fmt)
@@ -530,7 +618,8 @@ def estimate_work(estimator, meshes: MeshLibrary, viz: str | Path | None = None)
             rows, found = [rows[i] for i in kept], [found[i] for i in kept]
         if viz is not None:
             labels = [Label(r.obj_id, r.score, meshes.names.get(r.obj_id), f.detection.bbox) for r, f in zip(rows, found)]
-            draw_estimates(image, job.K, [meshes.get(r.obj_id) for r in rows], [r.pose for r in rows], viz_path(viz, job), labels)
+            _write_viz(draw_estimates, image, job.K, [meshes.get(r.obj_id) for r in rows], [r.pose for r in rows],
+                      viz_path(viz, job), labels)
         return rows
 
     return work

@@ -8,12 +8,13 @@ Two formats are read; `load_detections(path)` picks one by suffix (``.json``/``.
        [{"scene_id": 2, "image_id": 3, "category_id": 1, "score": 0.98,
          "bbox": [x, y, w, h], "segmentation": {"counts": ..., "size": [h, w]}, "time": 0.41}, ...]
 
-   category_id is the BOP obj_id, bbox in pixels (top-left corner, width, height), time in seconds
-   for the whole image (optional). segmentation (optional, may be ``{}``) is a COCO RLE, with
-   ``counts`` either an uncompressed list of run lengths over the image in column-major (Fortran)
-   order that starts with the run of zeros (possibly 0), as the BOP toolkit writes them, or a COCO
-   compressed string (pycocotools). Masks are decoded only when `Detection.mask()` is called.
-   A missing or empty bbox is taken from the mask's extent.
+   category_id is the BOP obj_id, score the detector's confidence in (0, 1], bbox in pixels
+   (top-left corner, width, height), time in seconds for the whole image (optional). segmentation
+   (optional, may be ``{}``) is a COCO RLE, with ``counts`` either an uncompressed list of run
+   lengths over the image in column-major (Fortran) order that starts with the run of zeros
+   (possibly 0), as the BOP toolkit writes them, or a COCO compressed string (pycocotools). Masks
+   are decoded only when `Detection.mask()` is called. A missing or empty bbox is taken from the
+   mask's extent.
 
 2. Plain boxes, for users who have nothing else: a CSV file with a header line ::
 
@@ -24,8 +25,8 @@ Two formats are read; `load_detections(path)` picks one by suffix (``.json``/``.
    ``image`` is an image file name (``000003.png``) or its stem (``000003``), matched against the
    images of the folder being processed (`match_images`); ``obj_id`` the object's id (as in the
    mesh folder); ``x,y,w,h`` the box in pixels: top-left corner, width and height, w and h > 0;
-   ``score`` optional (the column may be left out or a cell left empty: 1.0). Columns may come in any
-   order; blank lines are ignored. These detections have no scene_id/im_id and no mask.
+   ``score`` optional, in (0, 1] (the column may be left out or a cell left empty: 1.0). Columns may
+   come in any order; blank lines are ignored. These detections have no scene_id/im_id and no mask.
 
 `write_detections` writes the BOP JSON format (e.g. detections made from ground truth), and
 `mask_to_rle` encodes a mask as BOP does (uncompressed, column-major, starting with the zero run).
@@ -257,11 +258,19 @@ def _check_box(path: Path | None, values: Sequence[float], where: str) -> tuple[
     return (x, y, w, h)
 
 
+def _check_score(path: Path, score: float, where: str) -> None:
+    """A detector's confidence is at most 1: a file with a score above (a percentage, a logit) is on
+    another scale, and its poses would get scores outside the [0, 1] that the results file has."""
+    if score > 1:
+        raise InputError(path, f"{where}: score {score:g} is above 1: scores must be in (0, 1] (a percentage: divide by 100)")
+
+
 def _parse_bop_entry(path: Path, i: int, e: Any) -> Detection:
     where = f"detection {i}"
     scene_id, im_id, obj_id = (integer(path, required(path, e, key, where), key, where)
                                for key in ("scene_id", "image_id", "category_id"))
     score = number(path, required(path, e, "score", where), "score", where, finite=True)
+    _check_score(path, score, where)
     time = number(path, e.get("time", -1.0), "time", where, finite=True)
     seg = e.get("segmentation")
     if seg is not None and not (isinstance(seg, dict) and not seg):
@@ -359,6 +368,7 @@ def read_box_csv(path: str | Path, text: str | None = None) -> list[Detection]:
                 raise InputError(path, f"{where}: score {cells[col['score']]!r} is not a number") from None
             if not math.isfinite(score):
                 raise InputError(path, f"{where}: score must be finite")
+            _check_score(path, score, where)
         out.append(Detection(None, None, obj_id, bbox, score, -1.0, image, None, (path, where), len(out)))
     if not out:
         raise InputError(path, "file holds no detections")

@@ -102,14 +102,18 @@ def read_rgb(path: str | Path) -> np.ndarray:
 
 
 def read_depth(path: str | Path, depth_scale: float = 1.0) -> np.ndarray:
-    """(H, W) float32 depth in mm from a 16-bit PNG/TIF (BOP: stored value x depth_scale), 0 = no reading."""
+    """(H, W) float32 depth in mm from a 16-bit PNG/TIF (BOP: stored value x depth_scale), 0 = no
+    reading. A float image's NaN and infinities (how many RGB-D SDKs write a pixel without a
+    reading) are no reading too: left in, one would spoil every pose fitted to that depth."""
     path = Path(path)
     depth = _decode(path, cv2.IMREAD_ANYDEPTH, "depth image not found", "cannot decode depth image")
     if depth.ndim != 2:
         raise InputError(path, f"depth image must have one channel, has shape {depth.shape}")
     if depth.dtype not in (np.uint16, np.float32):
         raise InputError(path, f"depth image must be 16-bit, is {depth.dtype}")
-    return depth.astype(np.float32) * np.float32(depth_scale)
+    depth = depth.astype(np.float32) * np.float32(depth_scale)
+    depth[~np.isfinite(depth)] = 0
+    return depth
 
 
 def read_mask(path: str | Path) -> np.ndarray:
