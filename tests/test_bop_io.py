@@ -50,6 +50,7 @@ LMO = SHARED / "data" / "lmo-dev"
 needs_lmo = pytest.mark.skipif(not (LMO / "camera.json").is_file(), reason="shared lmo-dev data not present")
 
 K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+SMALL_K = np.diag([0.1, 0.1, 1.0]) @ K  # the 64x48 images' sensor (camera.json refuses K outside its image)
 
 
 def rot(seed: int) -> np.ndarray:
@@ -72,7 +73,7 @@ def dataset(tmp_path: Path) -> Path:
     """A two-scene BOP dataset written with our writers: scene 1 RGB png + jpg, depth, masks;
     scene 5 gray tif."""
     root = tmp_path / "ds"
-    write_camera(root / "camera.json", CameraInfo(K, 0.1, 64, 48))
+    write_camera(root / "camera.json", CameraInfo(SMALL_K, 0.1, 64, 48))
     s1 = root / "test" / "000001"
     write_scene_camera(s1 / "scene_camera.json", {0: CameraInfo(K, 0.1), 4: CameraInfo(np.diag([2.0, 2.0, 1.0]) @ K, 1.0)})
     write_scene_gt(
@@ -307,7 +308,7 @@ def test_dataset_round_trip(dataset):
     cam = ds.image_camera(1, 0)
     np.testing.assert_array_equal(cam.K, K)
     assert (cam.depth_scale, cam.width, cam.height) == (0.1, 64, 48)  # size from camera.json
-    assert ds.camera() == CameraInfo(K, 0.1, 64, 48)
+    assert ds.camera() == CameraInfo(SMALL_K, 0.1, 64, 48)
     gt = ds.gt(1, 0)
     assert [g.obj_id for g in gt] == [1, 3]
     np.testing.assert_array_equal(gt[0].R, rot(1))

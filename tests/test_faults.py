@@ -222,6 +222,11 @@ CASES = [
     Case("camera empty", lambda w, t: estimate(w, t, camera=text_file(t, "camera.json", "")), ("camera.json", "malformed JSON")),
     Case("camera not text", lambda w, t: estimate(w, t, camera=text_file(t, "camera.json", b"\xff\xfe\x00\x81")), ("cannot read",)),
     Case("camera a folder", lambda w, t: estimate(w, t, camera=w["rgb"]), ("rgb", "is a folder, not a file")),
+    Case("camera a device", lambda w, t: estimate(w, t, camera=Path(os.devnull)), ("/dev/null", "not a regular file")),
+    Case("camera normalized", lambda w, t: estimate(w, t, camera=camera(t, fx=0.894, fy=1.195, cx=0.508, cy=0.504)),
+         ("camera.json", "camera:", "fx=0.894", "not focal lengths in pixels of a 640x480 image")),
+    Case("camera fx 1e300", lambda w, t: estimate(w, t, camera=camera(t, fx=1e300)), ("camera.json", "fx=1e+300", "not focal lengths")),
+    Case("camera cx 1e308", lambda w, t: estimate(w, t, camera=camera(t, cx=1e308)), ("camera.json", "principal point", "outside the 640x480 image")),
     Case("scene_camera cam_K of 8", lambda w, t: estimate(w, t, camera=scene_camera(t, lambda d: d["3"].update(cam_K=d["3"]["cam_K"][:8]))),
          ("scene_camera.json", "image 3", "'cam_K' must be a list of 9")),
     Case("scene_camera K transposed", lambda w, t: estimate(w, t, camera=scene_camera(
@@ -230,6 +235,9 @@ CASES = [
     Case("scene_camera fy NaN", lambda w, t: estimate(w, t, camera=scene_camera(t, set_k(4, float("nan")))), ("non-finite",)),
     Case("scene_camera depth_scale 0", lambda w, t: estimate(w, t, camera=scene_camera(t, lambda d: d["3"].update(depth_scale=0))),
          ("image 3", "depth_scale")),
+    Case("scene_camera cx outside its image", lambda w, t: estimate(w, t, camera=scene_camera(t, set_k(2, 6400.0))),
+         ("scene_camera.json", "image 000003.png", "principal point", "outside the 640x480 image")),
+    Case("scene_camera fy in mm", lambda w, t: estimate(w, t, camera=scene_camera(t, set_k(4, 4.2))), ("image 000003.png", "fy=4.2")),
     Case("scene_camera without the image", lambda w, t: estimate(w, t, camera=scene_camera(t, lambda d: {"7": d["3"]})),
          ("scene_camera.json", "no cam_K for image id 3")),
     Case("dataset scene_camera fx 0", lambda w, t: bop_csv(w, t, bop=bop_with(w, t, lambda s: (s / "scene_camera.json").write_text(
@@ -353,6 +361,10 @@ CASES = [
     Case("mesh not a mesh", lambda w, t: estimate(w, t, meshes=models_with(t, mesh=b"ply\nformat nonsense\n")), ("obj_000001.ply", "cannot load mesh")),
     Case("dataset split missing", lambda w, t: bop_csv(w, t) + ["--split", "val"], ("val", "split folder 'val' not found")),
     Case("dataset refine split missing", lambda w, t: refine_dataset(w, t, w["init"]) + ["--split", "val"], ("split folder 'val' not found",)),
+    Case("dataset scene folder unpadded", lambda w, t: bop_csv(w, t, bop=bop_with(w, t, lambda s: s.rename(s.parent / "2"))),
+         ("test/000002", "scene 2's folder not found", "six digits")),
+    Case("dataset refine scene folder unpadded", lambda w, t: refine_dataset(w, t, w["init"], bop=bop_with(w, t, lambda s: s.rename(s.parent / "2"))),
+         ("scene 2's folder not found", "six digits")),
     Case("dataset models_info a list", lambda w, t: bop_csv(w, t, bop=bop_with(w, t, models_info_list)), ("models_info.json", "keyed by obj_id")),
 ]
 

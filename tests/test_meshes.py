@@ -116,6 +116,25 @@ def test_textured_mesh_keeps_texture(tmp_path, suffix):
     assert model.diameter == pytest.approx(100 * np.sqrt(3), rel=1e-4)
 
 
+@pytest.mark.parametrize("damage", ["missing", "not an image", "cut short"])
+def test_an_obj_whose_texture_cannot_be_read_is_drawn_untextured_and_says_so_once(tmp_path, caplog, damage):
+    """trimesh drops a map_Kd texture it cannot read without a word: the mesh would draw in its base
+    colour unexplained."""
+    path = tmp_path / "obj_000003.obj"
+    textured_box().export(path)
+    (texture,) = tmp_path.glob("*.png")
+    whole = texture.read_bytes()
+    if damage == "missing":
+        texture.unlink()
+    else:
+        texture.write_bytes(b"\x89PNG\r\n\x1a\nxxxx" if damage == "not an image" else whole[: len(whole) - 20])
+    library = MeshLibrary(tmp_path)
+    with caplog.at_level(logging.WARNING, logger="genflow"):
+        assert not library.get(3).is_textured and not library.get(3).is_textured
+    (warning,) = [r.getMessage() for r in caplog.records]
+    assert str(path) in warning and texture.name in warning and "drawn untextured" in warning
+
+
 def test_units_scale_to_mm_and_warn_when_implausible(tmp_path, caplog):
     trimesh.creation.box(extents=(0.1, 0.2, 0.3)).export(tmp_path / "obj_000001.ply")
     in_m = load_mesh(tmp_path / "obj_000001.ply", 1, units="m")

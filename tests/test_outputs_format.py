@@ -1,6 +1,7 @@
 """`--format json` (issue 25): records that hold exactly the CSV's poses, a quaternion that is the
 matrix's rotation, the detection each pose came from, a file written whole like the CSV, and a
-`bop-csv` rerun onto a finished JSON file refused in one line; the CSV stays byte for byte as it was."""
+`bop-csv` rerun onto a finished JSON file refused in one line, an --out named .json written as JSON
+without --format; the CSV stays byte for byte as it was."""
 
 from __future__ import annotations
 
@@ -111,3 +112,14 @@ def test_bop_csv_json_carries_detection_indices_and_refuses_a_rerun(tmp_path, mo
     entries = json.loads((w["bop"] / "detections.json").read_text())
     assert [entries[r["detection"]]["image_id"] for r in records] == [r["im_id"] for r in records] == [3, 4, 5]
     assert_one_line_error(genflow_here(*run), "genflow_bop-test.json", "does not resume")
+
+
+def test_an_out_named_json_is_written_as_json_without_format(tmp_path, monkeypatch):
+    """`--out o.json` without `--format json` wrote CSV text into the .json file."""
+    monkeypatch.setattr("genflow_cli.cli.build_pose_estimator", lambda *args, **kwargs: GroundTruth())
+    w = small_world(tmp_path / "world")
+    done = genflow_here("estimate", w["rgb"], "--meshes", w["models"], "--camera", w["camera"], "--detections", w["detections"],
+                        "--out", tmp_path / "o.json")
+    assert done.returncode == 0, done.stderr
+    records = json.loads((tmp_path / "o.json").read_text())
+    assert records and all(r["file_name"] == "000003.png" for r in records)

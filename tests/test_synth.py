@@ -26,7 +26,7 @@ from genflow_cli.synth.samples import SampleGenerator, stack_samples
 from genflow_cli.synth.scenes import make_scene
 from genflow_cli.synth.sensor import SensorEffects
 from genflow_cli.synth.writer import write_model_ply
-from cli_helpers import genflow
+from cli_helpers import assert_one_line_error, genflow, genflow_here
 
 ROOT = Path(__file__).resolve().parents[1]
 LMO_MODELS = ROOT / "examples" / "lmo" / "models"
@@ -234,6 +234,14 @@ def test_cli_synth_from_a_mesh_folder_and_one_line_errors(tmp_path):
         assert bad.returncode == 2 and len(lines) == 1 and "Traceback" not in bad.stderr
         assert all(w in lines[0] for w in words), lines[0]
     assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
+
+
+def test_cli_synth_refuses_images_no_memory_holds_before_writing(tmp_path):
+    """100000 px a side ran out of memory in the first background, after the models were written:
+    a traceback, and a folder that a rerun found not empty."""
+    for option in ("--width", "--height"):
+        assert_one_line_error(genflow_here("synth", tmp_path / "set", option, "100000"), option, "at most 8192")
+    assert not (tmp_path / "set").exists()
 
 
 def test_refiner_samples_are_crop_pairs_around_the_initial_pose(objects):

@@ -46,6 +46,14 @@ def test_a_file_name_field_matches_its_image(tmp_path):
     assert json.loads(again.read_text())[0]["file_name"] == "000004.png"  # kept when written
 
 
+def test_a_box_csv_image_given_as_a_path_matches_as_a_file_name_does(tmp_path):
+    images = _folder(tmp_path, "000003.png", "000004.png")
+    dets = tmp_path / "d.csv"
+    dets.write_text("image,obj_id,x,y,w,h\nrgb/000004.png,1,10,10,50,50\ncaptures/000003,1,10,10,50,50\n")
+    jobs = prepare_jobs(images, EX / "camera.json", dets, MeshLibrary(EX / "models"))
+    assert [[d.index for d in j.detections] for j in jobs] == [[1], [0]]  # by name, and by stem, as a JSON file_name
+
+
 def test_cnos_image_id_0_is_taken_for_the_one_input_image(tmp_path, caplog):
     dets = tmp_path / "d.json"
     dets.write_text(json.dumps(_entries(image_id=0)))

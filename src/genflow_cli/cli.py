@@ -105,9 +105,18 @@ CoarseCheckpointOpt = typer.Option(None, "--coarse-checkpoint", help="Coarse-mod
 CoarseSearchOpt = typer.Option(SearchConfig.rounds, "--coarse-search", help=f"Rounds of local search around the best distinct coarse hypotheses, {SearchConfig.samples} renders each (0: none; the hypotheses are the templates' best, or with --no-templates the paper's 2M = 208).")
 TemplatesOpt = flag(TemplateConfig.views > 0, "--templates/--no-templates", help="Rank a masked detection's rotations against templates of the object (rendered once and cached) before rendering any; --no-templates: the paper's 2M.")
 DeviceOpt = typer.Option(DEFAULT_DEVICE, "--device", help=DEVICE_HELP)
-FormatOpt = typer.Option(FORMAT, "--format", help=FORMAT_HELP)
+FormatOpt = typer.Option(None, "--format", help=FORMAT_HELP + " Default: json for an --out ending in .json, else csv.")
 WorkersOpt = typer.Option(None, "--workers", help="Processes on this machine, one thread each, that take the images in turn (default: on a CPU one per core, as many as the memory holds; 1 on a GPU).")
 RefineInMaskOpt = flag(SelectionConfig.refine_in_mask, "--refine-in-mask/--refine-whole-crop", help="Where a detection has a mask, the refiner sees the image blanked outside it (default) or the whole crop.")
+
+
+def _output_format(fmt: Optional[str], out: Path) -> str:
+    """--format, checked; without it, json for an --out named .json, so that such a file never
+    holds CSV text (else csv, BOP's)."""
+    if fmt is None:
+        return "json" if out.suffix.lower() == ".json" else FORMAT
+    check_format(fmt)
+    return fmt
 
 
 @app.command()
@@ -116,8 +125,8 @@ def estimate(
     meshes: Path = MeshesOpt,
     camera: Path = CameraOpt,
     detections: Path = typer.Option(..., "--detections", help="BOP/CNOS detection JSON, or a box CSV (image,obj_id,x,y,w,h,score)."),
-    out: Path = typer.Option(..., "--out", help="Results file to write: a BOP results CSV (score in [0, 1]: the detection's score times the pose's fit), or JSON with --format json."),
-    fmt: str = FormatOpt,
+    out: Path = typer.Option(..., "--out", help="Results file to write: a BOP results CSV (score in [0, 1]: the detection's score times the pose's fit), or JSON with --format json or a name ending in .json."),
+    fmt: Optional[str] = FormatOpt,
     depth: Optional[Path] = typer.Option(None, "--depth", help="Folder of depth PNGs (same names as the images) for RGB-D."),
     viz: Optional[Path] = typer.Option(None, "--viz", help="Folder for a picture per image (each object: outline, box, axes, id, score) and, for several, an index.html."),
     hypotheses: Optional[int] = HypothesesOpt,
@@ -140,7 +149,7 @@ def estimate(
     from .pipeline import run_estimate, run_jobs
     from .workers import estimate_here
 
-    check_format(fmt)
+    fmt = _output_format(fmt, out)
     config = PipelineConfig.from_options(backend=backend, iterations=iterations, checkpoint=checkpoint, hypotheses=hypotheses, scorer=scorer,
                                          coarse_checkpoint=coarse_checkpoint, refine_in_mask=refine_in_mask, coarse_search=coarse_search,
                                          templates=templates, device=device)
@@ -161,8 +170,8 @@ def estimate(
 def refine(
     images: Optional[Path] = typer.Argument(None, help="An image file or a folder of images (or use --dataset)."),
     init: Path = typer.Option(..., "--init", help="Initial poses as a BOP results CSV."),
-    out: Path = typer.Option(..., "--out", help="Results file of the refined poses: a BOP results CSV (score in [0, 1]: the final render's alignment, edges and, with depth, depth agreement; time = wall seconds per image), or JSON with --format json."),
-    fmt: str = FormatOpt,
+    out: Path = typer.Option(..., "--out", help="Results file of the refined poses: a BOP results CSV (score in [0, 1]: the final render's alignment, edges and, with depth, depth agreement; time = wall seconds per image), or JSON with --format json or a name ending in .json."),
+    fmt: Optional[str] = FormatOpt,
     meshes: Optional[Path] = typer.Option(None, "--meshes", help="Folder of meshes (default with --dataset: its models/)."),
     camera: Optional[Path] = typer.Option(None, "--camera", help="camera.json or scene_camera.json (image-folder mode)."),
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="A BOP dataset folder instead of IMAGES."),
@@ -187,7 +196,7 @@ def refine(
 
     if (images is None) == (dataset is None):
         raise InputError(None, "give either IMAGES (with --meshes and --camera) or --dataset")
-    check_format(fmt)
+    fmt = _output_format(fmt, out)
     refiner = make_refiner(PipelineConfig.from_options(backend=backend, iterations=iterations, checkpoint=checkpoint, starts=starts, device=device))
     if dataset is not None:
         bop = BopDataset(dataset, split)

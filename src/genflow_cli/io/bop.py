@@ -34,6 +34,11 @@ from .jsonfile import read_json
 from .validate import box, int_keyed, integer, number, numbers, required, rotation_problem
 
 TARGETS_FILES = {"bop19": "test_targets_bop19.json", "bop24": "test_targets_bop24.json"}
+# fx and fy in pixels lie within these multiples of the image's larger side. At 0.1 a pinhole sees
+# 157 degrees across, wider than any lens that is not a fisheye (which no pinhole model fits); at
+# 100 it sees 0.6 degrees, less than a 2000 mm lens on a full-frame sensor (fx = 55 sides). A focal
+# length in mm (4 on a phone) or normalized intrinsics (fx about 1) fall far below, 1e300 far above.
+FOCAL_PER_SIDE = (0.1, 100.0)
 
 Annotation = TypeVar("Annotation")
 
@@ -164,6 +169,20 @@ def _check_intrinsics(path: Path, K: np.ndarray, depth_scale: float, where: str)
         raise InputError(path, f"{where}: depth_scale must be a positive number (depth value x depth_scale = mm), got {depth_scale:g}")
 
 
+def _check_in_pixels(path: Path, K: np.ndarray, width: int, height: int, where: str) -> None:
+    """A camera that runs with normalized intrinsics, a focal length in mm or one of 1e300 writes
+    translations of 1e5 mm or overflows the renderer: K must be in pixels of the image it is for,
+    its principal point inside the image and fx, fy within FOCAL_PER_SIDE of its larger side."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if not (0 <= cx <= width and 0 <= cy <= height):
+        raise InputError(path, f"{where}: principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the {width}x{height} image "
+                               "(K must be in pixels)")
+    low, high = (k * max(width, height) for k in FOCAL_PER_SIDE)
+    if not (low <= fx <= high and low <= fy <= high):
+        raise InputError(path, f"{where}: fx={fx:g}, fy={fy:g} are not focal lengths in pixels of a {width}x{height} image "
+                               f"(expected {low:g} to {high:g}; normalized or mm intrinsics must be given in pixels)")
+
+
 def read_camera(path: str | Path) -> CameraInfo:
     """camera.json: {cx, cy, fx, fy, height, width, [depth_scale]}."""
     path = Path(path)
@@ -181,6 +200,7 @@ def _parse_camera(path: Path, data: Any) -> CameraInfo:
         raise InputError(path, f"camera: width and height must be positive, got {width}x{height}")
     K = np.array([[vals["fx"], 0.0, vals["cx"]], [0.0, vals["fy"], vals["cy"]], [0.0, 0.0, 1.0]])
     _check_intrinsics(path, K, depth_scale, "camera")
+    _check_in_pixels(path, K, width, height, "camera")
     return CameraInfo(K=K, depth_scale=depth_scale, width=width, height=height)
 
 
@@ -230,9 +250,11 @@ def camera_of(cameras: CameraInfo | dict[int, CameraInfo], im_id: int | None, pa
 
 
 def check_image_size(image: Path, size: tuple[int, int], camera: CameraInfo, camera_path: Path) -> None:
-    """An image must have the size its camera was calibrated at (when the camera file says it)."""
+    """An image must have the size its camera was calibrated at (when the camera file says it), and
+    its K be in its pixels (a scene_camera.json's K meets a size only here, at its image's)."""
     if camera.width is not None and camera.height is not None and size != (camera.width, camera.height):
         raise InputError(image, f"image is {size[0]}x{size[1]} but the camera ({camera_path.name}) is {camera.width}x{camera.height}")
+    _check_in_pixels(camera_path, camera.K, *size, f"image {image.name}")
 
 
 def _annotations(path: Path, parse: Callable[[Any, str], Annotation]) -> dict[int, list[Annotation]]:
@@ -389,7 +411,13 @@ class BopDataset:
     # -- layout --
 
     def scene_dir(self, scene_id: int) -> Path:
-        return self.split_dir / f"{int(scene_id):06d}"
+        """SPLIT/SCENE, which must be there: every file of a scene lives in it, so a missing one is
+        said of the folder, not of whichever of its files is looked for first (a folder named `2`
+        is the usual cause)."""
+        folder = self.split_dir / f"{int(scene_id):06d}"
+        if not folder.is_dir():
+            raise InputError(folder, f"scene {int(scene_id)}'s folder not found (BOP names scene folders with six digits: {folder.name})")
+        return folder
 
     def scene_ids(self) -> list[int]:
         """Scenes of the split: its 6-digit folders."""

@@ -22,8 +22,9 @@ Two formats are read; `load_detections(path)` picks one by suffix (``.json``/``.
        000003.png,1,388,164,35,47,0.9
        000003,5,375,225,62,94,
 
-   ``image`` is an image file name (``000003.png``) or its stem (``000003``), matched against the
-   images of the folder being processed (`match_images`); ``obj_id`` the object's id (as in the
+   ``image`` is an image file name (``000003.png``) or its stem (``000003``), of a path
+   (``rgb/000003.png``) its last part as of a JSON ``file_name``, matched against the images of the
+   folder being processed (`match_images`); ``obj_id`` the object's id (as in the
    mesh folder); ``x,y,w,h`` the box in pixels: top-left corner, width and height, w and h > 0;
    ``score`` optional, in (0, 1] (the column may be left out or a cell left empty: 1.0). Columns may
    come in any order; blank lines are ignored. These detections have no scene_id/im_id and no mask.
@@ -183,9 +184,11 @@ class Detection:
     """One detected object instance. bbox = (x, y, w, h) in pixels, time in seconds (-1 unknown).
 
     BOP detections carry scene_id/im_id, and the image's name where the entry has a `file_name` (or
-    `image`) field; box-CSV ones carry the image name as written (scene_id/im_id None). `rle` holds the undecoded mask, if any; `source` says where the entry came
-    from (file and entry/line) for error messages, `index` its place in the file (0-based; None for
-    one made in code), which a pose made from it carries so that a user can find its detection.
+    `image`) field; box-CSV ones carry the image's name (scene_id/im_id None); a name given as a
+    path is its last part (`_image_name`). `rle` holds the undecoded mask, if any; `source` says
+    where the entry came from (file and entry/line) for error messages, `index` its place in the
+    file (0-based; None for one made in code), which a pose made from it carries so that a user can
+    find its detection.
     """
 
     scene_id: int | None
@@ -265,6 +268,12 @@ def _check_score(path: Path, score: float, where: str) -> None:
         raise InputError(path, f"{where}: score {score:g} is above 1: scores must be in (0, 1] (a percentage: divide by 100)")
 
 
+def _image_name(given: str) -> str:
+    """The image name a detection gives, as it is matched: a detector run on a user's folder may
+    write the image's path (``rgb/000003.png``), and the images are matched by their own names."""
+    return Path(given).name
+
+
 def _parse_bop_entry(path: Path, i: int, e: Any) -> Detection:
     where = f"detection {i}"
     scene_id, im_id, obj_id = (integer(path, required(path, e, key, where), key, where)
@@ -297,7 +306,7 @@ def _parse_bop_entry(path: Path, i: int, e: Any) -> Detection:
     image = e.get("file_name", e.get("image"))  # a detector run on a user's images may name them
     if image is not None and not (isinstance(image, str) and image.strip()):
         raise InputError(path, f"{where}: 'file_name' must be the image's file name, got {image!r}")
-    return Detection(scene_id, im_id, obj_id, bbox, score, time, None if image is None else Path(image).name, rle, (path, where), i)
+    return Detection(scene_id, im_id, obj_id, bbox, score, time, None if image is None else _image_name(image), rle, (path, where), i)
 
 
 def read_bop_detections(path: str | Path, text: str | None = None) -> list[Detection]:
@@ -369,7 +378,7 @@ def read_box_csv(path: str | Path, text: str | None = None) -> list[Detection]:
             if not math.isfinite(score):
                 raise InputError(path, f"{where}: score must be finite")
             _check_score(path, score, where)
-        out.append(Detection(None, None, obj_id, bbox, score, -1.0, image, None, (path, where), len(out)))
+        out.append(Detection(None, None, obj_id, bbox, score, -1.0, _image_name(image), None, (path, where), len(out)))
     if not out:
         raise InputError(path, "file holds no detections")
     return out

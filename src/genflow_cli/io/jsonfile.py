@@ -12,12 +12,15 @@ from .outputs import write_atomic
 
 
 def read_text(path: str | Path, missing: str = "file not found") -> str:
-    """A UTF-8 text file (a byte-order mark is dropped; `.gz` files are unpacked), or InputError."""
+    """A UTF-8 text file (a byte-order mark is dropped; `.gz` files are unpacked), or InputError
+    (a device or a pipe, /dev/null say, is there but is no file to read)."""
     path = Path(path)
     if path.is_dir():
         raise InputError(path, "is a folder, not a file")
-    if not path.is_file():
+    if not path.exists():
         raise InputError(path, missing)
+    if not path.is_file():
+        raise InputError(path, "is not a regular file (a device or a pipe): give a file")
     try:
         raw = path.read_bytes()
         if path.name.endswith(".gz"):

@@ -9,6 +9,7 @@ a run over one object never pays for (or fails on) the others.
 from __future__ import annotations
 
 import hashlib
+import io
 import logging
 import re
 import weakref
@@ -18,6 +19,7 @@ from typing import Callable, Generic, TypeVar
 
 import numpy as np
 import trimesh
+from PIL import Image
 
 from ..cache import cache_folder, read_arrays, write_arrays
 from ..errors import InputError
@@ -115,8 +117,39 @@ def _texture_of(mesh: trimesh.Trimesh) -> tuple[np.ndarray | None, np.ndarray | 
         colour = np.asarray(main[:3], np.float32) / 255.0
     if image is None or visual.uv is None or len(visual.uv) != len(mesh.vertices):
         return None, None, colour
-    texture = np.asarray(image.convert("RGB"), dtype=np.uint8)
+    try:
+        texture = np.asarray(image.convert("RGB"), dtype=np.uint8)
+    except OSError:  # opened, but cut short or damaged: untextured, as `_warn_unread_textures` says
+        return None, None, colour
     return np.asarray(visual.uv, np.float32), texture, colour
+
+
+def _warn_unread_textures(path: Path) -> None:
+    """An OBJ whose material's texture (map_Kd) is missing or does not decode: trimesh drops the
+    texture without a word and the mesh is drawn in its base colour, which its user should know of
+    (once: a mesh loads once). The textures are looked up as trimesh looks them up, by its resolver
+    from the OBJ's folder, in the material library it reads (the first mtllib)."""
+    resolver = trimesh.resolvers.FilePathResolver(path)
+    library = re.search(r"^\s*mtllib\s+(.+?)\s*$", path.read_text(errors="replace"), re.MULTILINE)
+    try:
+        materials = resolver.get(library.group(1)).decode(errors="replace") if library else ""
+    except (OSError, ValueError):  # no library to read: it names no texture
+        return
+    names = re.findall(r"^\s*map_Kd\s+(.+?)\s*$", materials, re.MULTILINE | re.IGNORECASE)
+    unread = [name for name in names if not _decodes(resolver, name)]
+    if unread:
+        log.warning("%s: texture %s (map_Kd) is missing or does not decode: drawn untextured, in its base colour",
+                    path, ", ".join(unread))
+
+
+def _decodes(resolver: trimesh.resolvers.FilePathResolver, name: str) -> bool:
+    """Whether a texture is there and decodes whole (as `_texture_of` decodes it)."""
+    try:
+        with Image.open(io.BytesIO(resolver.get(name))) as image:
+            image.convert("RGB")
+    except Exception:  # PIL raises many types for broken files, the resolver for names outside its folder
+        return False
+    return True
 
 
 def _vertex_colors(mesh: trimesh.Trimesh) -> np.ndarray | None:
@@ -238,6 +271,8 @@ def _parse(path: Path, units: str) -> dict:
         raise InputError(path, "mesh has non-finite vertex coordinates")
     _check_faces(path, mesh.faces, len(vertices))
     uv, texture, colour = _texture_of(mesh)
+    if texture is None and path.suffix.lower() == ".obj":
+        _warn_unread_textures(path)
     colors = _vertex_colors(mesh)
     if colors is None:
         if texture is not None:

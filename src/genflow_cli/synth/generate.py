@@ -31,6 +31,7 @@ log = logging.getLogger("genflow")
 
 STREAM_OBJECT, STREAM_DISTRACTOR, STREAM_SCENE, STREAM_IMAGE, STREAM_SEQUENCE = 1, 2, 3, 4, 5
 DISTRACTOR_POOL = 12  # procedural distractors made once per dataset; each scene draws from them
+MAX_SIDE = 8192  # px a side: at 8192 a float RGB buffer takes 0.8 GB, at 100000 one 8-bit RGB image 30 GB
 
 
 @dataclass
@@ -55,6 +56,9 @@ class SynthConfig:
         for name in ("scenes", "images_per_scene", "objects_per_scene", "width", "height"):
             if getattr(self, name) < 1:
                 raise InputError(None, f"--{name.replace('_', '-')} must be at least 1")
+        for name in ("width", "height"):
+            if getattr(self, name) > MAX_SIDE:
+                raise InputError(None, f"--{name} must be at most {MAX_SIDE} px, got {getattr(self, name)}")
         if self.distractors < 0:
             raise InputError(None, "--distractors must be 0 or more")
         if not self.split or "/" in self.split:
