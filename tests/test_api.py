@@ -75,10 +75,81 @@ def test_api_refuses_bad_arrays():
     K = genflow.read_camera(EX / "camera.json").K
     with pytest.raises(InputError, match="uint8"):
         est.estimate(np.zeros((48, 64), np.uint8), K, [])
-    with pytest.raises(InputError, match="fx, fy > 0"):
+    with pytest.raises(InputError, match="fx and fy must be positive"):
         est.estimate(np.zeros((48, 64, 3), np.uint8), np.zeros((3, 3)), [])
     with pytest.raises(InputError, match="same size"):
-        est.estimate(np.zeros((48, 64, 3), np.uint8), K, [], depth=np.zeros((10, 10)))
+        est.estimate(np.zeros((480, 640, 3), np.uint8), K, [], depth=np.zeros((10, 10)))
+
+
+@pytest.fixture(scope="module")
+def cheap():
+    """The cheapest estimator the API allows (one start, one iteration) and the example's image."""
+    est = genflow.Estimator(meshes=EX / "models", device="cpu", hypotheses=1, iterations=1, coarse_search=0, starts=1)
+    cam = genflow.read_camera(EX / "camera.json")
+    init = [genflow.Pose(r.obj_id, r.R, r.t) for r in read_results(EX / "poses_init.csv")[:1]]
+    return est, genflow.read_image(EX / "rgb" / "000003.png"), cam, init
+
+
+@pytest.mark.parametrize("K, match", [
+    ([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 2]], "row-major"),  # not a pinhole's K
+    (np.array([[0.9, 0, 0.5], [0, 0.9, 0.5], [0, 0, 1]]), "not focal lengths in pixels"),  # normalized
+    ([[572.4, 0, 3253], [0, 573.6, 242.0], [0, 0, 1]], "principal point"),
+    ("K", "3x3 matrix of numbers"),
+])
+def test_a_K_the_cli_would_refuse_is_refused(cheap, K, match):
+    est, rgb, _, init = cheap
+    with pytest.raises(InputError, match=match):
+        est.refine(rgb, K, init)
+
+
+@pytest.mark.parametrize("scale, match", [(1e-3, "not metres"), (-1.0, "negative")])
+def test_depth_in_metres_or_negative_is_refused(cheap, scale, match):
+    est, rgb, cam, init = cheap
+    depth = read_depth(EX / "depth" / "000003.png", cam.depth_scale) * scale
+    with pytest.raises(InputError, match=match):
+        est.refine(rgb, cam.K, init, depth=depth)
+
+
+def test_nan_depth_is_no_reading_as_in_a_depth_file(cheap):
+    est, rgb, cam, init = cheap
+    depth = read_depth(EX / "depth" / "000003.png", cam.depth_scale)
+    with_nan = np.where(depth == 0, np.nan, depth)
+    assert np.isnan(with_nan).any()
+    [a], [b] = est.refine(rgb, cam.K, init, depth=depth), est.refine(rgb, cam.K, init, depth=with_nan)
+    assert np.isfinite(b.matrix).all() and np.allclose(a.matrix, b.matrix) and a.score == pytest.approx(b.score)
+
+
+@pytest.mark.parametrize("masks, match", [
+    ([], "1 poses"),
+    ([np.ones((10, 10), bool)], "same size"),
+    ([np.zeros((480, 640), np.uint8)], "empty"),
+])
+def test_masks_must_be_one_per_pose_of_the_image_size(cheap, masks, match):
+    est, rgb, cam, init = cheap
+    with pytest.raises(InputError, match=match):
+        est.refine(rgb, cam.K, init, masks=masks)
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda p: genflow.Pose(p.obj_id, 2 * p.R, p.t), "not a rotation"),
+    (lambda p: genflow.Pose(p.obj_id, p.R, -p.t), "in front of the camera"),
+    (lambda p: genflow.Pose(p.obj_id, p.R, p.t * np.nan), "non-finite"),
+])
+def test_poses_to_refine_are_checked_as_init_rows_are(cheap, change, match):
+    est, rgb, cam, init = cheap
+    with pytest.raises(InputError, match=match):
+        est.refine(rgb, cam.K, [change(init[0])])
+
+
+@pytest.mark.parametrize("bbox, score, match", [
+    ([300, 200, -50, -50], 1.0, "non-positive box size"),
+    (np.array([np.nan, 200, 50, 50]), 1.0, "finite"),
+    ((300, 200, 50, 50), 5.0, "above 1"),
+])
+def test_detections_made_in_code_are_checked_as_a_file_is(cheap, bbox, score, match):
+    est, rgb, cam, _ = cheap
+    with pytest.raises(InputError, match=match):
+        est.estimate(rgb, cam.K, [genflow.api.Detection(None, None, 1, bbox, score)])
 
 
 def test_a_whole_configuration_is_the_same_as_its_options():

@@ -131,3 +131,52 @@ def test_vsd_is_scored_on_the_images_that_have_depth(tmp_path):
     assert scores["ar_vsd"] == 0.5 and scores["ar_mssd"] == pytest.approx(1 / 3)  # image 3 of 3 and 5; of 3, 4 and 5
     assert "AR_VSD on the 2 of 3 images with depth" in scores["ar_label"] and "not comparable" in scores["ar_label"]
     assert "AR_VSD on the 2 of 3 images" in " ".join(done.stdout.split())
+
+
+def _gt_lines() -> list[str]:
+    return (EXAMPLE / "poses_gt.csv").read_text().splitlines()
+
+
+def test_targets_that_would_score_silently_wrong_are_one_line_errors(dataset, tmp_path):
+    gt_csv = EXAMPLE / "poses_gt.csv"
+    empty = tmp_path / "empty.json"
+    empty.write_text("[]")
+    assert_one_line_error(genflow("eval", gt_csv, "--dataset", dataset, "--targets", empty, "--no-vsd"), "empty.json", "no targets")
+    targets = json.loads((dataset / "test_targets_bop19.json").read_text())
+    for count in (0, -1):
+        none = tmp_path / f"count{count}.json"
+        none.write_text(json.dumps([{**targets[0], "inst_count": count}] + targets[1:]))
+        assert_one_line_error(genflow("eval", gt_csv, "--dataset", dataset, "--targets", none, "--no-vsd"),
+                              none.name, "target 0", "inst_count must be at least 1")
+    twice = tmp_path / "twice.json"
+    twice.write_text(json.dumps(targets + targets[:1]))
+    assert_one_line_error(genflow("eval", gt_csv, "--dataset", dataset, "--targets", twice, "--no-vsd"),
+                          "twice.json", f"target {len(targets)} repeats target 0")
+
+
+def test_rows_that_would_score_silently_wrong_are_one_line_errors(dataset, tmp_path):
+    lines = _gt_lines()
+    twice = tmp_path / "twice_lmo-test.csv"
+    twice.write_text("\n".join(lines + lines[1:2]) + "\n")
+    assert_one_line_error(genflow("eval", twice, "--dataset", dataset, "--no-vsd"),
+                          "twice_lmo-test.csv", f"estimate {len(lines)} repeats estimate 1")
+    behind = tmp_path / "behind_lmo-test.csv"  # all the ground truth turned behind the camera: MSPD counted some correct
+    rows = read_results(EXAMPLE / "poses_gt.csv")
+    for r in rows:
+        r.t = -r.t
+    write_results(behind, rows)
+    assert_one_line_error(genflow("eval", behind, "--dataset", dataset, "--no-vsd"),
+                          "behind_lmo-test.csv", "estimate 1", "in front of the camera")
+
+
+def test_a_results_file_named_for_another_split_is_refused(dataset, tmp_path):
+    root = tmp_path / "lmo"
+    shutil.copytree(dataset, root)
+    shutil.copytree(root / "test", root / "val")
+    val = tmp_path / "genflow_lmo-val.csv"
+    shutil.copy(EXAMPLE / "poses_gt.csv", val)
+    assert_one_line_error(genflow("eval", val, "--dataset", root, "--no-vsd"), "genflow_lmo-val.csv", "'val'", "--split val")
+    assert genflow("eval", val, "--dataset", root, "--split", "val", "--no-vsd").returncode == 0
+    other = tmp_path / "genflow_lmo-dev.csv"  # a split the dataset does not have: a name of the user's
+    shutil.copy(EXAMPLE / "poses_gt.csv", other)
+    assert genflow("eval", other, "--dataset", root, "--no-vsd").returncode == 0

@@ -21,24 +21,100 @@ import numpy as np
 from .build import build_pose_estimator, with_starts
 from .config import DEFAULT_DEVICE, PipelineConfig
 from .errors import InputError
-from .io.bop import read_camera
-from .io.detections import Detection, load_detections, usable_detections
+from .io.bop import check_in_pixels, check_intrinsics, read_camera
+from .io.detections import Detection, check_box, check_score, load_detections, usable_detections
 from .io.images import read_rgb as read_image
 from .io.meshes import DEFAULT_UNITS, MeshLibrary
+from .io.validate import rotation_problem
 from .stages import Pose
 
 __all__ = ["Estimator", "Pose", "PipelineConfig", "load_detections", "read_camera", "read_image"]
 
 
-def _check_image(rgb: np.ndarray, K: np.ndarray, depth: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    rgb, K = np.asarray(rgb), np.asarray(K, np.float64)
+# The largest reading, in mm, below which a depth image is taken to be in metres: 10 mm is closer
+# than any depth sensor measures, and a scene in metres reads at most a few tens.
+METRES_BELOW_MM = 10.0
+
+
+def _check_image(rgb: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The image and K as the CLI checks a camera file and its image (K finite, of the pinhole's
+    form and in pixels of this image), so that a normalized, transposed or mm K fails here and
+    not as a silently wrong pose."""
+    rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise InputError(None, f"rgb must be an (H, W, 3) uint8 array, is {rgb.dtype} {rgb.shape}")
-    if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise InputError(None, "K must be a finite 3x3 intrinsics matrix with fx, fy > 0")
-    if depth is not None and np.shape(depth) != rgb.shape[:2]:
-        raise InputError(None, f"depth is {np.shape(depth)}, the image {rgb.shape[:2]}: they must be the same size")
+    try:
+        K = np.asarray(K, np.float64)
+    except (TypeError, ValueError):
+        raise InputError(None, f"K must be a 3x3 matrix of numbers, got {K!r}") from None
+    if K.shape != (3, 3):
+        raise InputError(None, f"K must be a 3x3 intrinsics matrix, is {K.shape}")
+    check_intrinsics(None, K, 1.0, "K")
+    check_in_pixels(None, K, rgb.shape[1], rgb.shape[0], "K")
     return rgb, K
+
+
+def _check_depth(depth: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray | None:
+    """(H, W) float32 mm, 0 = no reading, as `read_depth` gives the CLI a depth image (NaN and
+    infinities, how RGB-D SDKs mark a pixel without a reading, become 0). Depth in metres or
+    negative would be fitted as mm and spoil every pose silently, so it is refused."""
+    if depth is None:
+        return None
+    depth = np.asarray(depth)
+    if depth.shape != shape:
+        raise InputError(None, f"depth is {depth.shape}, the image {shape}: they must be the same size")
+    if not (np.issubdtype(depth.dtype, np.integer) or np.issubdtype(depth.dtype, np.floating)):
+        raise InputError(None, f"depth must be numbers (mm), is {depth.dtype}")
+    depth = depth.astype(np.float32)
+    depth[~np.isfinite(depth)] = 0
+    if (depth < 0).any():
+        raise InputError(None, f"depth holds negative values (down to {depth.min():g}); depth is in mm, 0 = no reading")
+    if 0 < depth.max() < METRES_BELOW_MM:
+        raise InputError(None, f"depth's largest value is {depth.max():g}: depth must be in mm, not metres (multiply by 1000)")
+    return depth
+
+
+def _check_masks(masks: list[np.ndarray | None] | None, n_poses: int, shape: tuple[int, int]) -> list[np.ndarray | None] | None:
+    """One (H, W) mask (or None) per pose, as bool: a mask of another size would be laid over the
+    wrong pixels, and an empty one refines against nothing (the CLI skips such a detection)."""
+    if masks is None:
+        return None
+    if len(masks) != n_poses:
+        raise InputError(None, f"masks has {len(masks)} entries for {n_poses} poses: give one (or None) per pose")
+    out = []
+    for i, mask in enumerate(masks):
+        if mask is not None:
+            mask = np.asarray(mask)
+            if mask.shape != shape:
+                raise InputError(None, f"masks[{i}] is {mask.shape}, the image {shape}: they must be the same size")
+            mask = mask.astype(bool)
+            if not mask.any():
+                raise InputError(None, f"masks[{i}] is empty: give None to refine without a mask")
+        out.append(mask)
+    return out
+
+
+def _check_poses(poses: list[Pose]) -> None:
+    """Poses to refine as the CLI checks --init: finite, R a rotation, the object in front of the
+    camera; any other refines into a pose that is NaN or means nothing."""
+    for i, p in enumerate(poses):
+        problem = rotation_problem(p.R)
+        if problem is None and not np.isfinite(p.t).all():
+            problem = "t holds a non-finite number"
+        if problem is None and np.asarray(p.t, np.float64).reshape(3)[2] <= 0:
+            problem = "t's z must be positive (the object in front of the camera)"
+        if problem is not None:
+            raise InputError(None, f"poses[{i}] (obj_id {p.obj_id}): {problem}")
+
+
+def _check_detections(detections: list[Detection]) -> None:
+    """Detections made in code as the readers check a detections file's: a box of finite numbers
+    and positive size, a score of at most 1 (a pose's score is the detection's times its fit)."""
+    for i, d in enumerate(detections):
+        path, where = d.source
+        where = where or f"detections[{i}]"
+        check_box(path, d.bbox, where)
+        check_score(path, d.score, where)
 
 
 class Estimator:
@@ -57,7 +133,9 @@ class Estimator:
 
     def estimate(self, rgb: np.ndarray, K: np.ndarray, detections: list[Detection], depth: np.ndarray | None = None) -> list[Pose]:
         """A pose per detection (coarse hypotheses, refinement, the best kept); depth in mm, 0 = none."""
-        rgb, K = _check_image(rgb, K, depth)
+        rgb, K = _check_image(rgb, K)
+        depth = _check_depth(depth, rgb.shape[:2])
+        _check_detections(detections)
         usable = usable_detections(detections, rgb.shape[1], rgb.shape[0])  # clipped; unfit ones reported, skipped
         found = self.pipeline.estimate(rgb, K, usable, self.meshes, depth)
         return [Pose.from_matrix(p.detection.obj_id, p.pose, p.score) for p in found]
@@ -66,9 +144,12 @@ class Estimator:
                masks: list[np.ndarray | None] | None = None) -> list[Pose]:
         """The poses refined (each within its (H, W) mask where given); the score is the refiner's
         alignment score clipped to [0, 1], as `genflow refine` writes it."""
-        rgb, K = _check_image(rgb, K, depth)
+        rgb, K = _check_image(rgb, K)
+        depth = _check_depth(depth, rgb.shape[:2])
         if not poses:
             return []
+        _check_poses(poses)
+        masks = _check_masks(masks, len(poses), rgb.shape[:2])
         models = [self.meshes.get(p.obj_id) for p in poses]
         result = self.refiner.refine(rgb, K, models, np.stack([p.matrix for p in poses]), depth, masks=masks)
         return [Pose.from_matrix(p.obj_id, m, float(np.clip(s, 0, 1))) for p, m, s in zip(poses, result.poses, result.scores)]

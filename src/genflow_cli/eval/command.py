@@ -16,7 +16,7 @@ from ..errors import InputError
 from ..io.bop import BopDataset, read_targets
 from ..io.outputs import check_output_file
 from ..io.jsonfile import write_json
-from ..io.results import read_results
+from ..io.results import parse_results_filename, read_results
 from .evaluation import evaluate
 from .report import EvalReport, print_report
 
@@ -41,6 +41,21 @@ class _VsdProgress:
             self.bar.stop()
 
 
+def check_split_name(results_path: Path, dataset: BopDataset) -> None:
+    """InputError for a results file that BOP's name (METHOD_DATASET-SPLIT[-TYPE].csv) gives to
+    another split of this dataset: the toolkit would score it on that split, and its rows, of the
+    same scenes and images, would score here on the wrong ground truth. Other names are not BOP's
+    and say nothing of a split."""
+    try:
+        _, _, split, split_type = parse_results_filename(results_path)
+    except InputError:
+        return
+    named = split + (f"_{split_type}" if split_type else "")
+    if named != dataset.split_dir.name and (dataset.root / named).is_dir():
+        raise InputError(results_path, f"is named for split {named!r} of the dataset, not {dataset.split_dir.name!r}: "
+                                       f"give --split {named}, or rename the file")
+
+
 def run_eval(
     results_path: Path,
     dataset_root: Path,
@@ -57,6 +72,7 @@ def run_eval(
     out = out or terminal.stdout
     err = err or terminal.stderr
     dataset = BopDataset(dataset_root, split)
+    check_split_name(results_path, dataset)
     targets_file = Path(targets_path) if targets_path is not None else dataset.targets_path()
     targets = read_targets(targets_file)
     results = read_results(results_path)
@@ -69,7 +85,8 @@ def run_eval(
         check_output_file(json_path, {"an input file": inputs + scene_files})
     bar = _VsdProgress(err)
     try:
-        report = evaluate(results, dataset, targets, vsd=vsd, only_present=only_present, results_path=results_path, progress=bar)
+        report = evaluate(results, dataset, targets, vsd=vsd, only_present=only_present, results_path=results_path,
+                          targets_path=targets_file, progress=bar)
     finally:
         bar.close()
     report.meta.update({"results": str(results_path), "targets": str(targets_file)})

@@ -57,7 +57,7 @@ Selection = list[tuple[_Image, int, list[int], list[int]]]  # (image, obj_id, it
 
 def check_results(results: Sequence[PoseEstimate], dataset: BopDataset, obj_ids, path: Path | None) -> None:
     """InputError for rows the dataset cannot score: unknown objects, scenes or images, non-finite
-    poses, or rows of one image with different times."""
+    poses or ones behind the camera, a row repeated, or rows of one image with different times."""
     known = set(obj_ids)
     unknown = sorted({e.obj_id for e in results} - known)
     if unknown:
@@ -71,10 +71,36 @@ def check_results(results: Sequence[PoseEstimate], dataset: BopDataset, obj_ids,
         missing = sorted({e.im_id for e in results if e.scene_id == scene_id} - im_ids)
         if missing:
             raise InputError(path, f"rows for scene {scene_id} image {missing[0]}, which its scene_gt.json does not list")
+    first: dict[tuple, int] = {}
     for n, e in enumerate(results, start=1):
         if not (np.isfinite(e.R).all() and np.isfinite(e.t).all() and math.isfinite(e.score)):
             raise InputError(path, f"estimate {n} (scene {e.scene_id}, image {e.im_id}, obj {e.obj_id}) has a non-finite value")
+        if e.t[2] <= 0:  # its projection can still land on the object's, and MSPD would count it correct
+            raise InputError(path, f"estimate {n} (scene {e.scene_id}, image {e.im_id}, obj {e.obj_id}): t's z is {e.t[2]:g} mm: "
+                                   "the object must be in front of the camera (z > 0)")
+        key = (e.scene_id, e.im_id, e.obj_id, e.score, e.R.tobytes(), e.t.tobytes())
+        if key in first:  # a file appended to twice: BOP'24 would count every copy as a false positive
+            raise InputError(path, f"estimate {n} repeats estimate {first[key]} (scene {e.scene_id}, image {e.im_id}, "
+                                   f"obj {e.obj_id}, same score and pose)")
+        first[key] = n
     check_consistent_times(results, path)
+
+
+def check_targets(targets: Sequence[Target], path: Path | None) -> None:
+    """InputError (naming the targets file `path`) for targets that would score silently wrong: none
+    at all, an inst_count below 1 (no ground truth counts, AR 0), or a target listed twice (its
+    ground truth counted twice; the toolkit keys its targets by image and object)."""
+    if not targets:
+        raise InputError(path, "lists no targets")
+    seen: dict[tuple[int, int, int | None], int] = {}
+    for n, t in enumerate(targets):
+        if t.inst_count is not None and t.inst_count < 1:
+            raise InputError(path, f"target {n}: inst_count must be at least 1, got {t.inst_count}")
+        key = (t.scene_id, t.im_id, t.obj_id)
+        if key in seen:
+            raise InputError(path, f"target {n} repeats target {seen[key]} (scene {t.scene_id}, image {t.im_id}"
+                                   + (f", obj {t.obj_id})" if t.obj_id is not None else ")"))
+        seen[key] = n
 
 
 def _time_per_image(results: Sequence[PoseEstimate]) -> float:
@@ -229,6 +255,7 @@ def evaluate(
     vsd: bool = True,
     only_present: bool = False,
     results_path: str | Path | None = None,
+    targets_path: str | Path | None = None,
     progress: Progress | None = None,
 ) -> EvalReport:
     """Score pose estimates on a BOP dataset split as the BOP toolkit does.
@@ -239,17 +266,17 @@ def evaluate(
     does a dataset without depth, and the report then says AR is the mean of MSSD and MSPD. Where
     only some images have depth, VSD is scored on those, and the report says on how many.
     only_present: score only the target images the results have rows for (by default the others
-    count too, as misses, as BOP counts them). progress(done, total) is called while VSD runs. Bad input raises InputError naming `results_path`."""
+    count too, as misses, as BOP counts them). progress(done, total) is called while VSD runs. Bad input raises InputError naming `results_path`
+    (bad targets: `targets_path`, by default the dataset's targets file)."""
     results = list(results)
     path = Path(results_path) if results_path is not None else None
     infos = dataset.models_info(eval=True)
     obj_ids = sorted(infos)
     check_results(results, dataset, obj_ids, path)
     if targets is None:
-        targets = dataset.targets()
+        targets, targets_path = dataset.targets(), dataset.targets_path()
     targets = list(targets)
-    if not targets:
-        raise InputError(dataset.targets_path(), "lists no targets")
+    check_targets(targets, Path(targets_path) if targets_path is not None else None)
     if only_present:
         n_images = len({(t.scene_id, t.im_id) for t in targets})
         present = {(e.scene_id, e.im_id) for e in results}

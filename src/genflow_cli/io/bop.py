@@ -156,7 +156,7 @@ class ModelInfo(ArrayEq):
 # ----------------------------------------------------------------------------------------------
 
 
-def _check_intrinsics(path: Path, K: np.ndarray, depth_scale: float, where: str) -> None:
+def check_intrinsics(path: Path, K: np.ndarray, depth_scale: float, where: str) -> None:
     """A camera that runs with fx = 0 or a NaN writes NaN or 1e50 translations: refuse it instead."""
     K = np.asarray(K, np.float64).reshape(3, 3)
     if not np.isfinite(K).all():
@@ -169,7 +169,7 @@ def _check_intrinsics(path: Path, K: np.ndarray, depth_scale: float, where: str)
         raise InputError(path, f"{where}: depth_scale must be a positive number (depth value x depth_scale = mm), got {depth_scale:g}")
 
 
-def _check_in_pixels(path: Path, K: np.ndarray, width: int, height: int, where: str) -> None:
+def check_in_pixels(path: Path, K: np.ndarray, width: int, height: int, where: str) -> None:
     """A camera that runs with normalized intrinsics, a focal length in mm or one of 1e300 writes
     translations of 1e5 mm or overflows the renderer: K must be in pixels of the image it is for,
     its principal point inside the image and fx, fy within FOCAL_PER_SIDE of its larger side."""
@@ -199,8 +199,8 @@ def _parse_camera(path: Path, data: Any) -> CameraInfo:
     if width <= 0 or height <= 0:
         raise InputError(path, f"camera: width and height must be positive, got {width}x{height}")
     K = np.array([[vals["fx"], 0.0, vals["cx"]], [0.0, vals["fy"], vals["cy"]], [0.0, 0.0, 1.0]])
-    _check_intrinsics(path, K, depth_scale, "camera")
-    _check_in_pixels(path, K, width, height, "camera")
+    check_intrinsics(path, K, depth_scale, "camera")
+    check_in_pixels(path, K, width, height, "camera")
     return CameraInfo(K=K, depth_scale=depth_scale, width=width, height=height)
 
 
@@ -209,7 +209,7 @@ def _parse_scene_camera_entry(path: Path, entry: Any, where: str) -> CameraInfo:
         raise InputError(path, f"{where}: non-pinhole 'cam_model' cameras are not supported")
     K = numbers(path, required(path, entry, "cam_K", where), 9, "cam_K", where)
     depth_scale = number(path, entry.get("depth_scale", 1.0), "depth_scale", where)
-    _check_intrinsics(path, K, depth_scale, where)
+    check_intrinsics(path, K, depth_scale, where)
     R = t = None
     if "cam_R_w2c" in entry:
         R = numbers(path, entry["cam_R_w2c"], 9, "cam_R_w2c", where)
@@ -254,7 +254,7 @@ def check_image_size(image: Path, size: tuple[int, int], camera: CameraInfo, cam
     its K be in its pixels (a scene_camera.json's K meets a size only here, at its image's)."""
     if camera.width is not None and camera.height is not None and size != (camera.width, camera.height):
         raise InputError(image, f"image is {size[0]}x{size[1]} but the camera ({camera_path.name}) is {camera.width}x{camera.height}")
-    _check_in_pixels(camera_path, camera.K, *size, f"image {image.name}")
+    check_in_pixels(camera_path, camera.K, *size, f"image {image.name}")
 
 
 def _annotations(path: Path, parse: Callable[[Any, str], Annotation]) -> dict[int, list[Annotation]]:

@@ -252,7 +252,7 @@ class Detection:
 # ----------------------------------------------------------------------------------------------
 
 
-def _check_box(path: Path | None, values: Sequence[float], where: str) -> tuple[float, float, float, float]:
+def check_box(path: Path | None, values: Sequence[float], where: str) -> tuple[float, float, float, float]:
     x, y, w, h = (float(v) for v in values)
     if not all(math.isfinite(v) for v in (x, y, w, h)):
         raise InputError(path, f"{where}: box values must be finite numbers")
@@ -261,7 +261,7 @@ def _check_box(path: Path | None, values: Sequence[float], where: str) -> tuple[
     return (x, y, w, h)
 
 
-def _check_score(path: Path, score: float, where: str) -> None:
+def check_score(path: Path, score: float, where: str) -> None:
     """A detector's confidence is at most 1: a file with a score above (a percentage, a logit) is on
     another scale, and its poses would get scores outside the [0, 1] that the results file has."""
     if score > 1:
@@ -279,7 +279,7 @@ def _parse_bop_entry(path: Path, i: int, e: Any) -> Detection:
     scene_id, im_id, obj_id = (integer(path, required(path, e, key, where), key, where)
                                for key in ("scene_id", "image_id", "category_id"))
     score = number(path, required(path, e, "score", where), "score", where, finite=True)
-    _check_score(path, score, where)
+    check_score(path, score, where)
     time = number(path, e.get("time", -1.0), "time", where, finite=True)
     seg = e.get("segmentation")
     if seg is not None and not (isinstance(seg, dict) and not seg):
@@ -302,7 +302,7 @@ def _parse_bop_entry(path: Path, i: int, e: Any) -> Detection:
             raise InputError(path, f"{where}: {exc}") from None
     else:
         bbox = box(path, bbox, "bbox", where)
-    bbox = _check_box(path, bbox, where)
+    bbox = check_box(path, bbox, where)
     image = e.get("file_name", e.get("image"))  # a detector run on a user's images may name them
     if image is not None and not (isinstance(image, str) and image.strip()):
         raise InputError(path, f"{where}: 'file_name' must be the image's file name, got {image!r}")
@@ -368,7 +368,7 @@ def read_box_csv(path: str | Path, text: str | None = None) -> list[Detection]:
                 box.append(float(cells[col[key]]))
             except ValueError:
                 raise InputError(path, f"{where}: {key} {cells[col[key]]!r} is not a number") from None
-        bbox = _check_box(path, box, where)
+        bbox = check_box(path, box, where)
         score = 1.0
         if "score" in col and cells[col["score"]]:
             try:
@@ -377,7 +377,7 @@ def read_box_csv(path: str | Path, text: str | None = None) -> list[Detection]:
                 raise InputError(path, f"{where}: score {cells[col['score']]!r} is not a number") from None
             if not math.isfinite(score):
                 raise InputError(path, f"{where}: score must be finite")
-            _check_score(path, score, where)
+            check_score(path, score, where)
         out.append(Detection(None, None, obj_id, bbox, score, -1.0, _image_name(image), None, (path, where), len(out)))
     if not out:
         raise InputError(path, "file holds no detections")
