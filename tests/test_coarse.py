@@ -101,6 +101,26 @@ def test_scorer_ranks_the_true_pose_above_perturbed_ones(scene):
         assert np.argmax(scores) == 0
 
 
+def test_a_box_alone_is_ranked_by_how_a_silhouette_splits_the_colours_where_edges_tell_nothing():
+    """An object about as bright as what surrounds it (a reddish disc on a blue-grey ground) has
+    almost no grey-level outline: the edge cue cannot place it, the colour-region cue can."""
+    S = 128
+
+    def disc(centre=(64, 64), radius=30):
+        return cv2.circle(np.zeros((S, S), np.uint8), centre, radius, 1, -1) > 0
+
+    rng = np.random.default_rng(0)
+    ground, thing = rng.normal([100, 120, 140], 12, (S, S, 3)), rng.normal([160, 100, 90], 12, (S, S, 3))
+    rgb = np.clip(np.where(disc()[..., None], thing, ground), 0, 255).astype(np.uint8)
+    silhouettes = np.stack([disc(), disc((72, 60)), disc((64, 54)), disc(radius=36), disc(radius=24)])
+    renders = Renders(np.repeat(np.where(silhouettes[..., None], 128, 0), 3, -1).astype(np.uint8), silhouettes)
+    view = CoarseView(rgb, None, (34.0, 34.0, 61.0, 61.0))
+    without_region = {k: w for k, w in ClassicalScorer().boxed.items() if k != "region"}
+    assert np.argmax(ClassicalScorer(boxed=without_region).score(view, renders)) != 0
+    scores = ClassicalScorer().score(view, renders)
+    assert np.argmax(scores) == 0 and scores[0] > np.sort(scores)[-2] + 0.03
+
+
 def test_coarse_hypotheses_hold_a_close_one_among_the_top_n(scene):
     model, pose, rgb, _, mask = scene
     det = Detection.from_mask(mask, 1)

@@ -6,7 +6,9 @@ weights-free scorer, a weighted mean of some of the cues a detection offers:
   mask    IoU of the rendered silhouette with the detection's mask (when the detection has one);
   edges   agreement of rendered edges with observed edges of the same orientation (`features/alignment.py`);
   colour  agreement of the render's chroma with the photo's inside the silhouette: CAD colours are
-          rarely exact, but hue survives lighting better than brightness does.
+          rarely exact, but hue survives lighting better than brightness does;
+  region  how well the silhouette splits the colours around the detection's box (`features/region.py`):
+          a silhouette that follows the object's outline, whatever the clutter's edges.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import cv2
 import numpy as np
 
 from ..features.alignment import EdgeField
+from ..features.region import box_region, region_separation
 from ..stages import CoarseView, Renders
 
 CHROMA_SIGMA = 12.0  # Lab a*b* units: the spread of a CAD colour against its photo
@@ -41,7 +44,7 @@ def colour_agreement(observed_rgb: np.ndarray, renders: Renders) -> np.ndarray:
 
 
 MASKED = {"mask": 1.0, "edges": 0.1}
-BOXED = {"edges": 1.0, "colour": 0.5}
+BOXED = {"edges": 1.0, "colour": 0.5, "region": 1.0}
 
 
 @dataclass
@@ -50,7 +53,10 @@ class ClassicalScorer:
     Measured on lmo-dev with masked detections (benchmarks/coarse_benchmark.py): the mask ranks best;
     edges at a tenth of its weight break its ties (poses that share a silhouette) and put a close
     hypothesis among the top 10 more often; more edge weight, or colour, ranks worse (real clutter,
-    CAD colours)."""
+    CAD colours). A box alone has no outline to match: edges, colour, and the colour region at the
+    edges' weight, which ranks a close hypothesis first more often on lmo-dev and on held-out
+    synthetic objects than edges and colour alone (docs/benchmarks.md, section 6); at twice that
+    weight the held-out procedural objects lose."""
 
     masked: dict[str, float] = field(default_factory=lambda: dict(MASKED))
     boxed: dict[str, float] = field(default_factory=lambda: dict(BOXED))
@@ -66,6 +72,10 @@ class ClassicalScorer:
             out["edges"] = edges.scores(renders.rgb, renders.mask)
         if weights.get("colour"):
             out["colour"] = colour_agreement(view.rgb, renders)
+        if weights.get("region"):
+            S = view.rgb.shape[0]
+            region = np.ones((S, S), bool) if view.box is None else box_region(view.box, S)
+            out["region"] = region_separation(view.rgb, renders.mask, region)
         return out
 
     def score(self, view: CoarseView, renders: Renders) -> np.ndarray:

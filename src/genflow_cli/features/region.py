@@ -29,20 +29,27 @@ def colour_codes(rgb: np.ndarray) -> np.ndarray:
     return (q[..., 0] * BINS + q[..., 1]) * BINS + q[..., 2]
 
 
-def region_separation(rgb: np.ndarray, silhouettes: np.ndarray, region: np.ndarray) -> np.ndarray:
+def region_separation(rgb: np.ndarray, silhouettes: np.ndarray, region: np.ndarray, chunk: int = 128) -> np.ndarray:
     """(H,) the mean posterior of its own side over the `region` (S, S) pixels of the image `rgb`
-    (S, S, 3), for each silhouette (H, S, S); 0.5 where the region is empty."""
+    (S, S, 3), for each silhouette (H, S, S); 0.5 where the region is empty. The histograms of
+    `chunk` silhouettes at a time are counted in one bincount, so that a coarse stage's thousand
+    hypotheses cost a few hundred milliseconds."""
     codes = colour_codes(rgb)[region]
     out = np.full(len(silhouettes), 0.5)
     if codes.size == 0:
         return out
-    for i, silhouette in enumerate(silhouettes):
-        inside = silhouette[region]
-        h_in = np.bincount(codes[inside], minlength=BINS**3) + EPSILON
-        h_out = np.bincount(codes[~inside], minlength=BINS**3) + EPSILON
-        p_in, p_out = h_in / h_in.sum(), h_out / h_out.sum()
-        posterior = p_in / (p_in + p_out)
-        out[i] = (posterior[codes[inside]].sum() + (1 - posterior[codes[~inside]]).sum()) / codes.size
+    n, colours = codes.size, BINS**3
+    h_all = np.bincount(codes, minlength=colours).astype(np.float64)
+    for start in range(0, len(silhouettes), chunk):
+        inside = silhouettes[start : start + chunk][:, region]  # (C, N)
+        rows = np.arange(len(inside))[:, None] * colours
+        h_in = np.bincount((rows + codes[None]).ravel(), weights=inside.ravel(), minlength=len(inside) * colours)
+        h_in = h_in.reshape(len(inside), colours)
+        h_out = h_all[None] - h_in
+        p_in = (h_in + EPSILON) / (h_in + EPSILON).sum(1, keepdims=True)
+        p_out = (h_out + EPSILON) / (h_out + EPSILON).sum(1, keepdims=True)
+        posterior = (p_in / (p_in + p_out))[np.arange(len(inside))[:, None], codes[None]]  # (C, N)
+        out[start : start + chunk] = np.where(inside, posterior, 1 - posterior).mean(1)
     return out
 
 
