@@ -38,7 +38,7 @@ def region_separation(rgb: np.ndarray, silhouettes: np.ndarray, region: np.ndarr
     out = np.full(len(silhouettes), 0.5)
     if codes.size == 0:
         return out
-    n, colours = codes.size, BINS**3
+    colours = BINS**3
     h_all = np.bincount(codes, minlength=colours).astype(np.float64)
     for start in range(0, len(silhouettes), chunk):
         inside = silhouettes[start : start + chunk][:, region]  # (C, N)
