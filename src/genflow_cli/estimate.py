@@ -33,7 +33,7 @@ import numpy as np
 
 from .coarse.estimator import CoarseEstimator
 from .config import SelectionConfig
-from .features.region import box_region, region_separation
+from .features.region import box_separation
 from .io.meshes import MeshLibrary
 from .selection import best_in_groups, fit
 from .stages import Detection, DetectionPose, PoseRefiner
@@ -100,7 +100,7 @@ class PoseEstimator:
                 cues.append(np.clip(result.scores[mine], 0, 1))
                 weights.append(1.0)
             elif self.config.region_weight > 0:
-                cues.append(region_separation(view.rgb, renders.mask, box_region(view.box, view.rgb.shape[0])))
+                cues.append(box_separation(view.rgb, renders.mask, view.box))
                 weights.append(self.config.region_weight)
             fits[mine] = fit(cues, weights=weights)
         return best_in_groups(fits, owners, len(detections), keep)

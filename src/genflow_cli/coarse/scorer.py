@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from ..features.alignment import EdgeField
-from ..features.region import box_region, region_separation
+from ..features.region import box_separation
 from ..stages import CoarseView, Renders
 
 CHROMA_SIGMA = 12.0  # Lab a*b* units: the spread of a CAD colour against its photo
@@ -73,9 +73,7 @@ class ClassicalScorer:
         if weights.get("colour"):
             out["colour"] = colour_agreement(view.rgb, renders)
         if weights.get("region"):
-            S = view.rgb.shape[0]
-            region = np.ones((S, S), bool) if view.box is None else box_region(view.box, S)
-            out["region"] = region_separation(view.rgb, renders.mask, region)
+            out["region"] = box_separation(view.rgb, renders.mask, view.box)
         return out
 
     def score(self, view: CoarseView, renders: Renders) -> np.ndarray:

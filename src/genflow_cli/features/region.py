@@ -57,3 +57,12 @@ def box_region(box_xywh, size: int, growth: float = REGION_GROWTH) -> np.ndarray
     """(size, size) bool: a box (x, y, w, h) of a size x size crop, grown by `growth` about its centre."""
     x, y, w, h = (float(v) for v in box_xywh)
     return box_mask((x + w * (1 - growth) / 2, y + h * (1 - growth) / 2, w * growth, h * growth), (size, size))
+
+
+def box_separation(rgb: np.ndarray, silhouettes: np.ndarray, box_xywh) -> np.ndarray:
+    """`region_separation` over a detection's box (x, y, w, h) in the (S, S) crop `rgb`, grown by
+    REGION_GROWTH (the whole crop where there is no box): the cue as the coarse scorer and the pick
+    take it."""
+    S = rgb.shape[0]
+    region = np.ones((S, S), bool) if box_xywh is None else box_region(box_xywh, S)
+    return region_separation(rgb, silhouettes, region)
