@@ -1,12 +1,15 @@
 """What --help, -v and -q look like to a user: flags without value hints, -v and -q after the
-subcommand, a quiet run silent, a run's time by stage at its end."""
+subcommand, a quiet run silent, a run's time by stage at its end, a --format that contradicts the
+--out file's name refused."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from cli_helpers import assert_one_line_error, genflow_here, small_world
@@ -65,3 +68,23 @@ def test_a_run_ends_with_its_time_by_stage_and_verbose_adds_each_image(tmp_path)
     for row in ("refine.render", "refine.flow", "refine.pnp", "refine.depth", "refine.score", "other", "total", "100%"):
         assert row in table, table
     assert "scene 2 image 3 (000003.png): 1 objects, 1 poses" in done.stderr  # -v: the image's line
+
+
+@pytest.mark.parametrize("name, fmt, named", [("x.json", "csv", "JSON"), ("x.csv", "json", "CSV"), ("X.JSON", "csv", "JSON")])
+def test_a_format_that_contradicts_the_out_name_is_refused_before_any_work(tmp_path, name, fmt, named):
+    """`--format csv --out x.json` wrote CSV text into the .json file (and JSON into a .csv). The
+    inputs here do not exist: the line comes before any of them is read."""
+    out, nowhere = tmp_path / name, tmp_path / "nowhere"
+    runs = (("estimate", nowhere, "--meshes", nowhere, "--camera", nowhere, "--detections", nowhere),
+            ("refine", nowhere, "--meshes", nowhere, "--camera", nowhere, "--init", nowhere))
+    for run in runs:
+        assert_one_line_error(genflow_here(*run, "--out", out, "--format", fmt),
+                              f"--out {out} is named for {named} but --format {fmt} was given")
+    assert not out.exists()
+
+
+def test_an_out_named_neither_csv_nor_json_takes_either_format(tmp_path):
+    w = small_world(tmp_path / "world")
+    done = genflow_here(*refine_args(w, tmp_path / "r.txt"), "--format", "json")
+    assert done.returncode == 0, done.stderr
+    assert json.loads((tmp_path / "r.txt").read_text())[0]["obj_id"] == 1

@@ -1,9 +1,11 @@
-"""Detections: BOP'22/CNOS JSON with RLE masks (both encodings), the plain box CSV, errors."""
+"""Detections: BOP'22/CNOS JSON with RLE masks (both encodings), the plain box CSV, errors, exact
+repeats dropped, unfit detections reported."""
 
 from __future__ import annotations
 
 import gzip
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +21,7 @@ from genflow_cli.io.detections import (
     mask_to_rle,
     match_images,
     rle_to_mask,
+    usable_detections,
     write_detections,
 )
 
@@ -144,7 +147,7 @@ def test_a_mask_of_another_size_than_the_image_is_an_input_error(tmp_path):
 
 def test_bbox_from_mask_when_missing(tmp_path):
     path = tmp_path / "d.json"
-    path.write_text(json.dumps([entry(bbox=[]), {k: v for k, v in entry().items() if k not in ("bbox", "time")}]))
+    path.write_text(json.dumps([entry(bbox=[]), {k: v for k, v in entry(score=0.8).items() if k not in ("bbox", "time")}]))
     a, b = load_detections(path)
     assert a.bbox == b.bbox == (0.0, 0.0, 3.0, 4.0)  # extent of MASK_4x3
     assert b.time == -1.0
@@ -267,3 +270,45 @@ def test_bad_box_csv(tmp_path, content, what):
     with pytest.raises(InputError) as exc:
         load_detections(path)
     assert exc.value.path == path and what in exc.value.message
+
+
+# ---------------------------------------------------------------------------------------------
+# Repeats, unfit detections
+# ---------------------------------------------------------------------------------------------
+
+
+def test_exact_repeats_in_a_json_file_are_dropped_with_one_line(tmp_path, caplog):
+    """A detector's or merging script's repeated detection became a second, identical pose, a row
+    that `genflow eval` refuses; any difference (image, object, box, score, mask) keeps both."""
+    path = tmp_path / "merged.json"
+    different = [entry(image_id=4), entry(category_id=5), entry(bbox=[1, 0, 2, 3]), entry(score=0.8), entry(segmentation={}),
+                 entry(segmentation=coco_string(MASK_4x3)), entry(file_name="000003.png")]
+    path.write_text(json.dumps([entry(), *different, entry(), entry(time=0.7), different[3]]))
+    with caplog.at_level(logging.WARNING, logger="genflow"):
+        dets = load_detections(path)
+    assert [d.index for d in dets] == list(range(8))  # the first of each kept, with its place in the file
+    (line,) = caplog.messages
+    assert line == f"{path}: 3 identical repeated detections dropped (detection 8 repeats detection 0, ...)"
+
+
+def test_exact_repeats_in_a_box_csv_are_dropped_with_one_line(tmp_path, caplog):
+    path = tmp_path / "boxes.csv"
+    path.write_text("image,obj_id,x,y,w,h,score\na.png,1,0,0,5,5,0.9\na.png,1,0,0,5,5,0.8\nb.png,1,0,0,5,5,0.9\n\n"
+                    "a.png,1,0,0,5,5,0.9\n")
+    with caplog.at_level(logging.WARNING, logger="genflow"):
+        dets = load_detections(path)
+    assert [(d.image, d.score, d.index) for d in dets] == [("a.png", 0.9, 0), ("a.png", 0.8, 1), ("b.png", 0.9, 2)]
+    assert caplog.messages == [f"{path}: 1 identical repeated detection dropped (line 6 repeats line 2)"]
+
+
+def test_an_unfit_detection_is_named_by_its_file_place_or_its_index_in_code(tmp_path, caplog):
+    """Detections made in code (source (None, "")) were reported as "None: detection (obj_id 5)"."""
+    in_code = [Detection(None, None, 1, (0, 0, 5, 5)), Detection(None, None, 5, (0, 0, 5, 5), score=0.0)]
+    path = tmp_path / "boxes.csv"
+    path.write_text("image,obj_id,x,y,w,h\na.png,1,0,0,5,5\na.png,2,100,0,5,5\n")
+    with caplog.at_level(logging.WARNING, logger="genflow"):
+        assert usable_detections(in_code, 64, 48) == in_code[:1]
+        assert [d.obj_id for d in usable_detections(load_detections(path), 64, 48)] == [1]
+    code_line, file_line = caplog.messages
+    assert code_line.startswith("detections[1] (obj_id 5): skipped: its score is 0")
+    assert file_line.startswith(f"{path}: line 3 (obj_id 2): skipped: its box")

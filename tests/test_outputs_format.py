@@ -1,7 +1,8 @@
 """`--format json` (issue 25): records that hold exactly the CSV's poses, a quaternion that is the
 matrix's rotation, the detection each pose came from, a file written whole like the CSV, and a
 `bop-csv` rerun onto a finished JSON file refused in one line, an --out named .json written as JSON
-without --format; the CSV stays byte for byte as it was."""
+without --format; the CSV stays byte for byte as it was; a repeated detection gives one row, which
+`genflow eval` accepts."""
 
 from __future__ import annotations
 
@@ -123,3 +124,22 @@ def test_an_out_named_json_is_written_as_json_without_format(tmp_path, monkeypat
     assert done.returncode == 0, done.stderr
     records = json.loads((tmp_path / "o.json").read_text())
     assert records and all(r["file_name"] == "000003.png" for r in records)
+
+
+def test_a_repeated_detection_gives_one_row_that_eval_accepts(tmp_path, monkeypatch):
+    """A detections file holding one detection twice (as detectors and merging scripts write them)
+    gave two identical rows, and `genflow eval` refused the file; a detection that differs (in its
+    score here) keeps its own row, as BOP'24 keeps every detection's estimate."""
+    monkeypatch.setattr("genflow_cli.build.build_pose_estimator", lambda *args, **kwargs: GroundTruth())
+    w = small_world(tmp_path / "world")
+    entries = json.loads((w["bop"] / "detections.json").read_text())
+    detections = tmp_path / "merged.json"
+    detections.write_text(json.dumps(entries + [entries[0], dict(entries[0], score=entries[0]["score"] / 2)]))
+    done = genflow_here("bop-csv", w["bop"], "--detections", detections, "--out-dir", tmp_path / "sub", "--bop24",
+                        "--targets", w["bop"] / "test_targets_bop19.json", "--workers", "1")
+    assert done.returncode == 0, done.stderr
+    assert "merged.json: 1 identical repeated detection dropped" in done.stderr
+    out = tmp_path / "sub" / "genflow_bop-test.csv"
+    assert sorted(r.im_id for r in read_results(out)) == [3, 3, 4, 5]
+    scored = genflow_here("eval", out, "--dataset", w["bop"], "--no-vsd")
+    assert scored.returncode == 0, scored.stderr

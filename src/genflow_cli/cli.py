@@ -26,7 +26,7 @@ from .device import DEVICE_HELP, resolve_device
 from .errors import InputError, Interrupted
 from .io.bop import BopDataset
 from .io.meshes import DEFAULT_UNITS, MeshLibrary
-from .io.poses_json import FORMAT, FORMAT_HELP, check_format
+from .io.poses_json import FORMAT, FORMAT_HELP, FORMATS, check_format
 from .pipeline import prepare_jobs
 from .terminal import note, set_quiet, stderr
 from .track import ITERATIONS as TRACK_ITERATIONS, LOST_CERTAINTY
@@ -105,17 +105,23 @@ CoarseCheckpointOpt = typer.Option(None, "--coarse-checkpoint", help="Coarse-mod
 CoarseSearchOpt = typer.Option(SearchConfig.rounds, "--coarse-search", help=f"Rounds of local search around the best distinct coarse hypotheses, {SearchConfig.samples} renders each (0: none; the hypotheses are the templates' best, or with --no-templates the paper's 2M = 208).")
 TemplatesOpt = flag(TemplateConfig.views > 0, "--templates/--no-templates", help="Rank a masked detection's rotations against templates of the object (rendered once and cached) before rendering any; --no-templates: the paper's 2M.")
 DeviceOpt = typer.Option(DEFAULT_DEVICE, "--device", help=DEVICE_HELP)
-FormatOpt = typer.Option(None, "--format", help=FORMAT_HELP + " Default: json for an --out ending in .json, else csv.")
+FormatOpt = typer.Option(None, "--format", help=FORMAT_HELP + " Default: json for an --out ending in .json, else csv; "
+                         "one that contradicts an --out ending in .csv or .json is refused.")
+FORMATS_BY_SUFFIX = {f".{fmt}": fmt for fmt in FORMATS}  # the format an --out's name says
 WorkersOpt = typer.Option(None, "--workers", help="Processes on this machine, one thread each, that take the images in turn (default: on a CPU one per core, as many as the memory holds; 1 on a GPU).")
 RefineInMaskOpt = flag(SelectionConfig.refine_in_mask, "--refine-in-mask/--refine-whole-crop", help="Where a detection has a mask, the refiner sees the image blanked outside it (default) or the whole crop.")
 
 
 def _output_format(fmt: Optional[str], out: Path) -> str:
-    """--format, checked; without it, json for an --out named .json, so that such a file never
-    holds CSV text (else csv, BOP's)."""
+    """--format, checked; without it, the one --out is named for, so that a .json file never holds
+    CSV text (else csv, BOP's). A --format that contradicts --out's name (.csv or .json) is refused
+    before any work, since the file would hold the other format's text; another suffix takes either."""
+    named = FORMATS_BY_SUFFIX.get(out.suffix.lower())
     if fmt is None:
-        return "json" if out.suffix.lower() == ".json" else FORMAT
+        return named or FORMAT
     check_format(fmt)
+    if named is not None and named != fmt:
+        raise InputError(None, f"--out {out} is named for {named.upper()} but --format {fmt} was given")
     return fmt
 
 

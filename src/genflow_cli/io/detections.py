@@ -29,6 +29,11 @@ Two formats are read; `load_detections(path)` picks one by suffix (``.json``/``.
    ``score`` optional, in (0, 1] (the column may be left out or a cell left empty: 1.0). Columns may
    come in any order; blank lines are ignored. These detections have no scene_id/im_id and no mask.
 
+Both readers drop exact repeats, detections identical in image, obj_id, box, score and mask (as
+detectors and merging scripts write them), with one warning line for the file: each would become
+the same pose, and a results file with a row repeated is refused by `genflow eval` (BOP'24 would
+count every copy as a false positive). Detections that differ in any of these are all kept.
+
 `write_detections` writes the BOP JSON format (e.g. detections made from ground truth), and
 `mask_to_rle` encodes a mask as BOP does (uncompressed, column-major, starting with the zero run).
 """
@@ -323,7 +328,7 @@ def read_bop_detections(path: str | Path, text: str | None = None) -> list[Detec
         raise InputError(path, f"expected a JSON list of detections, got {type(data).__name__}")
     if not data:
         raise InputError(path, "file holds no detections")
-    return [_parse_bop_entry(path, i, e) for i, e in enumerate(data)]
+    return _without_repeats(path, [_parse_bop_entry(path, i, e) for i, e in enumerate(data)])
 
 
 def read_box_csv(path: str | Path, text: str | None = None) -> list[Detection]:
@@ -381,7 +386,34 @@ def read_box_csv(path: str | Path, text: str | None = None) -> list[Detection]:
         out.append(Detection(None, None, obj_id, bbox, score, -1.0, _image_name(image), None, (path, where), len(out)))
     if not out:
         raise InputError(path, "file holds no detections")
-    return out
+    return _without_repeats(path, out)
+
+
+def _sameness(d: Detection) -> tuple:
+    """What two detections share when they are repeats of one: the image (its ids and its name),
+    obj_id, box, score and mask as written (as JSON text: comparable whatever its counts hold).
+    Not the time: BOP gives it for the whole image, and no pose depends on it."""
+    rle = None if d.rle is None else json.dumps(d.rle, sort_keys=True)
+    return (d.scene_id, d.im_id, d.image, d.obj_id, d.bbox, d.score, rle)
+
+
+def _without_repeats(path: Path, detections: list[Detection]) -> list[Detection]:
+    """The detections of a file with its exact repeats left out, the first of each kept (with its
+    place in the file, which its pose carries), and one warning line if there were any: each repeat
+    would be the same pose again, a row that `genflow eval` refuses."""
+    first: dict[tuple, Detection] = {}
+    repeats: list[tuple[Detection, Detection]] = []
+    for d in detections:
+        key = _sameness(d)
+        if key in first:
+            repeats.append((d, first[key]))
+        else:
+            first[key] = d
+    if repeats:
+        (again, original), n = repeats[0], len(repeats)
+        log.warning("%s: %d identical repeated detection%s dropped (%s repeats %s%s)", path, n, "" if n == 1 else "s",
+                    again.source[1], original.source[1], "" if n == 1 else ", ...")
+    return list(first.values())
 
 
 def load_detections(path: str | Path) -> list[Detection]:
@@ -468,8 +500,7 @@ def usable_detections(detections: Iterable[Detection], width: int, height: int) 
     reported ("skipped: ...") and left out. A mask of another size than the image is an InputError
     (the file is for other images). Masks are decoded here once, so that this is known before a run."""
     kept = []
-    for d in detections:
-        path, where = d.source
+    for k, d in enumerate(detections):
         x, y, w, h = d.bbox
         x0, y0, x1, y1 = max(x, 0.0), max(y, 0.0), min(x + w, float(width)), min(y + h, float(height))
         mask = d.mask((height, width))
@@ -482,8 +513,16 @@ def usable_detections(detections: Iterable[Detection], width: int, height: int) 
         else:
             kept.append(replace(d, bbox=(x0, y0, x1 - x0, y1 - y0)))
             continue
-        log.warning("%s: %s (obj_id %d): skipped: %s", path, where or "detection", d.obj_id, why)
+        log.warning("%s (obj_id %d): skipped: %s", _place(d, k), d.obj_id, why)
     return kept
+
+
+def _place(d: Detection, k: int) -> str:
+    """Where a reported detection is: its file and entry or line, or for one made in code (no
+    file) its index `k` in the list given, as the Python API's own checks name it."""
+    path, where = d.source
+    where = where or f"detections[{k}]"
+    return where if path is None else f"{path}: {where}"
 
 
 def detection_to_json(d: Detection) -> dict:
