@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import trimesh
 from typer.testing import CliRunner
 
 import genflow_cli as genflow
@@ -150,6 +151,32 @@ def test_detections_made_in_code_are_checked_as_a_file_is(cheap, bbox, score, ma
     est, rgb, cam, _ = cheap
     with pytest.raises(InputError, match=match):
         est.estimate(rgb, cam.K, [genflow.api.Detection(None, None, 1, bbox, score)])
+
+
+def test_meshes_in_memory_give_the_poses_of_their_folder(cheap):
+    """A Python user's meshes in memory (a mapping of meshes and files, or one mesh: obj_id 1) are
+    prepared as a folder's files are, in the units given, and give the same poses."""
+    est, rgb, cam, _ = cheap
+    ape = trimesh.load(EX / "models" / "obj_000001.ply", process=False)  # as genflow reads files
+    dets = genflow.load_detections(EX / "detections.json")[:1]
+    assert dets[0].obj_id == 1
+    mapping = genflow.Estimator(meshes={1: ape, 5: str(EX / "models" / "obj_000005.ply")}, config=est.config)
+    assert mapping.meshes.obj_ids == [1, 5]
+    [a], [b] = est.estimate(rgb, cam.K, dets), mapping.estimate(rgb, cam.K, dets)
+    assert np.allclose(a.matrix, b.matrix, atol=1e-6) and a.score == pytest.approx(b.score)
+    one = genflow.Estimator(meshes=ape.copy().apply_scale(0.1), mesh_units="cm", config=est.config)
+    assert one.meshes.obj_ids == [1]
+    assert one.meshes.get(1).diameter == pytest.approx(est.meshes.get(1).diameter, rel=1e-6)
+
+
+@pytest.mark.parametrize("meshes, match", [
+    (42, r"^meshes must be a mesh folder or file, a mapping \{obj_id: trimesh.Trimesh or mesh file\}, .* not int$"),
+    ([EX / "models"], "^meshes must be a mesh folder or file, .* not list$"),
+    ({1: np.zeros((3, 3))}, r"meshes\[1\] must be a trimesh.Trimesh or a mesh file's path"),
+])
+def test_meshes_of_another_kind_are_refused_saying_what_is_taken(meshes, match):
+    with pytest.raises(TypeError, match=match):
+        genflow.Estimator(meshes=meshes, device="cpu", **FAST)
 
 
 def test_a_whole_configuration_is_the_same_as_its_options():

@@ -12,6 +12,7 @@ import pytest
 import trimesh
 from PIL import Image
 
+from cli_helpers import assert_one_line_error, genflow_here
 from genflow_cli.errors import InputError
 from genflow_cli.io.meshes import MeshLibrary, load_mesh
 
@@ -169,6 +170,8 @@ def test_mapping_file_names_objects(tmp_path):
 def test_errors_name_the_file(tmp_path):
     with pytest.raises(InputError, match="mesh folder not found"):
         MeshLibrary(tmp_path / "nope")
+    with pytest.raises(InputError, match="mesh file not found"):  # a name with a mesh's suffix: a file was meant
+        MeshLibrary(tmp_path / "obj_000002.ply")
     with pytest.raises(InputError, match="no meshes found"):
         MeshLibrary(tmp_path)
     shutil.copy(EXAMPLE_MODELS / "obj_000001.ply", tmp_path / "obj_000001.ply")
@@ -229,3 +232,62 @@ def test_a_mesh_without_extent_is_refused(tmp_path):
     assert err.value.path == point
     with pytest.raises(InputError, match="mesh diameter is 0 mm"):
         load_mesh(point)  # from the mesh cache too
+
+
+def test_a_single_mesh_file_is_the_one_object_its_bop_name_numbers(tmp_path):
+    """`--meshes models/obj_000010.ply`: a library of obj_id 10 alone, with the symmetries that the
+    models_info.json beside it gives (as its folder would)."""
+    lib = MeshLibrary(EXAMPLE_MODELS / "obj_000010.ply")
+    assert lib.obj_ids == [10] and 10 in lib and 1 not in lib
+    folder = MeshLibrary(EXAMPLE_MODELS).get(10)
+    np.testing.assert_array_equal(lib.get(10).vertices, folder.vertices)
+    np.testing.assert_array_equal(lib.get(10).symmetries_discrete, folder.symmetries_discrete)
+    assert len(folder.symmetries_discrete) == 1  # eggbox: a half turn about z
+    with pytest.raises(InputError, match=r"obj_000010.ply: obj_id 1 has no mesh \(have \[10\]\)"):
+        lib.get(1)
+    ape = tmp_path / "ape.ply"
+    shutil.copy(EXAMPLE_MODELS / "obj_000001.ply", ape)
+    with pytest.raises(InputError, match=r"must be named obj_NNNNNN\{\.ply,.*obj_000005.ply is 5\): rename it, or give its folder") as err:
+        MeshLibrary(ape)
+    assert err.value.path == ape
+
+
+def test_the_cli_takes_a_single_mesh_file_and_refuses_one_without_an_obj_id_in_one_line(tmp_path):
+    args = ["--camera", EXAMPLE_MODELS.parent / "camera.json", "--obj-id", 5, "--pose", "1 0 0 0 1 0 0 0 1 0 0 500"]
+    result = genflow_here("render", "--meshes", EXAMPLE_MODELS / "obj_000005.ply", *args, "--out", tmp_path / "alone.png")
+    assert result.returncode == 0, result.stderr
+    assert np.asarray(Image.open(tmp_path / "alone.png")).any()
+    shutil.copy(EXAMPLE_MODELS / "obj_000005.ply", tmp_path / "can.ply")
+    result = genflow_here("render", "--meshes", tmp_path / "can.ply", *args, "--out", tmp_path / "can.png")
+    assert_one_line_error(result, "can.ply", "obj_NNNNNN", "give its folder")
+
+
+@pytest.mark.parametrize("units", ["mm", "cm"])
+def test_a_mesh_in_memory_is_prepared_as_its_file_is(units):
+    """The Python API's meshes in memory: the same units, diameter, colours, normals and surface
+    sample as the file they were read from, so they give the same poses."""
+    from_file = MeshLibrary(EXAMPLE_MODELS, units).get(1)
+    in_memory = MeshLibrary({1: trimesh.load(EXAMPLE_MODELS / "obj_000001.ply", process=False)}, units).get(1)
+    for name in ("vertices", "faces", "normals", "colors", "points"):
+        np.testing.assert_array_equal(getattr(in_memory, name), getattr(from_file, name))
+    assert in_memory.diameter == from_file.diameter and in_memory.obj_id == 1 and in_memory.path is None
+
+
+def test_meshes_in_memory_keep_textures_and_are_checked_as_files_are():
+    box = textured_box()
+    lib = MeshLibrary({3: box, 4: trimesh.Scene(box), 1: EXAMPLE_MODELS / "obj_000001.ply"})
+    assert lib.obj_ids == [1, 3, 4] and lib.paths == {1: EXAMPLE_MODELS / "obj_000001.ply"}
+    for obj_id in (3, 4):  # a trimesh.Scene is what trimesh.load gives for a GLB
+        model = lib.get(obj_id)
+        assert model.is_textured and {tuple(c) for c in model.texture.reshape(-1, 3)} == {(255, 0, 0), (0, 0, 255)}
+        assert model.diameter == pytest.approx(100 * np.sqrt(3), rel=1e-4)
+    assert lib.get(1).diameter == MeshLibrary(EXAMPLE_MODELS).get(1).diameter
+    flat = trimesh.Trimesh(vertices=[(0, 0, 0), (np.nan, 0, 0), (0, 1, 0)], faces=[(0, 1, 2)], process=False)
+    with pytest.raises(InputError, match=r"^meshes\[2\]: mesh has non-finite vertex coordinates$"):
+        MeshLibrary({2: flat}).get(2)
+    with pytest.raises(TypeError, match=r"meshes\[2\] must be a trimesh.Trimesh or a mesh file's path, not ndarray"):
+        MeshLibrary({2: np.zeros((3, 3))})
+    with pytest.raises(TypeError, match="keys must be obj_ids"):
+        MeshLibrary({"2": box})
+    with pytest.raises(InputError, match="meshes is empty"):
+        MeshLibrary({})

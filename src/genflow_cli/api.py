@@ -14,9 +14,12 @@ built as the CLI builds them (build.py), so the two give the same poses for the 
 
 from __future__ import annotations
 
+import os
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 from .build import build_pose_estimator, with_starts
 from .config import DEFAULT_DEVICE, PipelineConfig
@@ -24,7 +27,7 @@ from .errors import InputError
 from .io.bop import check_in_pixels, check_intrinsics, read_camera
 from .io.detections import Detection, check_box, check_score, load_detections, usable_detections
 from .io.images import read_rgb as read_image
-from .io.meshes import DEFAULT_UNITS, MeshLibrary
+from .io.meshes import DEFAULT_UNITS, MESH_OBJECTS, MeshLibrary
 from .io.validate import rotation_problem
 from .stages import Pose
 
@@ -117,16 +120,33 @@ def _check_detections(detections: list[Detection]) -> None:
         check_score(path, d.score, where)
 
 
+def _mesh_library(meshes, units: str) -> MeshLibrary:
+    """`Estimator`'s meshes as a MeshLibrary, which prepares meshes in memory as it does files. A
+    single mesh is obj_id 1 (an object needs an id to be detected by; BOP's ids start at 1)."""
+    if isinstance(meshes, MeshLibrary):
+        return meshes
+    if isinstance(meshes, MESH_OBJECTS):
+        meshes = {1: meshes}
+    if not isinstance(meshes, (str, os.PathLike, Mapping)):
+        raise TypeError("meshes must be a mesh folder or file, a mapping {obj_id: trimesh.Trimesh or mesh file}, "
+                        f"a trimesh.Trimesh (obj_id 1) or a MeshLibrary, not {type(meshes).__name__}")
+    return MeshLibrary(meshes, units)
+
+
 class Estimator:
-    """Pose estimation and refinement for one set of meshes. Keyword options are the CLI's, with its
-    defaults: `backend`, `checkpoint`, `hypotheses`, `iterations`, `scorer`, `coarse_checkpoint`,
+    """Pose estimation and refinement for one set of meshes, given as a folder (BOP names or
+    objects.json), a single mesh file (obj_000005.ply is obj_id 5), a mapping {obj_id:
+    trimesh.Trimesh (or Scene) or mesh file}, a single trimesh.Trimesh (obj_id 1) or a MeshLibrary;
+    files and meshes in memory alike in `mesh_units`. A mapping's meshes have no symmetries (a
+    folder's models_info.json gives them; only evaluation uses them). Keyword options are the CLI's,
+    with its defaults: `backend`, `checkpoint`, `hypotheses`, `iterations`, `scorer`, `coarse_checkpoint`,
     `coarse_search`, `templates`, `refine_in_mask` (estimate) and `starts` (refine); or a whole `config`."""
 
-    def __init__(self, meshes: str | Path | MeshLibrary, device: str = DEFAULT_DEVICE, *, mesh_units: str = DEFAULT_UNITS,
-                 config: PipelineConfig | None = None, **options):
+    def __init__(self, meshes: str | Path | Mapping | trimesh.Trimesh | MeshLibrary, device: str = DEFAULT_DEVICE, *,
+                 mesh_units: str = DEFAULT_UNITS, config: PipelineConfig | None = None, **options):
         if config is not None and (options or device != DEFAULT_DEVICE):
             raise TypeError("give a config or options (device included), not both")
-        self.meshes = meshes if isinstance(meshes, MeshLibrary) else MeshLibrary(meshes, mesh_units)
+        self.meshes = _mesh_library(meshes, mesh_units)
         self.config = config if config is not None else PipelineConfig.from_options(device=device, **options)
         self.pipeline = build_pose_estimator(self.config)
         self.refiner = with_starts(self.pipeline.refiner, self.config.refine.starts)  # the pipeline's network, not a second copy

@@ -2,8 +2,9 @@
 
 Inside genflow every length is in millimetres, as in BOP. A mesh folder maps obj_ids to files either
 by BOP names (`obj_000005.ply`) or by a mapping file `objects.json` in the folder
-(`{"5": "drill.obj", "7": "sub/mug.glb"}`), which wins where both exist. Meshes load lazily, once:
-a run over one object never pays for (or fails on) the others.
+(`{"5": "drill.obj", "7": "sub/mug.glb"}`), which wins where both exist; a single mesh file is one
+object, by its BOP name; the Python API may also give meshes in memory, which are prepared as a
+file's are. Meshes load lazily, once: a run over one object never pays for (or fails on) the others.
 """
 
 from __future__ import annotations
@@ -11,11 +12,14 @@ from __future__ import annotations
 import hashlib
 import io
 import logging
+import numbers
+import os
 import re
 import weakref
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Generic, TypeVar
+from typing import Any, Callable, Generic, TypeVar
 
 import numpy as np
 import trimesh
@@ -33,6 +37,8 @@ UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 DEFAULT_UNITS = "mm"  # BOP's
 MAPPING_FILE = "objects.json"
 BOP_NAME = re.compile(r"^obj_(\d+)$")
+BOP_FILES = f"obj_NNNNNN{{{','.join(MESH_SUFFIXES)}}}"  # how messages spell a BOP-named mesh file
+MESH_OBJECTS = (trimesh.Trimesh, trimesh.Scene)  # what a mesh given in memory may be (trimesh.load gives either)
 N_SURFACE_POINTS = 2048
 PLAUSIBLE_DIAMETER_MM = (5.0, 5000.0)
 DIAMETER_EXACT = 5000  # hull vertices whose pairs are all measured (12.5M distances, 100 MB)
@@ -50,7 +56,7 @@ class ObjectModel:
     """One object as the renderer and the geometry need it, in millimetres."""
 
     obj_id: int
-    path: Path
+    path: Path | None  # the mesh file; None for a mesh given in memory
     vertices: np.ndarray  # (V, 3) float32, mm, model frame
     faces: np.ndarray  # (F, 3) int32
     normals: np.ndarray  # (V, 3) float32, unit vertex normals
@@ -90,15 +96,15 @@ class PerModel(Generic[T]):
         return value
 
 
-def _flatten(loaded: trimesh.Scene | trimesh.Trimesh, path: Path) -> trimesh.Trimesh:
+def _flatten(loaded: trimesh.Scene | trimesh.Trimesh, where: Path | str) -> trimesh.Trimesh:
     """One Trimesh from whatever trimesh.load returned (a GLB is a scene of several nodes)."""
     if isinstance(loaded, trimesh.Scene):
         meshes = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
         if not meshes:
-            raise InputError(path, "mesh file holds no triangles")
+            raise InputError(where, "mesh holds no triangles")
         loaded = meshes[0] if len(meshes) == 1 else trimesh.util.concatenate(meshes)
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
-        raise InputError(path, "mesh file holds no triangles")
+        raise InputError(where, "mesh holds no triangles")
     return loaded
 
 
@@ -191,6 +197,11 @@ def diameter_of(vertices: np.ndarray) -> float:
     return float(pdist(pts).max()) if len(pts) > 1 else 0.0
 
 
+def _check_units(units: str) -> None:
+    if units not in UNIT_TO_MM:
+        raise InputError(None, f"unknown mesh unit {units!r}: use one of {', '.join(UNIT_TO_MM)}")
+
+
 def load_mesh(path: str | Path, obj_id: int = 0, units: str = DEFAULT_UNITS,
               symmetries: tuple[np.ndarray, list[dict]] | None = None) -> ObjectModel:
     """Load one mesh file into an `ObjectModel` in millimetres, with its symmetries (discrete
@@ -198,8 +209,7 @@ def load_mesh(path: str | Path, obj_id: int = 0, units: str = DEFAULT_UNITS,
     An untextured mesh of a one-file format comes from the mesh cache after its first load (parsing
     a BOP model's text PLY takes most of a tenth of a second, in every process of every run)."""
     path = Path(path)
-    if units not in UNIT_TO_MM:
-        raise InputError(None, f"unknown mesh unit {units!r}: use one of {', '.join(UNIT_TO_MM)}")
+    _check_units(units)
     if not path.is_file():
         raise InputError(path, "mesh file not found")
     cache = _cache_file(path, units)
@@ -208,14 +218,29 @@ def load_mesh(path: str | Path, obj_id: int = 0, units: str = DEFAULT_UNITS,
         arrays = _parse(path, units)
         if cache is not None and arrays["texture"] is None:
             write_arrays(cache, **{name: arrays[name] for name in CACHED})
+    return _model(arrays, obj_id, path, path, units, symmetries)
+
+
+def _memory_model(mesh: trimesh.Trimesh | trimesh.Scene, obj_id: int, units: str, where: str) -> ObjectModel:
+    """A mesh given in memory (the Python API's) as `load_mesh` makes a file's: the same flattening,
+    scaling, checks, colours, diameter and surface sample, so that it gives the file's poses. No file:
+    no mesh cache and no models_info, hence no symmetries (only evaluation needs them)."""
+    return _model(_prepare(_flatten(mesh, where), units, where), obj_id, None, where, units, None)
+
+
+def _model(arrays: dict, obj_id: int, path: Path | None, where: Path | str, units: str,
+           symmetries: tuple[np.ndarray, list[dict]] | None) -> ObjectModel:
+    """The `ObjectModel` of a mesh's arrays (`_prepare`'s, or the cache's), once its diameter is
+    checked: none or an infinite one would render nothing; an implausible one is most often a mesh
+    in other units than those given, which only its user can tell."""
     diameter = float(arrays["diameter"])
     if not 0 < diameter < np.inf:
-        raise InputError(path, f"mesh diameter is {diameter:g} mm: an object needs vertices a finite, positive distance apart")
+        raise InputError(where, f"mesh diameter is {diameter:g} mm: an object needs vertices a finite, positive distance apart")
     lo, hi = PLAUSIBLE_DIAMETER_MM
     if not lo <= diameter <= hi:
         log.warning(
             "%s: diameter %.4g mm is implausible for unit %r (expected %g mm to %g m); check --mesh-units",
-            path, diameter, units, lo, hi / 1000,
+            where, diameter, units, lo, hi / 1000,
         )
     discrete, continuous = symmetries if symmetries is not None else (np.zeros((0, 4, 4)), [])
     return ObjectModel(
@@ -245,7 +270,7 @@ def _cache_file(path: Path, units: str) -> Path | None:
     return cache_folder(MESHES_ENV, "meshes") / f"{key}.npz"
 
 
-def _check_faces(path: Path, faces: np.ndarray, n_vertices: int) -> None:
+def _check_faces(where: Path | str, faces: np.ndarray, n_vertices: int) -> None:
     """Every face must index vertices the file has, whatever its format: trimesh's OBJ and OFF
     readers refuse a face past the vertices, its PLY reader takes it (and a negative index, which
     numpy counts from the end)."""
@@ -253,26 +278,32 @@ def _check_faces(path: Path, faces: np.ndarray, n_vertices: int) -> None:
     if len(outside):
         face = faces[outside[0]]
         vertex = int(face[(face < 0) | (face >= n_vertices)][0])
-        raise InputError(path, f"face {outside[0]} indexes vertex {vertex}, but the mesh has {n_vertices} vertices "
+        raise InputError(where, f"face {outside[0]} indexes vertex {vertex}, but the mesh has {n_vertices} vertices "
                                f"(0 to {n_vertices - 1})")
 
 
 def _parse(path: Path, units: str) -> dict:
-    """The arrays of an `ObjectModel` (CACHED's, and uv and texture: None where untextured)."""
+    """A mesh file's `_prepare`d arrays."""
     try:
         mesh = _flatten(trimesh.load(path, process=False), path)
     except InputError:
         raise
     except Exception as exc:  # trimesh raises many types for broken files
         raise InputError(path, f"cannot load mesh: {exc}") from None
+    arrays = _prepare(mesh, units, path)
+    if arrays["texture"] is None and path.suffix.lower() == ".obj":
+        _warn_unread_textures(path)
+    return arrays
 
+
+def _prepare(mesh: trimesh.Trimesh, units: str, where: Path | str) -> dict:
+    """The arrays of an `ObjectModel` (CACHED's, and uv and texture: None where untextured), in mm,
+    from a mesh as loaded (from a file, or given in memory): `where` names it in errors."""
     vertices = np.asarray(mesh.vertices, np.float32) * UNIT_TO_MM[units]
     if not np.isfinite(vertices).all():
-        raise InputError(path, "mesh has non-finite vertex coordinates")
-    _check_faces(path, mesh.faces, len(vertices))
+        raise InputError(where, "mesh has non-finite vertex coordinates")
+    _check_faces(where, mesh.faces, len(vertices))
     uv, texture, colour = _texture_of(mesh)
-    if texture is None and path.suffix.lower() == ".obj":
-        _warn_unread_textures(path)
     colors = _vertex_colors(mesh)
     if colors is None:
         if texture is not None:
@@ -293,34 +324,79 @@ def _parse(path: Path, units: str) -> dict:
     }
 
 
+def _bop_id(file: Path) -> int | None:
+    """The obj_id of a mesh file by its BOP name (obj_000005.ply is 5); None for another name."""
+    match = BOP_NAME.match(file.stem)
+    return int(match.group(1)) if match and file.suffix.lower() in MESH_SUFFIXES else None
+
+
+def _given_entries(meshes: Mapping[int, Any]) -> tuple[dict[int, Path], dict[int, trimesh.Trimesh | trimesh.Scene]]:
+    """A mapping's entries, checked, as (obj_id -> mesh file, obj_id -> mesh given in memory)."""
+    if not meshes:
+        raise InputError(None, "meshes is empty: give at least one {obj_id: mesh}")
+    paths: dict[int, Path] = {}
+    in_memory: dict[int, trimesh.Trimesh | trimesh.Scene] = {}
+    for key, mesh in meshes.items():
+        if not isinstance(key, numbers.Integral) or isinstance(key, bool) or key < 0:
+            raise TypeError(f"meshes' keys must be obj_ids (whole numbers, 0 or more), not {key!r}")
+        if isinstance(mesh, MESH_OBJECTS):
+            in_memory[int(key)] = mesh
+        elif isinstance(mesh, (str, os.PathLike)):
+            paths[int(key)] = Path(mesh)
+        else:
+            raise TypeError(f"meshes[{key}] must be a trimesh.Trimesh or a mesh file's path, not {type(mesh).__name__}")
+    return paths, in_memory
+
+
 class MeshLibrary:
-    """The meshes of one folder, indexed by obj_id and loaded on first use."""
+    """The meshes of one folder, of one mesh file, or of a mapping {obj_id: trimesh mesh or mesh
+    file} (the Python API's), indexed by obj_id and loaded on first use, all in `units`. `folder`
+    is the folder or file they were given as, which messages name (None for a mapping)."""
 
-    def __init__(self, folder: str | Path, units: str = DEFAULT_UNITS):
-        self.folder = Path(folder)
-        if units not in UNIT_TO_MM:
-            raise InputError(None, f"unknown mesh unit {units!r}: use one of {', '.join(UNIT_TO_MM)}")
+    def __init__(self, source: str | Path | Mapping[int, Any], units: str = DEFAULT_UNITS):
+        _check_units(units)
         self.units = units
-        if not self.folder.is_dir():
-            raise InputError(self.folder, "mesh folder not found")
-        self.paths, self.names = self._index()
-        if not self.paths:
-            raise InputError(
-                self.folder, f"no meshes found: expected obj_NNNNNN{{{','.join(MESH_SUFFIXES)}}} files or {MAPPING_FILE}"
-            )
-        info_path = self.folder / "models_info.json"
-        self.symmetries = read_symmetries(info_path) if info_path.is_file() else {}  # checked now, not when a mesh loads
+        self.names: dict[int, str] = {}
+        self.in_memory: dict[int, trimesh.Trimesh | trimesh.Scene] = {}
+        self.symmetries: dict[int, tuple[np.ndarray, list[dict]]] = {}
         self._cache: dict[int, ObjectModel] = {}
+        if isinstance(source, Mapping):
+            self.folder = None
+            self.paths, self.in_memory = _given_entries(source)
+        else:
+            self.folder = Path(source)
+            self.paths, self.names = self._read_given()
+            info_path = (self.folder if self.folder.is_dir() else self.folder.parent) / "models_info.json"
+            if info_path.is_file():  # checked now, not when a mesh loads
+                self.symmetries = read_symmetries(info_path)
 
-    def _index(self) -> tuple[dict[int, Path], dict[int, str]]:
+    def _read_given(self) -> tuple[dict[int, Path], dict[int, str]]:
+        """The folder's or the single file's obj_id -> mesh file and obj_id -> name."""
+        if self.folder.is_dir():
+            return self._read_folder()
+        if self.folder.is_file():
+            return {self._single_file_id(): self.folder}, {}
+        kind = "file" if self.folder.suffix.lower() in MESH_SUFFIXES else "folder"
+        raise InputError(self.folder, f"mesh {kind} not found")
+
+    def _single_file_id(self) -> int:
+        """A single mesh file's obj_id: that of its BOP name, as in a folder (without the folder's
+        objects.json its name is all there is to number it by)."""
+        obj_id = _bop_id(self.folder)
+        if obj_id is None:
+            raise InputError(self.folder, f"a single mesh file must be named {BOP_FILES} for its obj_id "
+                                          f"(obj_000005.ply is 5): rename it, or give its folder with an {MAPPING_FILE}")
+        return obj_id
+
+    def _read_folder(self) -> tuple[dict[int, Path], dict[int, str]]:
         """obj_id -> mesh file, and obj_id -> name (its file's stem) for the objects that objects.json
         maps: a name the user chose, which pictures show (BOP names say nothing more than the id)."""
         paths: dict[int, Path] = {}
         names: dict[int, str] = {}
         for file in sorted(self.folder.iterdir()):
-            match = BOP_NAME.match(file.stem)
-            if match and file.suffix.lower() in MESH_SUFFIXES:
-                paths.setdefault(int(match.group(1)), file)
+            obj_id = _bop_id(file)
+            if obj_id is not None:
+                paths.setdefault(obj_id, file)
         mapping_path = self.folder / MAPPING_FILE
         if mapping_path.is_file():
             mapping = read_json(mapping_path)
@@ -331,18 +407,25 @@ class MeshLibrary:
                     raise InputError(mapping_path, f'entry {key!r}: expected "obj_id": "file name"')
                 paths[int(key)] = self.folder / name
                 names[int(key)] = Path(name).stem
+        if not paths:
+            raise InputError(self.folder, f"no meshes found: expected {BOP_FILES} files or {MAPPING_FILE}")
         return paths, names
 
     @property
     def obj_ids(self) -> list[int]:
-        return sorted(self.paths)
+        return sorted({*self.paths, *self.in_memory})
 
     def __contains__(self, obj_id: int) -> bool:
-        return obj_id in self.paths
+        return obj_id in self.paths or obj_id in self.in_memory
 
     def get(self, obj_id: int) -> ObjectModel:
-        if obj_id not in self.paths:
+        if obj_id not in self:
             raise InputError(self.folder, f"obj_id {obj_id} has no mesh (have {self.obj_ids})")
         if obj_id not in self._cache:
-            self._cache[obj_id] = load_mesh(self.paths[obj_id], obj_id, self.units, self.symmetries.get(obj_id))
+            self._cache[obj_id] = self._load(obj_id)
         return self._cache[obj_id]
+
+    def _load(self, obj_id: int) -> ObjectModel:
+        if obj_id in self.in_memory:
+            return _memory_model(self.in_memory[obj_id], obj_id, self.units, f"meshes[{obj_id}]")
+        return load_mesh(self.paths[obj_id], obj_id, self.units, self.symmetries.get(obj_id))
