@@ -12,7 +12,8 @@ target order: the first few images). Variants: base (today's blanking), feather:
 the mask grown A crop px, ramping over W), blur:A:W:S (a Gaussian-blurred image, sigma S, instead
 of black), meanfill:A:W, interior:A:R (blank outside the mask grown A crop px; PnP only on rendered
 pixels R px inside the silhouette), snap:RATIO (the mask eroded/dilated by the offset whose boundary
-the image's edges favour, if RATIO times stronger than at the given boundary). AR is over all the
+the image's edges favour, if RATIO times stronger than at the given boundary), renderband:D (no
+mask: the crop blanked outside the current render grown by D crop px). AR is over all the
 dataset's targets: with --limit compare rows, not absolute values; ADD and median t are over the
 refined objects.
 """
@@ -25,7 +26,7 @@ import cv2
 import numpy as np
 
 from genflow_cli.build import make_refiner
-from genflow_cli.geometry.camera import grown
+from genflow_cli.geometry.camera import blank_outside, grown
 from genflow_cli.synth.detector_masks import rough_mask
 from genflow_cli.eval import evaluate
 from genflow_cli.geometry.se3 import perturb_pose
@@ -189,6 +190,18 @@ def install(name):
             OFFSET_PICKS.extend(best - r)
             return orig_refine(self, image, K, models, poses_out, depth, gt_poses, 0, masks, final_certainty, final_scores, updates)
         refmod.Refiner.refine = refine
+    elif kind == "renderband":  # no mask: the crop blanked outside the current render grown by D crop px
+        d, = params
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * int(d) + 1,) * 2)
+        orig_batch = refmod.Refiner._batch
+        def _batch(self, image, depth, K, models, poses, gt_poses, masks=None, updates=None):
+            b = orig_batch(self, image, depth, K, models, poses, gt_poses, masks, updates)
+            for j in range(len(b.observed)):
+                if masks is None or masks[j] is None:
+                    keep = cv2.dilate((b.rendered_depth[j] > 0).astype(np.uint8), k) > 0
+                    b.observed[j] = blank_outside(b.observed[j], keep)
+            return b
+        refmod.Refiner._batch = _batch
     else:
         raise SystemExit(f"unknown variant {name}")
 

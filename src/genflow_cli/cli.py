@@ -90,7 +90,7 @@ def _main(
 
 
 ImagesArg = typer.Argument(..., help="An image file, or a folder of images (png, jpg, tif).")
-MeshesOpt = typer.Option(..., "--meshes", help="Folder of meshes: BOP names obj_NNNNNN.ply or an objects.json mapping.")
+MeshesOpt = typer.Option(..., "--meshes", help="Folder of meshes (BOP names obj_NNNNNN.ply or an objects.json mapping), or one BOP-named mesh file.")
 CameraOpt = typer.Option(..., "--camera", help="camera.json (one K for all images) or a BOP scene_camera.json.")
 UnitsOpt = typer.Option(DEFAULT_UNITS, "--mesh-units", help="Unit of the mesh files: mm (BOP), cm or m.")
 
@@ -178,7 +178,7 @@ def refine(
     init: Path = typer.Option(..., "--init", help="Initial poses as a BOP results CSV."),
     out: Path = typer.Option(..., "--out", help="Results file of the refined poses: a BOP results CSV (score in [0, 1]: the final render's alignment, edges and, with depth, depth agreement; time = wall seconds per image), or JSON with --format json or a name ending in .json."),
     fmt: Optional[str] = FormatOpt,
-    meshes: Optional[Path] = typer.Option(None, "--meshes", help="Folder of meshes (default with --dataset: its models/)."),
+    meshes: Optional[Path] = typer.Option(None, "--meshes", help="Folder of meshes, or one BOP-named mesh file (default with --dataset: its models/)."),
     camera: Optional[Path] = typer.Option(None, "--camera", help="camera.json or scene_camera.json (image-folder mode)."),
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="A BOP dataset folder instead of IMAGES."),
     split: str = typer.Option("test", "--split", help="Dataset split folder (with --dataset)."),
@@ -362,7 +362,7 @@ def track(
     out: Path = typer.Option(..., "--out", help="BOP results CSV: a row per object and frame (im_id: the number in the frame's name, else its index; time: seconds for the frame)."),
     init: Optional[Path] = typer.Option(None, "--init", help="The poses in the first frame (BOP results CSV)."),
     detections: Optional[Path] = typer.Option(None, "--detections", help="Detections (BOP/CNOS JSON): the first frame's start the tracks when there is no --init, and a lost object is found again from its frame's detection."),
-    meshes: Optional[Path] = typer.Option(None, "--meshes", help="Folder of meshes (default with --dataset: its models/)."),
+    meshes: Optional[Path] = typer.Option(None, "--meshes", help="Folder of meshes, or one BOP-named mesh file (default with --dataset: its models/)."),
     camera: Optional[Path] = typer.Option(None, "--camera", help="camera.json, or scene_camera.json keyed by frame number."),
     depth: Optional[Path] = typer.Option(None, "--depth", help="Folder of depth PNGs named as the frames (RGB-D)."),
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="A BOP dataset whose scene --scene is the sequence."),
