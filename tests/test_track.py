@@ -4,6 +4,7 @@ short synthetic sequence tracked end to end through the CLI."""
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,7 +18,7 @@ from genflow_cli.eval import evaluate
 from genflow_cli.geometry.se3 import rotation_error_deg
 from genflow_cli.io.bop import BopDataset
 from genflow_cli.io.results import PoseEstimate, read_results, write_results
-from genflow_cli.track import Frame, Track, Tracker, TrackConfig, predicted
+from genflow_cli.track import Frame, Track, Tracker, TrackConfig, folder_frames, predicted
 
 
 def pose(rotvec, t) -> np.ndarray:
@@ -318,3 +319,160 @@ def test_track_writes_the_scene_its_init_names(world, tmp_path):
     assert result.returncode == 0, result.stderr
     rows = read_results(out)
     assert [(r.scene_id, r.im_id) for r in rows] == [(2, 3), (2, 4), (2, 5)]
+
+
+# ----------------------------------------------------------------------------------------------
+# a frame that passes the checks made before work and still fails when it is read
+# ----------------------------------------------------------------------------------------------
+
+
+def garbled_frame(w, tmp):
+    """Frame 4's compressed pixels garbled behind right checksums: the file looks whole."""
+    from cli_helpers import damage_png_pixels
+
+    damage_png_pixels(w["rgb"] / "000004.png")
+    return {}, "000004.png", w["rgb"] / "000004.png", "cannot decode image"
+
+
+def bmp_cut_short(w, tmp):
+    """Frame 4 a BMP cut short: its header is whole, and a BMP has no end to look for before work."""
+    import shutil
+
+    import cv2
+
+    frames = tmp / "frames"
+    shutil.copytree(w["rgb"], frames)
+    (frames / "000004.png").unlink()
+    data = cv2.imencode(".bmp", cv2.imread(str(w["image"])))[1].tobytes()
+    (frames / "000004.bmp").write_bytes(data[: len(data) // 2])
+    return {"frames": frames}, "000004.bmp", frames / "000004.bmp", "cannot decode image"
+
+
+def garbled_depth(w, tmp):
+    from cli_helpers import damage_png_pixels
+
+    damage_png_pixels(w["depth"] / "000004.png")
+    return {"depth": w["depth"]}, "000004.png", w["depth"] / "000004.png", "cannot decode depth image"
+
+
+def depth_in_metres(w, tmp):
+    """Frame 4's depth a float TIFF in metres, which the camera's depth_scale 1 takes for mm."""
+    import cv2
+
+    depth = cv2.imread(str(w["depth"] / "000004.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+    (w["depth"] / "000004.png").unlink()
+    assert cv2.imwrite(str(w["depth"] / "000004.tif"), depth)
+    return {"depth": w["depth"]}, "000004.png", w["depth"] / "000004.tif", "depth's largest value is 1.804 mm: depth must be in mm"
+
+
+@pytest.mark.parametrize("case", [garbled_frame, bmp_cut_short, garbled_depth, depth_in_metres])
+def test_a_frame_that_fails_when_read_is_reported_and_skipped_and_the_rest_tracked(world, tmp_path, case):
+    """One line (the frame, the file, the problem), and the tracks go on from frame 3's poses to frame 5."""
+    from cli_helpers import genflow_here
+
+    given, frame, bad, words = case(world, tmp_path)
+    out = tmp_path / "o.csv"
+    result = genflow_here(*track_args(world, out, **given))
+    assert "Traceback" not in result.stderr and "genflow: error" not in result.stderr, result.stderr
+    (line,) = [line for line in result.stderr.splitlines() if "skipped" in line]
+    assert line.startswith(f"frame {frame} skipped: {bad}: ") and words in line, line
+    assert [r.im_id for r in read_results(out)] == [3, 5]
+    assert f"wrote {out}: 2 frames" in result.stderr
+
+
+def test_a_track_that_skipped_a_frame_exits_1(world, tmp_path):
+    from cli_helpers import genflow_here
+
+    garbled_frame(world, tmp_path)
+    assert genflow_here(*track_args(world, tmp_path / "o.csv")).returncode == 1
+
+
+def test_a_first_frame_that_fails_when_read_leaves_the_next_to_start_the_tracks(world, tmp_path):
+    """The init is frame 3's (the only image it names): the tracks start from it at frame 4."""
+    from cli_helpers import damage_png_pixels, genflow_here
+
+    damage_png_pixels(world["rgb"] / "000003.png")
+    frames = folder_frames(world["rgb"], world["camera"])
+    assert [(f.index, f.im_id) for f in frames] == [(0, 4), (1, 5)] and frames.skipped == 1
+    out = tmp_path / "o.csv"
+    genflow_here(*track_args(world, out))
+    assert [r.im_id for r in read_results(out)] == [4, 5]
+
+
+def test_when_no_frame_can_be_read_track_fails_with_a_line_for_each(world, tmp_path):
+    from cli_helpers import damage_png_pixels, genflow_here
+
+    for frame in world["rgb"].iterdir():
+        damage_png_pixels(frame)
+    out = tmp_path / "o.csv"
+    result = genflow_here(*track_args(world, out))
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    lines = result.stderr.splitlines()
+    assert [n for n in (3, 4, 5) if any(line.startswith(f"frame {n:06d}.png skipped: ") for line in lines)] == [3, 4, 5]
+    assert lines[-1] == f"genflow: error: {world['rgb']}: none of the 3 frames can be read (the lines above say why)"
+    assert not out.exists()
+
+
+def test_a_lone_frame_that_cannot_be_read_is_one_line(world, tmp_path):
+    """Nothing to go on to: the frame's fault is the run's, in its own words."""
+    import shutil
+
+    from cli_helpers import assert_one_line_error, damage_png_pixels, genflow_here
+
+    frames = tmp_path / "one"
+    frames.mkdir()
+    shutil.copy(world["image"], frames / "000003.png")
+    damage_png_pixels(frames / "000003.png")
+    out = tmp_path / "o.csv"
+    assert_one_line_error(genflow_here(*track_args(world, out, frames=frames)), f"{frames / '000003.png'}: cannot decode image")
+    assert not out.exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# a frame's depth image: found as `estimate` finds it
+# ----------------------------------------------------------------------------------------------
+
+
+class _NotesFirst:
+    """`os.scandir` listing a folder's files in reverse name order (000003.txt, 000003.png,
+    000003.json): a folder's order is the file system's, and must not decide which file is read."""
+
+    listed = os.scandir
+
+    def __init__(self, path="."):
+        with self.listed(path) as entries:
+            self.entries = sorted(entries, key=lambda e: e.name, reverse=True)
+
+    def __enter__(self):
+        return iter(self.entries)
+
+    def __exit__(self, *exc):
+        return False
+
+    def __iter__(self):
+        return iter(self.entries)
+
+
+def test_track_takes_the_depth_image_not_a_file_beside_it(world, monkeypatch):
+    """A sensor's SDK writes notes beside each depth image (000003.json, 000003.txt): the depth
+    image is 000003.png, as `estimate` takes it."""
+    from genflow_cli.io.images import read_depth
+
+    for n in (3, 4, 5):
+        (world["depth"] / f"{n:06d}.json").write_text("{}")
+        (world["depth"] / f"{n:06d}.txt").write_text("notes")
+    monkeypatch.setattr(os, "scandir", _NotesFirst)
+    frames = list(folder_frames(world["rgb"], world["camera"], world["depth"]))
+    assert [f.im_id for f in frames] == [3, 4, 5]
+    assert all(np.array_equal(f.depth, read_depth(world["depth"] / f"{f.im_id:06d}.png")) for f in frames)
+
+
+def test_track_names_the_depth_image_it_expects(world, tmp_path, no_work):
+    from cli_helpers import assert_one_line_error, genflow_here
+
+    (world["depth"] / "000004.png").unlink()
+    (world["depth"] / "000004.txt").write_text("notes")
+    out = tmp_path / "o.csv"
+    assert_one_line_error(genflow_here(*track_args(world, out, depth=world["depth"])),
+                          f"{world['depth']}: no depth image for 000004.png (expected 000004.png, .tif or .tiff)")
+    assert not out.exists()

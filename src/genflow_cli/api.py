@@ -26,17 +26,12 @@ from .config import DEFAULT_DEVICE, PipelineConfig
 from .errors import InputError
 from .io.bop import check_in_pixels, check_intrinsics, read_camera
 from .io.detections import Detection, check_box, check_score, load_detections, usable_detections
-from .io.images import read_rgb as read_image
+from .io.images import METRES_BELOW_MM, read_rgb as read_image
 from .io.meshes import DEFAULT_UNITS, MESH_OBJECTS, MeshLibrary
 from .io.validate import rotation_problem
 from .stages import Pose
 
 __all__ = ["Estimator", "Pose", "PipelineConfig", "load_detections", "read_camera", "read_image"]
-
-
-# The largest reading, in mm, below which a depth image is taken to be in metres: 10 mm is closer
-# than any depth sensor measures, and a scene in metres reads at most a few tens.
-METRES_BELOW_MM = 10.0
 
 
 def _check_image(rgb: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -468,6 +468,8 @@ def track(
     n = len({r.im_id for r in rows})
     note(f"wrote {out}: {n} frames, {objects} object-frames ({lost} lost), {n / max(elapsed, 1e-9):.2f} frames/s, "
          f"{elapsed / max(objects, 1):.3f} s per object and frame")
+    if getattr(sequence, "skipped", 0):  # a folder's frames that could not be read, each reported (a video's stop the run)
+        raise typer.Exit(1)
 
 
 train_app = typer.Typer(help="Train genflow's networks on synthetic data it makes itself.", no_args_is_help=True)

@@ -22,7 +22,7 @@ from .errors import InputError
 from .geometry.camera import box_iou, projected_box
 from .io.bop import BopDataset, CameraInfo, camera_of, check_image_size, read_camera_file, read_targets
 from .io.detections import Detection, load_detections, match_images, usable_detections
-from .io.images import check_depth, check_image, list_images, read_depth, read_rgb
+from .io.images import check_depth, check_image, depth_image_for, list_images, read_depth, read_rgb
 from .io.meshes import MeshLibrary
 from .io.outputs import check_not_input, check_output_file, check_output_folder, write_atomic
 from .io.poses_json import FORMAT, JsonLayout
@@ -112,7 +112,7 @@ def _folder_job(image: Path, scene_id: int, im_id: int, cameras, camera_path: Pa
     `cameras`), its depth image of the same name in `depth_dir`."""
 
     def find():
-        depth = None if depth_dir is None else _depth_for(depth_dir, image)
+        depth = None if depth_dir is None else depth_image_for(depth_dir, image)
         return camera_of(cameras, _im_id(image), camera_path), camera_path, depth
 
     return _checked_job(image, scene_id, im_id, find, detections, **fields)
@@ -159,13 +159,6 @@ def _depth_folder(depth: str | Path | None) -> Path | None:
     if depth is not None and not Path(depth).is_dir():
         raise InputError(depth, "depth folder not found")
     return None if depth is None else Path(depth)
-
-
-def _depth_for(depth_dir: Path, image: Path) -> Path:
-    for candidate in (depth_dir / image.name, *(depth_dir / f"{image.stem}{suffix}" for suffix in (".png", ".tif", ".tiff"))):
-        if candidate.is_file():
-            return candidate
-    raise InputError(depth_dir, f"no depth image for {image.name} (expected {image.stem}.png)")
 
 
 def _scene_id(detections: list[Detection], detections_path: Path) -> int:

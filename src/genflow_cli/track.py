@@ -13,9 +13,11 @@ refinement) finds it again from that detection.
 
 from __future__ import annotations
 
+import logging
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -24,7 +26,7 @@ import numpy as np
 from .errors import InputError
 from .io.bop import BopDataset, CameraInfo, camera_of, check_image_size, read_camera_file
 from .io.detections import Detection
-from .io.images import check_depth, check_image, list_images, read_depth, read_rgb
+from .io.images import check_depth, check_image, depth_image_for, list_images, read_depth, read_rgb
 from .io.meshes import MeshLibrary
 from .io.outputs import check_not_input
 from .viz import colour_for, draw_contours, object_masks, write_picture
@@ -33,6 +35,8 @@ ITERATIONS = 2  # outer iterations per frame
 LOST_CERTAINTY = 0.35  # mean certainty over the render below which an object is lost
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm")
 LOST_COLOUR = (128, 128, 128)  # a lost object's contour in the overlays
+
+log = logging.getLogger("genflow")
 
 
 @dataclass(frozen=True)
@@ -44,7 +48,7 @@ class TrackConfig:
 
 @dataclass
 class Frame:
-    index: int  # position in the sequence
+    index: int  # position among the frames read (0: the first, which starts the tracks)
     im_id: int  # the number in the file name, else the index
     name: str
     rgb: np.ndarray  # (H, W, 3) uint8
@@ -79,12 +83,39 @@ def number_in(name: str) -> int | None:
     return int(digits[-1]) if digits else None
 
 
-def folder_frames(images: Path, camera: Path, depth: Path | None = None) -> Iterator[Frame]:
-    """The images of a folder in name order (or the frames of a video file), each with its camera
-    (one camera.json, or a scene_camera.json keyed by the frames' numbers) and depth PNG of the same
-    name. All is checked now, as `estimate` checks it, and read as the frames are iterated: every
-    image whole and of its camera's size (a video: its stream's frame size), every depth image 16-bit
-    and of its image's size."""
+class Frames:
+    """A sequence's frames, each read when its turn comes from `reads` ((name, read(index) -> Frame)
+    per frame). A frame whose files passed the checks made before work and still fail when read
+    (pixels that do not decode, depth in metres) is reported in one line and skipped: the tracks go
+    on from the frame before it to the next one that reads, for one bad frame must not cost the
+    rest. `skipped` counts them, for the run to exit 1. A lone frame's fault is the run's, in its
+    own words; so is a sequence none of whose frames reads."""
+
+    def __init__(self, source: Path, reads: list[tuple[str, Callable[[int], Frame]]]):
+        self.source, self.reads, self.skipped = source, reads, 0
+
+    def __iter__(self) -> Iterator[Frame]:
+        self.skipped = 0
+        for k, (name, read) in enumerate(self.reads):
+            try:
+                frame = read(k - self.skipped)  # its index: the frames read before it
+            except InputError as fault:
+                if len(self.reads) == 1:
+                    raise
+                log.error("frame %s skipped: %s", name, fault)
+                self.skipped += 1
+                continue
+            yield frame
+        if self.skipped == len(self.reads):
+            raise InputError(self.source, f"none of the {len(self.reads)} frames can be read (the lines above say why)")
+
+
+def folder_frames(images: Path, camera: Path, depth: Path | None = None) -> Frames | Iterator[Frame]:
+    """The images of a folder in name order (`Frames`), or the frames of a video file, each with its
+    camera (one camera.json, or a scene_camera.json keyed by the frames' numbers) and its depth image
+    (`depth_image_for`). All is checked now, as `estimate` checks it, and read as the frames are
+    iterated: every image whole and of its camera's size (a video: its stream's frame size), every
+    depth image 16-bit and of its image's size."""
     cameras, camera = read_camera_file(camera), Path(camera)
     if Path(images).suffix.lower() in VIDEO_SUFFIXES:
         check_image_size(Path(images), _video_size(Path(images)), camera_of(cameras, 0, camera), camera)
@@ -96,28 +127,27 @@ def folder_frames(images: Path, camera: Path, depth: Path | None = None) -> Iter
         raise InputError(twice, f"another frame has its number {number_in(twice.name)}: name the frames uniquely")
     infos = [camera_of(cameras, number_in(p.name), camera) for p in paths]
     depths = [_checked_files(p, info, camera, depth) for p, info in zip(paths, infos)]
-    return _image_frames(paths, ids, infos, depths)
+    return Frames(Path(images), [(p.name, partial(_read_frame, p, im_id, info, d))
+                                 for p, im_id, info, d in zip(paths, ids, infos, depths)])
 
 
 def _checked_files(image: Path, info: CameraInfo, camera: Path, depth: Path | None) -> Path | None:
     """A frame's files checked as `estimate` checks them: its image whole and of its camera's size,
-    its depth image (in `depth`, of the same name) 16-bit and of the same size. Returns the depth
-    image, None without a depth folder."""
+    its depth image (in `depth`, found as `estimate` finds it) 16-bit and of the same size. Returns
+    the depth image, None without a depth folder."""
     size = check_image(image)
     check_image_size(image, size, info, camera)
     if depth is None:
         return None
-    found = [p for p in Path(depth).glob(image.stem + ".*")]
-    if not found:
-        raise InputError(Path(depth), f"no depth image named {image.stem}.* for {image.name}")
-    check_depth(found[0], size)
-    return found[0]
+    found = depth_image_for(depth, image)
+    check_depth(found, size)
+    return found
 
 
-def _image_frames(paths: list[Path], ids: list[int], infos: list[CameraInfo], depths: list[Path | None]) -> Iterator[Frame]:
-    for index, (path, im_id, info, depth) in enumerate(zip(paths, ids, infos, depths)):
-        d = None if depth is None else read_depth(depth, info.depth_scale)
-        yield Frame(index, im_id, path.name, read_rgb(path), info.K, d)
+def _read_frame(path: Path, im_id: int, info: CameraInfo, depth: Path | None, index: int) -> Frame:
+    """A frame of a folder, its image's pixels and its depth (in mm) read."""
+    d = None if depth is None else read_depth(depth, info.depth_scale)
+    return Frame(index, im_id, path.name, read_rgb(path), info.K, d)
 
 
 def _video_size(video: Path) -> tuple[int, int]:

@@ -79,6 +79,21 @@ def check_depth(path: str | Path, size: tuple[int, int]) -> None:
         raise InputError(path, f"depth image is {found[0]}x{found[1]} but its RGB image is {size[0]}x{size[1]}")
 
 
+DEPTH_SUFFIXES = (".png", ".tif", ".tiff")  # what a depth image of another name than its image's may end in
+
+
+def depth_image_for(depth_dir: Path, image: Path) -> Path:
+    """The depth image of `image` in `depth_dir`, by one rule for `estimate`, `refine` and `track`:
+    the file of its name, else of its stem and a depth image's suffix; never another file of its
+    stem (000003.json, the notes a sensor's SDK writes beside its depth), which would be read as depth."""
+    depth_dir, image = Path(depth_dir), Path(image)
+    for candidate in (depth_dir / image.name, *(depth_dir / f"{image.stem}{suffix}" for suffix in DEPTH_SUFFIXES)):
+        if candidate.is_file():
+            return candidate
+    raise InputError(depth_dir, f"no depth image for {image.name} (expected {image.stem}{DEPTH_SUFFIXES[0]}, "
+                                f"{' or '.join(DEPTH_SUFFIXES[1:])})")
+
+
 def _decode(path: Path, flags: int, missing: str, undecodable: str) -> np.ndarray:
     """The file's pixels as OpenCV reads them with `flags`; InputError `missing` or `undecodable`."""
     if not path.is_file():
@@ -101,10 +116,16 @@ def read_rgb(path: str | Path) -> np.ndarray:
     return cv2.cvtColor(image[..., :3], cv2.COLOR_BGR2RGB)
 
 
+# The largest reading, in mm, below which a depth image is taken to be in metres: 10 mm is closer
+# than any depth sensor measures, and a scene in metres reads at most a few tens.
+METRES_BELOW_MM = 10.0
+
+
 def read_depth(path: str | Path, depth_scale: float = 1.0) -> np.ndarray:
     """(H, W) float32 depth in mm from a 16-bit PNG/TIF (BOP: stored value x depth_scale), 0 = no
     reading. A float image's NaN and infinities (how many RGB-D SDKs write a pixel without a
-    reading) are no reading too: left in, one would spoil every pose fitted to that depth."""
+    reading) are no reading too: left in, one would spoil every pose fitted to that depth. A float
+    image in metres read with depth_scale 1 would spoil every pose too, silently: it is refused."""
     path = Path(path)
     depth = _decode(path, cv2.IMREAD_ANYDEPTH, "depth image not found", "cannot decode depth image")
     if depth.ndim != 2:
@@ -113,6 +134,9 @@ def read_depth(path: str | Path, depth_scale: float = 1.0) -> np.ndarray:
         raise InputError(path, f"depth image must be 16-bit, is {depth.dtype}")
     depth = depth.astype(np.float32) * np.float32(depth_scale)
     depth[~np.isfinite(depth)] = 0
+    if 0 < depth.max() < METRES_BELOW_MM:
+        raise InputError(path, f"depth's largest value is {depth.max():g} mm: depth must be in mm, not metres (write it "
+                               "in mm, or set depth_scale in the camera file: 1000 for metres)")
     return depth
 
 
