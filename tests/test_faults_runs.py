@@ -452,6 +452,20 @@ def test_an_image_of_a_dataset_without_its_depth_runs_on_rgb_with_a_warning(worl
     assert_whole(out / CSV)
 
 
+def test_images_of_a_scene_without_their_depth_are_one_line(world, tmp_path, stub):
+    """lmo-dev has depth for one image of its twenty: one line for the scene, not one per image."""
+    def damage(scene):
+        for name in ("000003.png", "000004.png"):
+            (scene / "depth" / name).unlink()
+
+    out = tmp_path / "out"
+    result = bop_csv(bop_damaged(world, tmp_path, damage), out)
+    assert result.returncode == 0, result.stderr
+    (line,) = [line for line in result.stderr.splitlines() if "without depth" in line]
+    assert "depth: no depth image for 2 of scene 2's 3 images (000003, 000004): they run without depth" in line
+    assert [d is None for d in stub.depths] == [True, True, False]
+
+
 def test_bop24_targets_without_the_flag_are_read_as_bop24(world, tmp_path, stub):
     targets = tmp_path / "test_targets_bop24.json"
     targets.write_text(json.dumps([{"scene_id": 2, "im_id": i} for i in (3, 4, 5)]))

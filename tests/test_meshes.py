@@ -250,6 +250,7 @@ def test_a_single_mesh_file_is_the_one_object_its_bop_name_numbers(tmp_path):
     with pytest.raises(InputError, match=r"must be named obj_NNNNNN\{\.ply,.*obj_000005.ply is 5\): rename it, or give its folder") as err:
         MeshLibrary(ape)
     assert err.value.path == ape
+    assert lib.side_files == [EXAMPLE_MODELS / "models_info.json", EXAMPLE_MODELS / "objects.json"]  # no output may be these
 
 
 def test_the_cli_takes_a_single_mesh_file_and_refuses_one_without_an_obj_id_in_one_line(tmp_path):

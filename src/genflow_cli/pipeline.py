@@ -136,14 +136,28 @@ def _dataset_job(dataset: BopDataset, scene_id: int, im_id: int, image: Path, us
 
 
 def _dataset_depth(dataset: BopDataset, scene_id: int, im_id: int) -> Path | None:
-    """An image's depth image; None where the dataset has none for it, which is reported where its
-    scene has depth (the image then runs on RGB alone, which a user should know of)."""
-    if dataset.has_depth(scene_id, im_id):
-        return dataset.depth_path(scene_id, im_id)
-    depth_dir = dataset.scene_dir(scene_id) / "depth"
-    if depth_dir.is_dir():
-        log.warning("%s: no depth image %06d: scene %d image %d runs without depth", depth_dir, im_id, scene_id, im_id)
-    return None
+    """An image's depth image; None where the dataset has none for it (`_warn_without_depth`)."""
+    return dataset.depth_path(scene_id, im_id) if dataset.has_depth(scene_id, im_id) else None
+
+
+def _warn_without_depth(dataset: BopDataset, jobs: list[ImageJob]) -> None:
+    """One line per scene that has depth images but not for some of the jobs' images: those run on
+    RGB alone, which a user should know of (one line, not one per image: lmo-dev has depth for one
+    image of its twenty)."""
+    by_scene: dict[int, list[ImageJob]] = {}
+    for job in jobs:
+        by_scene.setdefault(job.scene_id, []).append(job)
+    for scene_id, mine in sorted(by_scene.items()):
+        depth_dir = dataset.scene_dir(scene_id) / "depth"
+        missing = [j.im_id for j in mine if j.fault is None and j.depth_path is None]
+        if not missing or not depth_dir.is_dir():
+            continue
+        if len(missing) == 1:
+            log.warning("%s: no depth image %06d: scene %d image %d runs without depth", depth_dir, missing[0], scene_id, missing[0])
+        else:
+            shown = ", ".join(f"{i:06d}" for i in missing[:3]) + (", ..." if len(missing) > 3 else "")
+            log.warning("%s: no depth image for %d of scene %d's %d images (%s): they run without depth",
+                        depth_dir, len(missing), scene_id, len(mine), shown)
 
 
 def _dataset_image(dataset: BopDataset, scene_id: int, im_id: int) -> Path:
@@ -345,6 +359,8 @@ def prepare_refine_dataset(dataset: BopDataset, init: str | Path, meshes: MeshLi
                                  initial=rows, truth=[_nearest_truth(e, gts) for e in rows],
                                  sources=_dataset_sources(dataset, scene_id, init, detections)))
     _no_fit_images(dataset.split_dir, jobs)
+    if use_depth:
+        _warn_without_depth(dataset, jobs)
     return jobs
 
 
@@ -389,6 +405,8 @@ def prepare_bop_jobs(dataset: BopDataset, detections: str | Path, meshes: MeshLi
                                           f" (images {_ids(i for _, i in by_image)}); are they of another dataset or split?")
     _no_fit_images(dataset.split_dir, jobs)
     _no_usable_detections(detections_path, jobs)
+    if use_depth:
+        _warn_without_depth(dataset, jobs)
     return jobs
 
 
@@ -404,7 +422,7 @@ def viz_path(viz: str | Path, job: ImageJob) -> Path:
 def _check_outputs(jobs: list[ImageJob], meshes: MeshLibrary, out: Path, viz: str | Path | None, names: bool) -> None:
     """Before any work: the results (with `names`, the image names beside them) and the pictures can
     be written, and none of them is an input."""
-    mesh_files = [*meshes.paths.values(), meshes.folder / "models_info.json", meshes.folder / "objects.json"]
+    mesh_files = [*meshes.paths.values(), *meshes.side_files]
     inputs = {
         "an input image": [j.path for j in jobs],
         "a depth image": [j.depth_path for j in jobs],

@@ -366,7 +366,7 @@ class MeshLibrary:
         else:
             self.folder = Path(source)
             self.paths, self.names = self._read_given()
-            info_path = (self.folder if self.folder.is_dir() else self.folder.parent) / "models_info.json"
+            info_path = self._home() / "models_info.json"
             if info_path.is_file():  # checked now, not when a mesh loads
                 self.symmetries = read_symmetries(info_path)
 
@@ -410,6 +410,16 @@ class MeshLibrary:
         if not paths:
             raise InputError(self.folder, f"no meshes found: expected {BOP_FILES} files or {MAPPING_FILE}")
         return paths, names
+
+    @property
+    def side_files(self) -> list[Path]:
+        """The files read beside the meshes (models_info.json, objects.json), where they would be:
+        inputs that no output may overwrite."""
+        return [] if self.folder is None else [self._home() / "models_info.json", self._home() / MAPPING_FILE]
+
+    def _home(self) -> Path:
+        """The folder the meshes were given in (a single file's own folder)."""
+        return self.folder if self.folder.is_dir() else self.folder.parent
 
     @property
     def obj_ids(self) -> list[int]:
