@@ -360,18 +360,38 @@ def test_dataset_errors(tmp_path, dataset):
         BopDataset(dataset).gt(1, 3)
 
 
+def test_a_dataset_or_split_that_is_no_folder_name_is_refused(dataset):
+    with pytest.raises(InputError, match="is a file, not a BOP dataset folder"):
+        BopDataset(dataset / "camera.json")
+    with pytest.raises(InputError, match="the split name is empty"):
+        BopDataset(dataset, split="")
+    for split, split_type in (("../other/test", None), (".", None), ("..", None), ("test", "a/b"), ("a\\b", None)):
+        with pytest.raises(InputError, match="is not a folder name"):
+            BopDataset(dataset, split, split_type)
+
+
 @pytest.mark.parametrize(
     "reader, content, what",
     [
         (read_scene_gt, '{"0": [{"obj_id": 1, "cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1]}]}', "image 0, annotation 0: missing key 'cam_t_m2c'"),
         (read_scene_gt, '{"0": [{"obj_id": 1, "cam_R_m2c": [1, 0, 0], "cam_t_m2c": [0, 0, 1]}]}', "'cam_R_m2c' must be a list of 9 numbers"),
         (read_scene_gt, '{"first": []}', "key 'first' is not an integer im_id"),
+        (read_scene_gt, '{"0": [{"obj_id": 1, "cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "cam_t_m2c": [NaN, 0, 900]}]}',
+         "image 0, annotation 0: t holds a non-finite number"),
+        (read_scene_gt, '{"0": [{"obj_id": 1, "cam_R_m2c": [2, 0, 0, 0, 2, 0, 0, 0, 2], "cam_t_m2c": [0, 0, 900]}]}',
+         "image 0, annotation 0: R is not a rotation"),
+        (read_scene_gt, '{"0": [{"obj_id": 1, "cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "cam_t_m2c": [0, 0, 1e300]}]}',
+         "image 0, annotation 0: t (0 0 1e+300) lies beyond 1e+07 mm"),
         (read_scene_gt, '[1, 2]', "expected a JSON object"),
         (read_scene_camera, '{"3": {"depth_scale": 1.0}}', "image 3: missing key 'cam_K'"),
         (read_scene_camera, '{"3": {"cam_model": {"projection_params": []}}}', "non-pinhole"),
         (read_scene_gt_info, '{"1": [{"bbox_obj": [0, 0, 1, 1], "bbox_visib": [0, 0, 1, 1]}]}', "missing key 'visib_fract'"),
         (read_camera, '{"fx": 1, "fy": 1, "cx": 0, "cy": 0, "width": 640}', "missing key 'height'"),
         (read_models_info, '{"1": {"diameter": 10, "min_x": 0, "min_y": 0, "min_z": 0, "size_x": 1, "size_y": 1}}', "object 1: missing key 'size_z'"),
+        (read_models_info, '{"1": {"diameter": -5, "min_x": 0, "min_y": 0, "min_z": 0, "size_x": 1, "size_y": 1, "size_z": 1}}',
+         "object 1: 'diameter' must be positive (mm), got -5"),
+        (read_models_info, '{"1": {"diameter": NaN, "min_x": 0, "min_y": 0, "min_z": 0, "size_x": 1, "size_y": 1, "size_z": 1}}',
+         "object 1: 'diameter' must be a finite number"),
         (read_targets, '[{"scene_id": 1, "im_id": 2, "obj_id": 3}]', "target 0: missing key 'inst_count'"),
         (read_targets, '[{"scene_id": 1, "im_id": "2"}]', "'im_id' must be an integer"),
         (read_targets, '{"scene_id": 1}', "expected a JSON list"),

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 from scipy.spatial.transform import Rotation
 
 from genflow_cli.eval import evaluate
@@ -159,14 +160,14 @@ def test_rows_that_would_score_silently_wrong_are_one_line_errors(dataset, tmp_p
     twice = tmp_path / "twice_lmo-test.csv"
     twice.write_text("\n".join(lines + lines[1:2]) + "\n")
     assert_one_line_error(genflow("eval", twice, "--dataset", dataset, "--no-vsd"),
-                          "twice_lmo-test.csv", f"estimate {len(lines)} repeats estimate 1")
+                          "twice_lmo-test.csv", f"line {len(lines) + 1} repeats line 2")
     behind = tmp_path / "behind_lmo-test.csv"  # all the ground truth turned behind the camera: MSPD counted some correct
     rows = read_results(EXAMPLE / "poses_gt.csv")
     for r in rows:
         r.t = -r.t
     write_results(behind, rows)
     assert_one_line_error(genflow("eval", behind, "--dataset", dataset, "--no-vsd"),
-                          "behind_lmo-test.csv", "estimate 1", "in front of the camera")
+                          "behind_lmo-test.csv", "line 2 (scene 2, image 3, obj 1)", "in front of the camera")
 
 
 def test_a_results_file_named_for_another_split_is_refused(dataset, tmp_path):
@@ -180,3 +181,59 @@ def test_a_results_file_named_for_another_split_is_refused(dataset, tmp_path):
     other = tmp_path / "genflow_lmo-dev.csv"  # a split the dataset does not have: a name of the user's
     shutil.copy(EXAMPLE / "poses_gt.csv", other)
     assert genflow("eval", other, "--dataset", root, "--no-vsd").returncode == 0
+
+
+def _copy(dataset: Path, tmp_path: Path) -> Path:
+    """A copy of the dataset to damage (the module's is shared)."""
+    return Path(shutil.copytree(dataset, tmp_path / "lmo"))
+
+
+def test_json_never_overwrites_a_file_eval_reads(dataset, tmp_path):
+    root = _copy(dataset, tmp_path)
+    for read in ("models/obj_000005.ply", "test/000002/depth/000003.png", "test/000002/rgb/000003.png"):
+        before = (root / read).read_bytes()
+        assert_one_line_error(genflow_here("eval", EXAMPLE / "poses_gt.csv", "--dataset", root, "--no-vsd", "--json", root / read),
+                              read.rsplit("/", 1)[1], "eval reads", "write elsewhere")
+        assert (root / read).read_bytes() == before
+
+
+def _edit_json(path: Path, edit) -> None:
+    data = json.loads(path.read_text())
+    edit(data)
+    path.write_text(json.dumps(data))
+
+
+def test_corrupt_ground_truth_is_one_line(dataset, tmp_path):
+    root = _copy(dataset, tmp_path)
+    info, gt = root / "models" / "models_info.json", root / "test" / "000002" / "scene_gt.json"
+    _edit_json(info, lambda d: d["5"].update(diameter=-5))
+    assert_one_line_error(genflow_here("eval", EXAMPLE / "poses_gt.csv", "--dataset", root, "--no-vsd"),
+                          "models_info.json", "object 5", "'diameter' must be positive")
+    shutil.copy(dataset / "models" / "models_info.json", info)
+    _edit_json(gt, lambda d: d["3"][1].update(cam_R_m2c=[2, 0, 0, 0, 2, 0, 0, 0, 2]))
+    assert_one_line_error(genflow_here("eval", EXAMPLE / "poses_gt.csv", "--dataset", root, "--no-vsd"),
+                          "scene_gt.json", "image 3, annotation 1", "not a rotation")
+
+
+def test_depth_of_another_size_than_the_image_is_refused(dataset, tmp_path):
+    root = _copy(dataset, tmp_path)
+    depth = root / "test" / "000002" / "depth" / "000003.png"
+    Image.fromarray(np.asarray(Image.open(depth))[:100, :100]).save(depth)  # VSD scored 0, silently
+    assert_one_line_error(genflow_here("eval", EXAMPLE / "poses_gt.csv", "--dataset", root),
+                          "000003.png", "depth image is 100x100 but its image is 640x480")
+
+
+def test_a_translation_beyond_any_camera_is_refused(dataset, tmp_path):
+    far = tmp_path / "far_lmo-test.csv"  # numpy's overflow warnings, and a score, where a line belongs
+    far.write_text("\n".join(_gt_lines()[:2] + ["2,3,5,1.0,1 0 0 0 1 0 0 0 1,0 0 1e300,-1"]) + "\n")
+    assert_one_line_error(genflow_here("eval", far, "--dataset", dataset, "--no-vsd"),
+                          "far_lmo-test.csv", "line 3 (scene 2, image 3, obj 5)", "beyond 1e+07 mm")
+
+
+def test_a_dataset_or_split_that_names_no_dataset_folder_is_one_line(dataset, tmp_path):
+    gt_csv = EXAMPLE / "poses_gt.csv"
+    assert_one_line_error(genflow_here("eval", gt_csv, "--dataset", gt_csv), "poses_gt.csv", "is a file, not a BOP dataset folder")
+    assert_one_line_error(genflow_here("eval", gt_csv, "--dataset", dataset, "--split", ""), "split name is empty")
+    for path in ("../lmo/test", ".", str(dataset / "test")):
+        assert_one_line_error(genflow_here("eval", gt_csv, "--dataset", dataset, "--split", path),
+                              f"split {path!r} is not a folder name")

@@ -3,6 +3,8 @@ thresholds, the 101-point AP, and `evaluate` on a small BOP dataset made here.""
 
 from __future__ import annotations
 
+import re
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -10,6 +12,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from genflow_cli.errors import InputError
 from genflow_cli.eval import evaluate
 from genflow_cli.eval.ap import DetectionErrors, average_precision, mean_ap
 from genflow_cli.eval.matching import match_greedy, score_order
@@ -200,3 +203,15 @@ def test_vsd_with_depth(tmp_path):
     far = evaluate(moved, ds)
     assert far.ar_vsd == pytest.approx(0.0)
     assert evaluate(exact, ds, vsd=False).ar_vsd is None
+
+
+
+def test_poses_made_in_code_are_checked_as_a_results_file_is(tmp_path):
+    # evaluate() from Python gets no CSV reader's checks: a scaled R scored as some other pose, and
+    # a t of 1e300 overflowed into numpy warnings. A row is named by its place in the list.
+    ds = make_dataset(tmp_path)
+    rows = hand_results(ds)
+    for n, bad, problem in ((1, {"R": 2 * np.eye(3)}, "R is not a rotation"), (3, {"t": np.array([0, 0, 1e300])}, "lies beyond 1e+07 mm")):
+        wrong = rows[:n] + [replace(rows[n], **bad)] + rows[n + 1:]
+        with pytest.raises(InputError, match=re.escape(f"estimate {n + 1} (scene 2, image 1, obj 1): ") + ".*" + re.escape(problem)):
+            evaluate(wrong, ds)

@@ -28,7 +28,7 @@ from .io.outputs import check_not_input, check_output_file, check_output_folder,
 from .io.poses_json import FORMAT, JsonLayout
 from .io.results import PoseEstimate, read_result_rows
 from .io.streaming import CSV, ResultsWriter, ResumableWriter
-from .io.validate import rotation_problem
+from .io.validate import pose_problem
 from .terminal import quiet, stderr
 from .timing import stage, summary
 from .viz import Label, draw_estimates, draw_refinement
@@ -442,9 +442,9 @@ def _check_outputs(jobs: list[ImageJob], meshes: MeshLibrary, out: Path, viz: st
 
 def _pose_problem(row: PoseEstimate) -> str | None:
     """Why a pose that the work made must not be written (it would be a silent wrong result)."""
-    problem = rotation_problem(row.R)
-    if problem is None and not (np.isfinite(row.t).all() and np.isfinite(row.score)):
-        problem = "t or the score is not finite"
+    problem = pose_problem(row.R, row.t)
+    if problem is None and not np.isfinite(row.score):
+        problem = "the score is not finite"
     return problem
 
 

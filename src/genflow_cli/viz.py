@@ -24,7 +24,7 @@ from .io.images import check_image, read_rgb
 from .io.meshes import MeshLibrary
 from .io.outputs import check_output_file, write_atomic
 from .io.results import read_result_rows
-from .io.validate import rotation_problem
+from .io.validate import pose_problem
 
 IMAGE_OUT_SUFFIXES = (".png", ".jpg", ".jpeg")  # what --out of `genflow render` is encoded as, by its suffix
 
@@ -213,9 +213,9 @@ def _poses_to_draw(
             values = []
         if len(values) != 12:
             raise InputError(None, '--pose needs 12 numbers: "r11 r12 r13 r21 r22 r23 r31 r32 r33 tx ty tz"')
-        problem = rotation_problem(np.reshape(values[:9], (3, 3)))
-        if problem is None and not (np.isfinite(values[9:]).all() and values[11] > 0):
-            problem = "t must be finite with z > 0 (in front of the camera)"
+        problem = pose_problem(np.reshape(values[:9], (3, 3)), values[9:])
+        if problem is None and values[11] <= 0:
+            problem = "t must have z > 0 (in front of the camera)"
         if problem is not None:
             raise InputError(None, f"--pose: {problem}")
         return [(obj_id, pose_matrix(np.reshape(values[:9], (3, 3)), values[9:]))]

@@ -16,7 +16,7 @@ from ..errors import InputError
 from ..io.bop import BopDataset, read_targets
 from ..io.outputs import check_output_file
 from ..io.jsonfile import write_json
-from ..io.results import parse_results_filename, read_results
+from ..io.results import parse_results_filename, read_result_rows
 from .evaluation import evaluate
 from .report import EvalReport, print_report
 
@@ -56,6 +56,19 @@ def check_split_name(results_path: Path, dataset: BopDataset) -> None:
                                        f"give --split {named}, or rename the file")
 
 
+def check_json_output(json_path: Path, dataset: BopDataset, inputs: list[Path]) -> None:
+    """InputError for a --json that would overwrite what eval reads: one of `inputs` (the results,
+    the targets and the dataset's JSON files, compared as files), or any file in the folders eval
+    reads meshes and images from, the models' and the split's (which of their files it reads
+    depends on the targets and the results, so none of them is written over)."""
+    check_output_file(json_path, {"an input file": inputs})
+    target = json_path.resolve()
+    for folder in (dataset.models_dir(eval=True), dataset.split_dir):
+        if folder.resolve() in target.parents:
+            raise InputError(json_path, f"lies in {folder}, whose models and images eval reads; an output never goes "
+                                        "among the inputs: write elsewhere")
+
+
 def run_eval(
     results_path: Path,
     dataset_root: Path,
@@ -75,18 +88,19 @@ def run_eval(
     check_split_name(results_path, dataset)
     targets_file = Path(targets_path) if targets_path is not None else dataset.targets_path()
     targets = read_targets(targets_file)
-    results = read_results(results_path)
-    if not results:
+    rows = read_result_rows(results_path)
+    if not rows:
         raise InputError(results_path, "holds no estimates: there is nothing to score (a run that wrote no rows failed)")
     if json_path is not None:  # before VSD's minutes, not after
         scene_files = [dataset.scene_dir(s) / name for s in {t.scene_id for t in targets}
                        for name in ("scene_gt.json", "scene_gt_info.json", "scene_camera.json")]
         inputs = [results_path, targets_file, dataset.root / "camera.json", dataset.models_dir(eval=True) / "models_info.json"]
-        check_output_file(json_path, {"an input file": inputs + scene_files})
+        check_json_output(Path(json_path), dataset, inputs + scene_files)
     bar = _VsdProgress(err)
     try:
-        report = evaluate(results, dataset, targets, vsd=vsd, only_present=only_present, results_path=results_path,
-                          targets_path=targets_file, progress=bar)
+        report = evaluate([row for _, row in rows], dataset, targets, vsd=vsd, only_present=only_present,
+                          results_path=results_path, targets_path=targets_file, line_numbers=[n for n, _ in rows],
+                          progress=bar)
     finally:
         bar.close()
     report.meta.update({"results": str(results_path), "targets": str(targets_file)})

@@ -8,7 +8,6 @@ grouped by scene, as the toolkit does: the order breaks ties in score for the pr
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -21,6 +20,7 @@ from ..io.bop import BopDataset, GtInstance, ModelInfo, Target, targets_from_gt
 from ..io.images import image_size
 from ..io.meshes import MeshLibrary
 from ..io.results import PoseEstimate, check_consistent_times
+from ..io.validate import pose_problem
 from .ap import AP_KINDS, MAX_ESTIMATES_PER_IMAGE, DetectionErrors, mean_ap
 from .errors import VSD_DELTA, VSD_TAUS, mspd, mssd, sphere_projections_overlap, spheres_overlap
 from .errors import vsd as vsd_error
@@ -39,7 +39,7 @@ Progress = Callable[[int, int], None]
 
 @dataclass
 class _Image:
-    """One target image: its ground truth, their visible fractions and its camera."""
+    """One target image: its ground truth, their visible fractions, its camera and its size (pixels)."""
 
     scene_id: int
     im_id: int
@@ -47,6 +47,7 @@ class _Image:
     visib_fract: np.ndarray
     K: np.ndarray
     width: int
+    height: int
 
     def gt_ids(self, obj_id: int) -> list[int]:
         return [g for g, gt in enumerate(self.gts) if gt.obj_id == obj_id]
@@ -55,9 +56,13 @@ class _Image:
 Selection = list[tuple[_Image, int, list[int], list[int]]]  # (image, obj_id, its gt ids, estimate indices)
 
 
-def check_results(results: Sequence[PoseEstimate], dataset: BopDataset, obj_ids, path: Path | None) -> None:
-    """InputError for rows the dataset cannot score: unknown objects, scenes or images, non-finite
-    poses or ones behind the camera, a row repeated, or rows of one image with different times."""
+def check_results(results: Sequence[PoseEstimate], dataset: BopDataset, obj_ids, path: Path | None,
+                  line_numbers: Sequence[int] | None) -> None:
+    """InputError for rows the dataset cannot score: unknown objects, scenes or images, poses that
+    `pose_problem` refuses or behind the camera, a non-finite score, a row repeated, or rows of one
+    image with different times. A row is named by its line in the file (`line_numbers`, as the CSV
+    reader names them), else by its place in `results` (estimate 1, 2, ...). Scores may be any
+    finite number: BOP leaves their range to the method and only ranks by them."""
     known = set(obj_ids)
     unknown = sorted({e.obj_id for e in results} - known)
     if unknown:
@@ -71,18 +76,20 @@ def check_results(results: Sequence[PoseEstimate], dataset: BopDataset, obj_ids,
         missing = sorted({e.im_id for e in results if e.scene_id == scene_id} - im_ids)
         if missing:
             raise InputError(path, f"rows for scene {scene_id} image {missing[0]}, which its scene_gt.json does not list")
-    first: dict[tuple, int] = {}
-    for n, e in enumerate(results, start=1):
-        if not (np.isfinite(e.R).all() and np.isfinite(e.t).all() and math.isfinite(e.score)):
-            raise InputError(path, f"estimate {n} (scene {e.scene_id}, image {e.im_id}, obj {e.obj_id}) has a non-finite value")
+    names = [f"line {n}" for n in line_numbers] if line_numbers is not None else [f"estimate {n + 1}" for n in range(len(results))]
+    first: dict[tuple, str] = {}
+    for name, e in zip(names, results):
+        row = f"{name} (scene {e.scene_id}, image {e.im_id}, obj {e.obj_id})"
+        problem = pose_problem(e.R, e.t) or (None if np.isfinite(e.score) else "the score must be finite")
+        if problem is not None:
+            raise InputError(path, f"{row}: {problem}")
         if e.t[2] <= 0:  # its projection can still land on the object's, and MSPD would count it correct
-            raise InputError(path, f"estimate {n} (scene {e.scene_id}, image {e.im_id}, obj {e.obj_id}): t's z is {e.t[2]:g} mm: "
-                                   "the object must be in front of the camera (z > 0)")
+            raise InputError(path, f"{row}: t's z is {e.t[2]:g} mm: the object must be in front of the camera (z > 0)")
         key = (e.scene_id, e.im_id, e.obj_id, e.score, e.R.tobytes(), e.t.tobytes())
         if key in first:  # a file appended to twice: BOP'24 would count every copy as a false positive
-            raise InputError(path, f"estimate {n} repeats estimate {first[key]} (scene {e.scene_id}, image {e.im_id}, "
+            raise InputError(path, f"{name} repeats {first[key]} (scene {e.scene_id}, image {e.im_id}, "
                                    f"obj {e.obj_id}, same score and pose)")
-        first[key] = n
+        first[key] = name
     check_consistent_times(results, path)
 
 
@@ -142,8 +149,8 @@ def _load_image(dataset: BopDataset, scene_id: int, im_id: int) -> _Image:
         raise InputError(dataset.scene_dir(scene_id) / "scene_gt_info.json",
                          f"image {im_id}: needs one entry per annotation of scene_gt.json ({len(gts)})")
     cam = dataset.image_camera(scene_id, im_id)
-    width = cam.width if cam.width is not None else image_size(dataset.image_path(scene_id, im_id))[0]
-    return _Image(scene_id, im_id, gts, np.array([i.visib_fract for i in infos]), cam.K, int(width))
+    size = (cam.width, cam.height) if cam.width is not None else image_size(dataset.image_path(scene_id, im_id))
+    return _Image(scene_id, im_id, gts, np.array([i.visib_fract for i in infos]), cam.K, int(size[0]), int(size[1]))
 
 
 def _by_score(indices: list[int], results: Sequence[PoseEstimate]) -> list[int]:
@@ -247,6 +254,16 @@ def _vsd_images(dataset: BopDataset, images: list[_Image], want_vsd: bool) -> tu
     return with_depth, None
 
 
+def check_depth_sizes(dataset: BopDataset, images: Sequence[_Image]) -> None:
+    """InputError for a depth image of another size than its image (camera.json's, else its RGB's):
+    VSD renders the model at the image's size, and a depth of another size scores as no overlap."""
+    for im in images:
+        depth = dataset.depth_path(im.scene_id, im.im_id)
+        found = image_size(depth)
+        if found != (im.width, im.height):
+            raise InputError(depth, f"depth image is {found[0]}x{found[1]} but its image is {im.width}x{im.height}")
+
+
 def evaluate(
     results: Sequence[PoseEstimate],
     dataset: BopDataset,
@@ -256,6 +273,7 @@ def evaluate(
     only_present: bool = False,
     results_path: str | Path | None = None,
     targets_path: str | Path | None = None,
+    line_numbers: Sequence[int] | None = None,
     progress: Progress | None = None,
 ) -> EvalReport:
     """Score pose estimates on a BOP dataset split as the BOP toolkit does.
@@ -266,13 +284,15 @@ def evaluate(
     does a dataset without depth, and the report then says AR is the mean of MSSD and MSPD. Where
     only some images have depth, VSD is scored on those, and the report says on how many.
     only_present: score only the target images the results have rows for (by default the others
-    count too, as misses, as BOP counts them). progress(done, total) is called while VSD runs. Bad input raises InputError naming `results_path`
-    (bad targets: `targets_path`, by default the dataset's targets file)."""
+    count too, as misses, as BOP counts them). progress(done, total) is called while VSD runs.
+    Bad input raises InputError naming `results_path`, a bad row by its line (`line_numbers`: the
+    rows' lines in that file; by default its place in `results`), and bad targets `targets_path`
+    (by default the dataset's targets file)."""
     results = list(results)
     path = Path(results_path) if results_path is not None else None
     infos = dataset.models_info(eval=True)
     obj_ids = sorted(infos)
-    check_results(results, dataset, obj_ids, path)
+    check_results(results, dataset, obj_ids, path, line_numbers)
     if targets is None:
         targets, targets_path = dataset.targets(), dataset.targets_path()
     targets = list(targets)
@@ -289,6 +309,8 @@ def evaluate(
         raise InputError(dataset.models_dir(eval=True) / "models_info.json",
                          f"has no entry for obj_id {', '.join(map(str, strangers))}, which the targets list")
     images = {(s, i): _load_image(dataset, s, i) for s, i in _image_order(targets)}
+    vsd_keys, vsd_note = _vsd_images(dataset, list(images.values()), vsd)
+    check_depth_sizes(dataset, [im for key, im in images.items() if key in vsd_keys])
     loc_selected = _select_localization(loc_targets, images, results)
     det_selected = _select_detection(images, results)
     pairs = _PairErrors()
@@ -297,7 +319,6 @@ def evaluate(
     meshes = MeshLibrary(dataset.models_dir(eval=True))
     pairs.compute(results, lambda o: meshes.get(o).vertices.astype(np.float64), infos)
 
-    vsd_keys, vsd_note = _vsd_images(dataset, list(images.values()), vsd)
     vsd_values = {}
     if vsd_keys:
         from ..render import get_renderer

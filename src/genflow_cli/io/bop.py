@@ -31,7 +31,7 @@ from ..errors import InputError
 from ..geometry.poses import pose_matrix
 from .images import IMAGE_SUFFIXES, read_depth, read_mask, read_rgb
 from .jsonfile import read_json
-from .validate import box, int_keyed, integer, number, numbers, required, rotation_problem
+from .validate import box, int_keyed, integer, number, numbers, pose_problem, required, rotation_problem
 
 TARGETS_FILES = {"bop19": "test_targets_bop19.json", "bop24": "test_targets_bop24.json"}
 # fx and fy in pixels lie within these multiples of the image's larger side. At 0.1 a pinhole sees
@@ -270,13 +270,18 @@ def _annotations(path: Path, parse: Callable[[Any, str], Annotation]) -> dict[in
 
 
 def read_scene_gt(path: str | Path) -> dict[int, list[GtInstance]]:
-    """scene_gt.json -> {im_id: [GtInstance, ...]} in file order (the gt_id is the list index)."""
+    """scene_gt.json -> {im_id: [GtInstance, ...]} in file order (the gt_id is the list index). Its
+    poses are checked as a results file's are: a NaN or a scaled R there scores every estimate of
+    that instance wrong, silently."""
     path = Path(path)
 
     def parse(e: Any, where: str) -> GtInstance:
         obj_id = integer(path, required(path, e, "obj_id", where), "obj_id", where)
         R = numbers(path, required(path, e, "cam_R_m2c", where), 9, "cam_R_m2c", where)
         t = numbers(path, required(path, e, "cam_t_m2c", where), 3, "cam_t_m2c", where)
+        problem = pose_problem(R, t)
+        if problem is not None:
+            raise InputError(path, f"{where}: {problem}")
         return GtInstance(obj_id, R, t)
 
     return _annotations(path, parse)
@@ -335,13 +340,16 @@ def read_symmetries(path: str | Path) -> dict[int, tuple[np.ndarray, list[dict]]
 
 
 def read_models_info(path: str | Path) -> dict[int, ModelInfo]:
-    """models_info.json -> {obj_id: ModelInfo}."""
+    """models_info.json -> {obj_id: ModelInfo}. The diameter must be a positive number: MSSD and VSD
+    are fractions of it, and a NaN or negative one scores every estimate of the object wrong."""
     path = Path(path)
     data = int_keyed(path, read_json(path), "obj_id")
     out: dict[int, ModelInfo] = {}
     for obj_id, e in data.items():
         w = f"object {obj_id}"
-        diameter = number(path, required(path, e, "diameter", w), "diameter", w)
+        diameter = number(path, required(path, e, "diameter", w), "diameter", w, finite=True)
+        if diameter <= 0:
+            raise InputError(path, f"{w}: 'diameter' must be positive (mm), got {diameter:g}")
         mins = [number(path, required(path, e, f"min_{a}", w), f"min_{a}", w) for a in "xyz"]
         sizes = [number(path, required(path, e, f"size_{a}", w), f"size_{a}", w) for a in "xyz"]
         discrete, continuous = _symmetries(path, e, w)
@@ -393,6 +401,16 @@ def targets_from_gt(
 # ----------------------------------------------------------------------------------------------
 
 
+def check_split_folder(root: Path, name: str, what: str) -> None:
+    """A split (or split type) names one folder of the dataset `root`: an empty name or "." would
+    read the root itself as the split, and a path (../lmo/test) a folder of another dataset."""
+    if not name:
+        raise InputError(root, f"the {what} name is empty: give the name of a split folder of the dataset (test, val, ...)")
+    if name in (".", "..") or "/" in name or "\\" in name:
+        raise InputError(root, f"{what} {name!r} is not a folder name: give the name of a split folder of the dataset "
+                               "(test, val, ...), not a path")
+
+
 class BopDataset:
     """A BOP dataset folder, one split. Files load on first use and are cached.
 
@@ -401,8 +419,13 @@ class BopDataset:
 
     def __init__(self, root: str | Path, split: str = "test", split_type: str | None = None):
         self.root = Path(root)
+        if self.root.is_file():
+            raise InputError(self.root, "is a file, not a BOP dataset folder (the folder of camera.json, models/, test/...)")
         if not self.root.is_dir():
             raise InputError(self.root, "BOP dataset folder not found")
+        check_split_folder(self.root, split, "split")
+        if split_type is not None:
+            check_split_folder(self.root, split_type, "split type")
         self.split = split
         self.split_type = split_type
         self.split_dir = self.root / (split if split_type is None else f"{split}_{split_type}")

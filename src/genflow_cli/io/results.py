@@ -26,7 +26,7 @@ from ..geometry.poses import pose_matrix
 from .bop import ArrayEq
 from .jsonfile import read_text
 from .outputs import write_atomic
-from .validate import rotation_problem
+from .validate import pose_problem
 
 RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 
@@ -110,9 +110,7 @@ def parse_result_line(line: str, path: str | Path | None = None, line_no: int | 
         time = float(elems[6])
     except ValueError:
         raise InputError(path, f"{where}: time {elems[6].strip()!r} is not a number") from None
-    problem = rotation_problem(np.array(R))
-    if problem is None and not np.isfinite(t).all():
-        problem = "t holds a non-finite number"
+    problem = pose_problem(np.array(R), np.array(t))
     if problem is None and not (np.isfinite(score) and np.isfinite(time)):
         problem = "score and time must be finite"
     if problem is not None:

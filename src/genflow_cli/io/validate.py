@@ -20,6 +20,10 @@ from ..errors import InputError
 # 0.014 (lmo-dev's 150 poses), so 1e-3 would refuse it; a wrong matrix (zeros, 2R, a reflection) is
 # off by 1 or more.
 ROTATION_TOLERANCE = 0.05
+# The largest translation component, mm, of a pose taken as one: 10 km, beyond any object a camera
+# is asked to find (BOP's lie within 2.1 m). Past it a pose is a unit slip or garbage, and 1e300
+# overflows the pose errors' squares and the renderer's projection into inf and NaN.
+MAX_TRANSLATION_MM = 1e7
 
 
 def is_int(v: Any) -> bool:
@@ -92,3 +96,20 @@ def rotation_problem(R: np.ndarray) -> str | None:
     if off > ROTATION_TOLERANCE or abs(det - 1) > ROTATION_TOLERANCE:
         return f"R is not a rotation (R R^T differs from I by {off:.3g}, det {det:.3g}; a row-major rotation matrix is needed)"
     return None
+
+
+def translation_problem(t: np.ndarray) -> str | None:
+    """What makes a translation (mm) not one of an object in view (non-finite, or a component beyond
+    MAX_TRANSLATION_MM), or None: either gives errors and renderings of inf and NaN."""
+    t = np.asarray(t, np.float64).reshape(3)
+    if not np.isfinite(t).all():
+        return "t holds a non-finite number"
+    if np.abs(t).max() > MAX_TRANSLATION_MM:
+        return f"t ({' '.join(f'{v:g}' for v in t)}) lies beyond {MAX_TRANSLATION_MM:g} mm of the camera: t must be in mm"
+    return None
+
+
+def pose_problem(R: np.ndarray, t: np.ndarray) -> str | None:
+    """What makes (R, t) not a pose (`rotation_problem`, then `translation_problem`), or None: the
+    one check of every pose read, so that all readers refuse the same poses in the same words."""
+    return rotation_problem(R) or translation_problem(t)
