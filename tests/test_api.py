@@ -194,3 +194,44 @@ def test_a_whole_configuration_is_the_same_as_its_options():
         genflow.PipelineConfig(backend="GenFlow")  # a config made directly is checked as the CLI's options are
     with pytest.raises(InputError, match="screen_updates must be at least 2"):
         genflow.PipelineConfig(selection=replace(genflow.PipelineConfig().selection, screen_updates=1))
+
+
+@pytest.mark.parametrize("fields, error, match", [
+    (("1", np.eye(3), [0, 0, 500.0]), TypeError, "Pose's obj_id must be an integer, not '1'"),  # was "obj_id 1 has no mesh"
+    ((1, np.eye(4), [0, 0, 500.0]), InputError, r"Pose's R must be a 3x3 rotation matrix, is of shape \(4, 4\)"),
+    ((1, np.eye(3), [0, 500.0]), InputError, r"Pose's t must be 3 numbers \(mm\), is of shape \(2,\)"),
+    ((1, "eye", [0, 0, 500.0]), TypeError, "Pose's R must be a 3x3 rotation matrix, not 'eye'"),
+])
+def test_a_pose_is_checked_when_made(fields, error, match):
+    with pytest.raises(error, match=match):
+        genflow.Pose(*fields)
+    assert genflow.Pose(np.int64(1), np.eye(3), np.array([[0], [0], [500.0]])).t.shape == (3,)  # OpenCV's column
+
+
+@pytest.mark.parametrize("call, match", [
+    (lambda est, rgb, K, init: est.refine(rgb, K, [init[0].matrix]), r"^poses\[0\] must be a Pose \(.*\), not ndarray$"),
+    (lambda est, rgb, K, init: est.refine(rgb, K, init[0]), r"^poses must be a list of Pose \(.*\), not Pose$"),
+    (lambda est, rgb, K, init: est.estimate(rgb, K, None), r"^detections must be a list of Detection \(.*\), not NoneType$"),
+    (lambda est, rgb, K, init: est.estimate(rgb, K, str(EX / "detections.json")), "genflow.load_detections.*not str$"),
+    (lambda est, rgb, K, init: est.estimate(rgb, K, [{"obj_id": 1, "bbox": [1, 1, 9, 9]}]), r"^detections\[0\] must be a Detection"),
+])
+def test_arguments_of_another_kind_are_refused_saying_what_is_taken(cheap, call, match):
+    """Arrays, dicts, a path or None where the list of poses or detections goes failed deep inside."""
+    est, rgb, cam, init = cheap
+    with pytest.raises(TypeError, match=match):
+        call(est, rgb, cam.K, init)
+
+
+def test_a_config_or_an_option_of_another_kind_is_refused_in_words():
+    with pytest.raises(TypeError, match="^config must be a PipelineConfig, not str$"):
+        genflow.Estimator(meshes=EX / "models", config="x")
+    with pytest.raises(TypeError, match="^Estimator has no option 'bogus': its options are backend, checkpoint, "):
+        genflow.Estimator(meshes=EX / "models", bogus=1)
+
+
+def test_depth_with_no_reading_is_warned_of(cheap, caplog):
+    """Depth entirely NaN was taken as no depth without a word."""
+    est, rgb, cam, init = cheap
+    with caplog.at_level("WARNING", logger="genflow"):
+        est.refine(rgb, cam.K, init, depth=np.full(rgb.shape[:2], np.nan))
+    assert "depth holds no reading" in caplog.text

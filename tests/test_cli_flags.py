@@ -88,3 +88,31 @@ def test_an_out_named_neither_csv_nor_json_takes_either_format(tmp_path):
     done = genflow_here(*refine_args(w, tmp_path / "r.txt"), "--format", "json")
     assert done.returncode == 0, done.stderr
     assert json.loads((tmp_path / "r.txt").read_text())[0]["obj_id"] == 1
+
+
+def test_bop_csv_help_names_the_ray_extra():
+    """Rich took `[ray]` in the help for markup and showed `pip install 'genflow-cli'`."""
+    text = CliRunner().invoke(app, ["bop-csv", "--help"], env={"COLUMNS": "250"}).output
+    assert "pip install 'genflow-cli[ray]'" in text
+
+
+@pytest.mark.parametrize("options, words", [
+    (("--ray", "--ray-workers", "0"), "--ray-workers must be at least 1, got 0"),
+    (("--ray", "--ray-gpus", "-0.5"), "--ray-gpus must be a number, 0 or more, got -0.5"),
+    (("--ray", "--ray-cpus", "inf"), "--ray-cpus must be a number more than 0, got inf"),
+    (("--ray-cpus", "2"), "--ray-cpus needs --ray"),
+    (("--ray-workers", "2"), "--ray-workers needs --ray"),
+    (("--ray-gpus", "1"), "--ray-gpus needs --ray"),
+])
+def test_ray_options_are_checked_before_any_work_and_not_ignored_without_ray(tmp_path, monkeypatch, options, words):
+    """A bad --ray option was found once Ray ran and the results file (a header, an empty journal)
+    had been made; without --ray the options were ignored."""
+    from genflow_cli import pipeline
+
+    def work(*args, **kwargs):
+        raise AssertionError("bop-csv began work before checking its options")
+
+    monkeypatch.setattr(pipeline, "run_jobs", work)
+    bop, out = small_world(tmp_path / "world")["bop"], tmp_path / "out"
+    assert_one_line_error(genflow_here("bop-csv", bop, "--detections", bop / "detections.json", "--out-dir", out, *options), words)
+    assert not out.exists()

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from scipy.spatial.transform import Rotation
 
-from cli_helpers import assert_one_line_error, genflow
+from cli_helpers import assert_one_line_error, genflow, genflow_here
 from genflow_cli.build import make_coarse, make_scorer
 from genflow_cli.coarse.estimator import CoarseEstimator
 from genflow_cli.coarse.learned import LearnedScorer
@@ -131,6 +131,19 @@ def test_checkpoint_round_trip_and_bad_files(tmp_path, data):
         load_checkpoint(tmp_path / "mismatch.pt")
 
 
+def test_a_refiner_checkpoint_is_named_as_one_not_as_unknown_keys(tmp_path):
+    """The two kinds of checkpoint are easily given to each other's option: the error says where it goes."""
+    from genflow_cli.refine.network import PRESETS, GenFlowNet, save_checkpoint as save_refiner
+
+    save_refiner(tmp_path / "g.pt", GenFlowNet(PRESETS["small"]))
+    for read in (load_checkpoint, read_checkpoint):
+        with pytest.raises(InputError, match="a GenFlow refiner checkpoint, not a coarse model's: give it to --checkpoint") as info:
+            read(tmp_path / "g.pt")
+        assert info.value.path == tmp_path / "g.pt"
+    assert_one_line_error(genflow_here("train", "coarse", "--out", tmp_path / "c.pt", "--from", tmp_path / "g.pt", *TRAIN),
+                          "g.pt: a GenFlow refiner checkpoint, not a coarse model's")
+
+
 def test_estimator_crops_and_renders_at_the_scorers_size(data):
     seen = []
 
@@ -208,10 +221,11 @@ def test_train_command_resumes_and_its_checkpoint_scores_in_estimate(tmp_path):
     assert first["step"] == 2 and {"top1", "top10", "pos_rank", "bce", "acc"} <= set(first["validation"])
     assert "optimizer" in read_checkpoint(tmp_path / "c.train.pt") and first["config"]["input_size"] == 64
 
-    result = genflow("train", "coarse", "--out", out, "--resume", *TRAIN[2:], "--steps", "3")
+    result = genflow("train", "coarse", "--out", out, "--resume", *TRAIN[2:-4], "--steps", "3")  # its network, not given again
     assert result.returncode == 0, result.stderr
     second = read_checkpoint(out)
     assert second["step"] == 3
+    assert (second["train_config"]["blocks"], second["train_config"]["input_size"]) == (3, 64)  # the network trained
     assert any(not torch.equal(first["state_dict"][k], second["state_dict"][k]) for k in first["state_dict"])
     steps = [json.loads(line)["step"] for line in (tmp_path / "c.log.jsonl").read_text().splitlines()]
     assert steps[-1] == 3
@@ -221,12 +235,26 @@ def test_train_command_resumes_and_its_checkpoint_scores_in_estimate(tmp_path):
     assert result.returncode == 0, result.stderr
     tuned = read_checkpoint(smaller)
     assert tuned["config"] == {**second["config"], "input_size": 32} and tuned["steps_before"] == 3
+    assert (tuned["train_config"]["blocks"], tuned["train_config"]["input_size"]) == (3, 32)
 
     result = genflow("estimate", EXAMPLE / "rgb", "--meshes", EXAMPLE / "models", "--camera", EXAMPLE / "camera.json",
                      "--detections", EXAMPLE / "detections.json", "--out", tmp_path / "poses.csv", "--hypotheses", "1",
                      "--iterations", "1", "--backend", "classical", "--scorer", "learned", "--coarse-checkpoint", out,
                      "--coarse-search", "1")
     assert result.returncode == 0, result.stderr
+
+
+def test_a_run_from_a_checkpoint_refuses_options_that_reshape_its_network(tmp_path):
+    """A resumed run keeps its network and its crop size, a --from run its network: an option that says
+    otherwise would be ignored (and recorded as if it applied), so it is refused before any work."""
+    save_checkpoint(tmp_path / "c.train.pt", CoarseNet(TINY))
+    for option, value, kept in (("--blocks", "4", 3), ("--input-size", "32", 64)):
+        assert_one_line_error(genflow_here("train", "coarse", "--out", tmp_path / "c.pt", "--resume", *TRAIN[:-4], option, value),
+                              f"c.train.pt: {option} {value} differs from the run's {kept}: a resumed run keeps its network")
+    save_checkpoint(tmp_path / "f.pt", CoarseNet(TINY))
+    assert_one_line_error(genflow_here("train", "coarse", "--out", tmp_path / "d.pt", "--from", tmp_path / "f.pt", *TRAIN[:-4], "--blocks", "4"),
+                          "f.pt: --blocks 4 differs from the --from checkpoint's 3")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.train.pt", "f.pt"]
 
 
 def test_scorer_learned_with_a_missing_checkpoint_is_one_line(tmp_path):

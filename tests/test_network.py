@@ -321,6 +321,17 @@ def test_bad_checkpoints_are_input_errors_naming_the_file(tmp_path):
         load_checkpoint(tmp_path / "unknown.pt")
 
 
+def test_a_coarse_model_checkpoint_is_named_as_one_not_as_unknown_keys(tmp_path):
+    """The two kinds of checkpoint are easily given to each other's option: the error says where it goes."""
+    from genflow_cli.coarse.network import CoarseNet, CoarseNetConfig, save_checkpoint as save_coarse
+
+    save_coarse(tmp_path / "c.pt", CoarseNet(CoarseNetConfig(blocks=1, input_size=32, hidden=8)))
+    for read in (load_checkpoint, network.read_checkpoint):
+        with pytest.raises(InputError, match="a coarse-model checkpoint, not a GenFlow refiner's: give it to --coarse-checkpoint") as info:
+            read(tmp_path / "c.pt")
+        assert info.value.path == tmp_path / "c.pt"
+
+
 def test_backend_answers_the_refinement_loop(tmp_path, batch, monkeypatch):
     from genflow_cli.config import RefineConfig
     from genflow_cli.refine import genflow_backend

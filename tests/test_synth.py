@@ -244,6 +244,15 @@ def test_cli_synth_refuses_images_no_memory_holds_before_writing(tmp_path):
     assert not (tmp_path / "set").exists()
 
 
+@pytest.mark.parametrize("units", ["inch", "mm"])
+def test_cli_synth_refuses_mesh_units_without_meshes(tmp_path, units):
+    """--mesh-units is the --meshes files' unit: without them it did nothing, "inch" included."""
+    result = genflow_here("synth", tmp_path / "set", "--procedural", "1", "--mesh-units", units, "--scenes", "1",
+                          "--images-per-scene", "1", "--objects-per-scene", "1", "--distractors", "0", "--width", "64", "--height", "48")
+    assert_one_line_error(result, "--mesh-units needs --meshes")
+    assert not (tmp_path / "set").exists()
+
+
 def test_refiner_samples_are_crop_pairs_around_the_initial_pose(objects):
     size = 128
     generator = SampleGenerator(objects=objects, seed=1, crop_size=size, sensor=None)

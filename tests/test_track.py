@@ -476,3 +476,71 @@ def test_track_names_the_depth_image_it_expects(world, tmp_path, no_work):
     assert_one_line_error(genflow_here(*track_args(world, out, depth=world["depth"])),
                           f"{world['depth']}: no depth image for 000004.png (expected 000004.png, .tif or .tiff)")
     assert not out.exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# options that mean nothing for the frames given, and an --init that cannot start the tracks
+# ----------------------------------------------------------------------------------------------
+
+
+def test_track_refuses_depth_with_a_video_or_a_dataset(world, tmp_path, no_work):
+    """A video has no depth frames and a dataset has its own: --depth (here a folder that does not
+    even exist) was ignored."""
+    import cv2
+
+    from cli_helpers import assert_one_line_error, genflow_here
+
+    video = tmp_path / "clip.mp4"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (640, 480))
+    writer.write(cv2.imread(str(world["image"])))
+    writer.release()
+    out = tmp_path / "o.csv"
+    assert_one_line_error(genflow_here(*track_args(world, out, frames=video, depth=tmp_path / "nowhere")),
+                          "clip.mp4", "is a video, which has no depth frames to pair with --depth")
+    assert_one_line_error(genflow_here("track", "--dataset", world["bop"], "--init", world["init"], "--out", out,
+                                       "--depth", world["depth"]), "--depth is for FRAMES")
+    assert not out.exists()
+
+
+def _init_of(tmp, name, *rows) -> str:
+    """An --init CSV of the header and these rows."""
+    path = tmp / name
+    path.write_text("scene_id,im_id,obj_id,score,R,t,time\n" + "".join(f"{r}\n" for r in rows))
+    return path
+
+
+def test_track_refuses_an_init_of_no_rows_or_another_scene(world, tmp_path, no_work):
+    from cli_helpers import assert_one_line_error, genflow_here
+
+    out, row = tmp_path / "o.csv", world["init"].read_text().splitlines()[1]
+    empty = _init_of(tmp_path, "empty.csv")
+    assert_one_line_error(genflow_here(*track_args(world, out, init=empty)), "empty.csv", "holds no rows")
+    scene_3 = _init_of(tmp_path, "scene3.csv", "3" + row[row.index(","):])  # the dataset's scene is 2
+    assert_one_line_error(genflow_here("track", "--dataset", world["bop"], "--scene", "2", "--init", scene_3, "--out", out),
+                          "scene3.csv", "its rows are for scene 3, not the tracked scene 2 (--scene)")
+    assert not out.exists()
+
+
+def test_track_refuses_a_repeated_init_row_and_tracks_two_instances_of_an_object(world, tmp_path, no_work):
+    """The same object at the same pose twice is one instance written twice; at two poses it is two."""
+    from cli_helpers import assert_one_line_error, genflow_here
+    from genflow_cli.track import read_init
+
+    out, row = tmp_path / "o.csv", world["init"].read_text().splitlines()[1]
+    twice = _init_of(tmp_path, "twice.csv", row, row)
+    assert_one_line_error(genflow_here(*track_args(world, out, init=twice)),
+                          "twice.csv", "line 3 repeats line 2 (obj_id 1 at the same pose)")
+    assert not out.exists()
+    fields = row.split(",")
+    x, y, z = fields[5].split()
+    fields[5] = f"{float(x) + 100:g} {y} {z}"
+    assert [r.obj_id for r in read_init(_init_of(tmp_path, "two.csv", row, ",".join(fields)))] == [1, 1]
+
+
+def test_an_init_for_another_image_is_taken_for_the_first_frame_with_a_warning(caplog):
+    from genflow_cli.track import first_frame_poses
+
+    rows = [PoseEstimate(0, 5, 1, 1.0, np.eye(3), np.array([0, 0, 500.0]), -1)]
+    with caplog.at_level("WARNING", logger="genflow"):
+        assert [obj_id for obj_id, _ in first_frame_poses("init.csv", rows, 0)] == [1]
+    assert "its rows are for im_id 5, the first frame is im_id 0" in caplog.text

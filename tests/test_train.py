@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -11,8 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-from cli_helpers import assert_one_line_error, genflow
-from genflow_cli.refine.genflow_backend import GenFlowBackend
+from cli_helpers import assert_one_line_error, genflow, genflow_here
+from genflow_cli.coarse.learned import DEFAULT_CHECKPOINT as SHIPPED_COARSE
+from genflow_cli.refine.genflow_backend import DEFAULT_CHECKPOINT as SHIPPED, GenFlowBackend
 from genflow_cli.refine.network import load_checkpoint, read_checkpoint
 from genflow_cli.train.data import ValidationSet
 from genflow_cli.train.refiner import TrainConfig, learning_rate, pose_weight
@@ -90,6 +92,75 @@ def test_train_command_bad_input_is_one_line(tmp_path):
     assert_one_line_error(genflow("train", "refiner", "--out", tmp_path / "g.pt", "--preset", "huge"), "preset")
     assert_one_line_error(genflow("train", "refiner", "--out", tmp_path / "g.pt", "--steps", "0"), "--steps")
     assert_one_line_error(genflow("train", "refiner", "--out", tmp_path / "g.pt", "--mask-band", "-1"), "--mask-band")
+
+
+def _files(folder) -> dict[str, bytes]:
+    """Every file under `folder` with its bytes (a link as where it points): to show a run left them as they were."""
+    return {str(p.relative_to(folder)): os.readlink(p).encode() if p.is_symlink() else p.read_bytes()
+            for p in sorted(folder.rglob("*")) if p.is_file() or p.is_symlink()}
+
+
+def test_train_never_writes_over_the_checkpoint_it_starts_from(tmp_path):
+    """NAME.pt, NAME.train.pt and NAME.log.jsonl are each refused, before any work, where they would be
+    the --from checkpoint (by another spelling or a link too), or the one --resume goes on from."""
+    shutil.copy(SHIPPED, tmp_path / "g.pt")
+    shutil.copy(SHIPPED, tmp_path / "s.train.pt")
+    (tmp_path / "l.log.jsonl").symlink_to(tmp_path / "g.pt")
+    shutil.copy(SHIPPED, tmp_path / "r.train.pt")
+    (tmp_path / "r.pt").symlink_to(tmp_path / "r.train.pt")
+    before = _files(tmp_path)
+    for out, start, named in ((tmp_path / "g.pt", tmp_path / "g.pt", "g.pt: is the --from checkpoint"),
+                              (tmp_path / "." / "g.pt", tmp_path / "g.pt", "is the --from checkpoint"),
+                              (tmp_path / "s.pt", tmp_path / "s.train.pt", "s.train.pt: is the --from checkpoint"),
+                              (tmp_path / "l.pt", tmp_path / "g.pt", "l.log.jsonl: is the --from checkpoint")):
+        assert_one_line_error(genflow_here("train", "refiner", "--from", start, "--out", out, *TINY), named)
+    assert_one_line_error(genflow_here("train", "refiner", "--resume", "--out", tmp_path / "r.pt", *TINY),
+                          "r.pt: is the --resume checkpoint")
+    assert _files(tmp_path) == before
+
+
+def test_an_out_the_run_could_not_write_is_refused_before_any_work(tmp_path):
+    (tmp_path / "tr").mkdir()
+    (tmp_path / "gt.csv").write_text("x\n")
+    before = _files(tmp_path)
+    for out, named in ((tmp_path / "tr", "tr: is a folder"), (tmp_path / "gt.csv" / "x.pt", "gt.csv: is a file, not a folder"),
+                       (tmp_path / "gt.csv", "gt.csv: output needs a file name ending in .pt")):
+        assert_one_line_error(genflow_here("train", "refiner", "--out", out, *TINY), named, "(--out)")
+    (tmp_path / "n.log.jsonl").mkdir()
+    assert_one_line_error(genflow_here("train", "refiner", "--out", tmp_path / "n.pt", *TINY),
+                          "n.log.jsonl: is a folder", "beside --out")
+    assert _files(tmp_path) == before and sorted(p.name for p in tmp_path.iterdir()) == ["gt.csv", "n.log.jsonl", "tr"]
+
+
+def test_a_run_from_a_checkpoint_refuses_a_preset_that_is_not_its_networks(tmp_path):
+    """A resumed or --from run trains the checkpoint's network: a --preset it would ignore (and record)
+    is refused; one that matches, or none, goes on."""
+    shutil.copy(SHIPPED, tmp_path / "g.train.pt")  # the small preset's network
+    assert_one_line_error(genflow_here("train", "refiner", "--out", tmp_path / "g.pt", "--resume", "--preset", "default", *TINY),
+                          "g.train.pt: --preset default differs from the run's small: a resumed run keeps its network")
+    assert_one_line_error(genflow_here("train", "refiner", "--out", tmp_path / "h.pt", "--from", SHIPPED, "--preset", "default", *TINY),
+                          "--preset default differs from the --from checkpoint's small")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["g.train.pt"]
+
+
+def test_a_coarse_checkpoint_given_to_the_refiner_trainer_is_named_as_one(tmp_path):
+    assert_one_line_error(genflow_here("train", "refiner", "--out", tmp_path / "g.pt", "--from", SHIPPED_COARSE, *TINY),
+                          "coarse.pt: a coarse-model checkpoint, not a GenFlow refiner's", "--coarse-checkpoint")
+    assert not any(tmp_path.iterdir())
+
+
+def test_a_checkpoint_that_fails_to_save_leaves_no_part_of_a_file(tmp_path):
+    run = _run_of(torch.nn.Linear(3, 1), tmp_path)
+    run.state_path, run.scores, run.steps_before, run.config = tmp_path / "n.train.pt", {}, 0, TrainConfig()
+
+    def save_network(f, **extra):
+        torch.save({"the first half": "of a checkpoint"}, f)
+        raise KeyboardInterrupt  # Ctrl-C before the rest is written
+
+    run.save_network = save_network
+    with pytest.raises(KeyboardInterrupt):
+        run._save()
+    assert not any(tmp_path.iterdir())
 
 
 DDP_WORKER = """

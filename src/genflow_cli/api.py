@@ -14,6 +14,8 @@ built as the CLI builds them (build.py), so the two give the same poses for the 
 
 from __future__ import annotations
 
+import inspect
+import logging
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -28,10 +30,13 @@ from .io.bop import check_in_pixels, check_intrinsics, read_camera
 from .io.detections import Detection, check_box, check_score, load_detections, usable_detections
 from .io.images import METRES_BELOW_MM, read_rgb as read_image
 from .io.meshes import DEFAULT_UNITS, MESH_OBJECTS, MeshLibrary
-from .io.validate import rotation_problem
+from .io.validate import pose_problem
 from .stages import Pose
 
 __all__ = ["Estimator", "Pose", "PipelineConfig", "load_detections", "read_camera", "read_image"]
+
+log = logging.getLogger("genflow")
+OPTIONS = tuple(inspect.signature(PipelineConfig.from_options).parameters)  # the CLI's, as keywords
 
 
 def _check_image(rgb: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -69,6 +74,8 @@ def _check_depth(depth: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray
         raise InputError(None, f"depth holds negative values (down to {depth.min():g}); depth is in mm, 0 = no reading")
     if 0 < depth.max() < METRES_BELOW_MM:
         raise InputError(None, f"depth's largest value is {depth.max():g}: depth must be in mm, not metres (multiply by 1000)")
+    if not depth.any():  # a depth given is meant to be used: say that it cannot be
+        log.warning("depth holds no reading (every pixel 0, NaN or infinite): the poses are fitted to the image alone")
     return depth
 
 
@@ -92,14 +99,23 @@ def _check_masks(masks: list[np.ndarray | None] | None, n_poses: int, shape: tup
     return out
 
 
+def _check_list(items, name: str, kind: type, hint: str) -> None:
+    """`items` a list (or tuple) of `kind`: a path, a single item, arrays or dicts where the list is
+    expected would fail deep inside as an error about a missing attribute."""
+    if not isinstance(items, (list, tuple)):
+        raise TypeError(f"{name} must be a list of {kind.__name__} ({hint}), not {type(items).__name__}")
+    for i, item in enumerate(items):
+        if not isinstance(item, kind):
+            raise TypeError(f"{name}[{i}] must be a {kind.__name__} ({hint}), not {type(item).__name__}")
+
+
 def _check_poses(poses: list[Pose]) -> None:
     """Poses to refine as the CLI checks --init: finite, R a rotation, the object in front of the
     camera; any other refines into a pose that is NaN or means nothing."""
+    _check_list(poses, "poses", Pose, "genflow.Pose(obj_id, R, t) or Pose.from_matrix(obj_id, matrix)")
     for i, p in enumerate(poses):
-        problem = rotation_problem(p.R)
-        if problem is None and not np.isfinite(p.t).all():
-            problem = "t holds a non-finite number"
-        if problem is None and np.asarray(p.t, np.float64).reshape(3)[2] <= 0:
+        problem = pose_problem(p.R, p.t)
+        if problem is None and p.t[2] <= 0:
             problem = "t's z must be positive (the object in front of the camera)"
         if problem is not None:
             raise InputError(None, f"poses[{i}] (obj_id {p.obj_id}): {problem}")
@@ -108,6 +124,7 @@ def _check_poses(poses: list[Pose]) -> None:
 def _check_detections(detections: list[Detection]) -> None:
     """Detections made in code as the readers check a detections file's: a box of finite numbers
     and positive size, a score of at most 1 (a pose's score is the detection's times its fit)."""
+    _check_list(detections, "detections", Detection, "genflow.load_detections(path) reads a detections file")
     for i, d in enumerate(detections):
         path, where = d.source
         where = where or f"detections[{i}]"
@@ -128,6 +145,18 @@ def _mesh_library(meshes, units: str) -> MeshLibrary:
     return MeshLibrary(meshes, units)
 
 
+def _check_options(config: PipelineConfig | None, device: str, options: dict) -> None:
+    """`Estimator`'s config or keyword options (not both), each of them a kind it takes: a wrong
+    one would fail deep inside, in words about another function."""
+    if config is not None and not isinstance(config, PipelineConfig):
+        raise TypeError(f"config must be a PipelineConfig, not {type(config).__name__}")
+    if config is not None and (options or device != DEFAULT_DEVICE):
+        raise TypeError("give a config or options (device included), not both")
+    unknown = [name for name in options if name not in OPTIONS]
+    if unknown:
+        raise TypeError(f"Estimator has no option {unknown[0]!r}: its options are {', '.join(OPTIONS)}")
+
+
 class Estimator:
     """Pose estimation and refinement for one set of meshes, given as a folder (BOP names or
     objects.json), a single mesh file (obj_000005.ply is obj_id 5), a mapping {obj_id:
@@ -139,8 +168,7 @@ class Estimator:
 
     def __init__(self, meshes: str | Path | Mapping | trimesh.Trimesh | MeshLibrary, device: str = DEFAULT_DEVICE, *,
                  mesh_units: str = DEFAULT_UNITS, config: PipelineConfig | None = None, **options):
-        if config is not None and (options or device != DEFAULT_DEVICE):
-            raise TypeError("give a config or options (device included), not both")
+        _check_options(config, device, options)
         self.meshes = _mesh_library(meshes, mesh_units)
         self.config = config if config is not None else PipelineConfig.from_options(device=device, **options)
         self.pipeline = build_pose_estimator(self.config)
@@ -161,9 +189,9 @@ class Estimator:
         alignment score clipped to [0, 1], as `genflow refine` writes it."""
         rgb, K = _check_image(rgb, K)
         depth = _check_depth(depth, rgb.shape[:2])
+        _check_poses(poses)
         if not poses:
             return []
-        _check_poses(poses)
         masks = _check_masks(masks, len(poses), rgb.shape[:2])
         models = [self.meshes.get(p.obj_id) for p in poses]
         result = self.refiner.refine(rgb, K, models, np.stack([p.matrix for p in poses]), depth, masks=masks)

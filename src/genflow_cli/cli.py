@@ -18,9 +18,11 @@ import typer
 from rich.console import Console
 from typer.core import TyperGroup
 from rich.logging import RichHandler
+from rich.markup import escape
 
 from . import __version__
 from .build import build_pose_estimator, check_checkpoints, make_refiner
+from .cluster import RAY_CPUS, RAY_EXTRA, estimate_on_ray
 from .config import DEFAULT_DEVICE, CoarseConfig, PipelineConfig, RefineConfig, SearchConfig, SelectionConfig, StartsConfig, TemplateConfig
 from .device import DEVICE_HELP, resolve_device
 from .errors import InputError, Interrupted
@@ -244,9 +246,9 @@ def bop_csv(
     refine_in_mask: bool = RefineInMaskOpt,
     device: str = DeviceOpt,
     workers: Optional[int] = WorkersOpt,
-    ray: bool = flag(False, "--ray", help="Process the images on a Ray cluster: RAY_ADDRESS's, else a local one for the run (pip install 'genflow-cli[ray]')."),
+    ray: bool = flag(False, "--ray", help=f"Process the images on a Ray cluster: RAY_ADDRESS's, else a local one for the run ({escape(RAY_EXTRA)})."),
     ray_workers: Optional[int] = typer.Option(None, "--ray-workers", help="With --ray: workers (default: as many as the cluster's CPUs, or GPUs, hold)."),
-    ray_cpus: float = typer.Option(1.0, "--ray-cpus", help="With --ray: CPUs (torch threads) per worker."),
+    ray_cpus: Optional[float] = typer.Option(None, "--ray-cpus", help=f"With --ray: CPUs (torch threads) per worker (default: {RAY_CPUS:g})."),
     ray_gpus: Optional[float] = typer.Option(None, "--ray-gpus", help="With --ray: GPUs per worker, a fraction shares one (default: 1 if the cluster has GPUs)."),
 ) -> None:
     """Run over every target image of a BOP dataset and write a challenge submission CSV (resumable).
@@ -265,12 +267,14 @@ def bop_csv(
                                          coarse_search=coarse_search, templates=templates, device=device)  # bad options: one line, before any worker starts
     if ray and workers is not None:
         raise InputError(None, "--workers is for a run on this machine: with --ray give --ray-workers")
+    ray_options = {"--ray-workers": ray_workers, "--ray-cpus": ray_cpus, "--ray-gpus": ray_gpus}
+    if not ray and (given := [name for name, value in ray_options.items() if value is not None]):
+        raise InputError(None, f"{given[0]} needs --ray")
     check_checkpoints(config)
     library = MeshLibrary(bop.models_dir())
-    if ray:
-        from .cluster import estimate_on_ray
-
-        results = estimate_on_ray(bop.models_dir(), DEFAULT_UNITS, config, ray_workers, ray_cpus, ray_gpus)  # each worker builds its own
+    if ray:  # its options checked before Ray starts or the results file is made
+        results = estimate_on_ray(bop.models_dir(), DEFAULT_UNITS, config, ray_workers,  # each worker builds its own
+                                  RAY_CPUS if ray_cpus is None else ray_cpus, ray_gpus)
     else:
         resolve_device(config.device)  # --device cuda where there is none: one line, before any work
         results = estimate_here(config, bop.models_dir(), DEFAULT_UNITS, workers)
@@ -336,7 +340,7 @@ def synth(
     split: str = typer.Option("test", "--split", help="Split folder name (test, train_pbr, ...)."),
     sensor_effects: bool = flag(False, "--sensor-effects/--clean", help="Blur, noise, colour jitter, depth noise and holes."),
     sequence: bool = flag(False, "--sequence", help="Each scene's images are the frames, in order, of a camera moving smoothly around it (for `genflow track`)."),
-    mesh_units: str = UnitsOpt,
+    mesh_units: Optional[str] = typer.Option(None, "--mesh-units", help=f"Unit of the --meshes files: mm (BOP), cm or m (default: {DEFAULT_UNITS})."),
 ) -> None:
     """Make a synthetic BOP dataset: RGB-D images of objects on a plane with exact ground truth.
 
@@ -392,9 +396,9 @@ def track(
     import json
 
     from .io.outputs import check_output_file, check_output_folder, write_atomic
-    from .io.results import PoseEstimate, read_result_rows, write_results
+    from .io.results import PoseEstimate, write_results
     from .pipeline import image_names_path
-    from .track import Overlays, Tracker, TrackConfig, dataset_frames, first_frame_poses, folder_frames, scene_of
+    from .track import Overlays, Tracker, TrackConfig, dataset_frames, first_frame_poses, folder_frames, read_init, scene_of
     from .track import number_in as _frame_number
 
     if (frames is None) == (dataset is None):
@@ -405,7 +409,9 @@ def track(
         raise InputError(None, "--iterations must be at least 1 and --lost-certainty within 0..1")
     if backend == "oracle":
         raise InputError(None, "the oracle backend needs ground truth: it is for `genflow refine --dataset` only")
-    rows_in = [row for _, row in read_result_rows(init, in_front=True)] if init is not None else None
+    if dataset is not None and depth is not None:
+        raise InputError(depth, "--depth is for FRAMES: a --dataset's depth is its own (--no-depth leaves it out)")
+    rows_in = read_init(init, scene if dataset is not None else None) if init is not None else None
     if dataset is not None:
         bop = BopDataset(dataset)
         library = MeshLibrary(meshes or bop.models_dir(), mesh_units)
@@ -482,7 +488,7 @@ def train_refiner_command(
     steps: int = typer.Option(TrainConfig.steps, "--steps", help="Total optimizer steps (a resumed run goes on to this many)."),
     batch: int = typer.Option(TrainConfig.batch, "--batch", help="Samples per step and process."),
     lr: float = typer.Option(TrainConfig.lr, "--lr", help="Peak learning rate (AdamW)."),
-    preset: str = typer.Option(TrainConfig.preset, "--preset", help="Network size: small (128 px crops, for CPUs) or default (256 px)."),
+    preset: Optional[str] = typer.Option(TrainConfig.preset, "--preset", help="Network size of a new run: small (128 px crops, for CPUs; the default) or default (256 px). A resumed or --from run keeps its checkpoint's."),
     resume: bool = flag(False, "--resume", help="Go on from NAME.train.pt."),
     start_from: Optional[Path] = typer.Option(None, "--from", help="Start from this network checkpoint (e.g. the shipped one) instead of ImageNet."),
     device: str = typer.Option(DEFAULT_DEVICE, "--device", help="cpu, cuda, cuda:N or auto."),
@@ -525,8 +531,8 @@ def train_coarse_command(
     batch: int = typer.Option(CoarseTrainConfig.batch, "--batch", help="Detections per step and process."),
     hypotheses: int = typer.Option(CoarseTrainConfig.hypotheses, "--hypotheses", help="Labelled hypotheses per detection (half positive)."),
     lr: float = typer.Option(CoarseTrainConfig.lr, "--lr", help="Peak learning rate (AdamW)."),
-    blocks: int = typer.Option(CoarseTrainConfig.blocks, "--blocks", help="EfficientNet-Lite0 blocks kept (16: all, the paper-size model; fewer: faster on CPUs)."),
-    input_size: Optional[int] = typer.Option(CoarseTrainConfig.input_size, "--input-size", help="Crop and render side in pixels (default 224, the paper's; with --from, the checkpoint's)."),
+    blocks: Optional[int] = typer.Option(CoarseTrainConfig.blocks, "--blocks", help="EfficientNet-Lite0 blocks kept by a new run (default 16: all, the paper-size model; fewer: faster on CPUs). A resumed or --from run keeps its checkpoint's."),
+    input_size: Optional[int] = typer.Option(CoarseTrainConfig.input_size, "--input-size", help="Crop and render side in pixels (default 224, the paper's; with --from, the checkpoint's unless given; a resumed run keeps its own)."),
     resume: bool = flag(False, "--resume", help="Go on from NAME.train.pt."),
     start_from: Optional[Path] = typer.Option(None, "--from", help="Start from this coarse checkpoint instead of ImageNet."),
     device: str = typer.Option(DEFAULT_DEVICE, "--device", help="cpu, cuda, cuda:N or auto."),

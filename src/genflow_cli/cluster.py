@@ -18,6 +18,7 @@ image that kills its worker MAX_ATTEMPTS times is reported and skipped like any 
 from __future__ import annotations
 
 import logging
+import math
 from collections import deque
 from dataclasses import replace
 from functools import partial
@@ -30,6 +31,7 @@ from .workers import MAX_ATTEMPTS, PoseWorker, build_estimate_work
 log = logging.getLogger("genflow")
 
 RAY_EXTRA = "pip install 'genflow-cli[ray]'"
+RAY_CPUS = 1.0  # CPUs (torch threads) per worker
 
 
 def require_ray():
@@ -41,7 +43,18 @@ def require_ray():
     return ray
 
 
-def estimate_on_ray(models: Path, mesh_units: str, config: PipelineConfig, workers: int | None = None, cpus: float = 1.0,
+def check_ray_options(workers: int | None, cpus: float, gpus: float | None) -> None:
+    """--ray-workers, --ray-cpus and --ray-gpus, checked before Ray starts or any output is made:
+    a run refused once it has begun leaves a results file without rows behind."""
+    if workers is not None and workers < 1:
+        raise InputError(None, f"--ray-workers must be at least 1, got {workers}")
+    if not (math.isfinite(cpus) and cpus > 0):
+        raise InputError(None, f"--ray-cpus must be a number more than 0, got {cpus:g}")
+    if gpus is not None and not (math.isfinite(gpus) and gpus >= 0):
+        raise InputError(None, f"--ray-gpus must be a number, 0 or more, got {gpus:g}")
+
+
+def estimate_on_ray(models: Path, mesh_units: str, config: PipelineConfig, workers: int | None = None, cpus: float = RAY_CPUS,
                     gpus: float | None = None):
     """The results source (for `pipeline.run_jobs`) of `bop-csv --ray` with this pipeline."""
     resolved = {name: Path(path).resolve() for name in ("checkpoint", "coarse_checkpoint")  # the workers' folder may differ
@@ -63,17 +76,14 @@ def _worker_count(ray, workers: int | None, cpus: float, gpus: float, jobs: int)
 def _gpus_per_worker(ray, gpus: float | None, device: str) -> float:
     """The GPUs a worker asks for: `gpus`, else one where the cluster has GPUs and the device allows them."""
     if gpus is not None:
-        if gpus < 0:
-            raise InputError(None, "--ray-gpus must be 0 or more")
         return gpus
     return 1.0 if device != "cpu" and ray.cluster_resources().get("GPU", 0) >= 1 else 0.0
 
 
-def on_ray(build, workers: int | None = None, cpus: float = 1.0, gpus: float | None = None, device: str = DEFAULT_DEVICE):
+def on_ray(build, workers: int | None = None, cpus: float = RAY_CPUS, gpus: float | None = None, device: str = DEFAULT_DEVICE):
     """A results source for `pipeline.run_jobs`: the jobs processed by Ray actors, each of `cpus`
     CPUs (torch threads) and `gpus` GPUs, each running the work function that `build()` makes."""
-    if cpus <= 0:
-        raise InputError(None, "--ray-cpus must be more than 0")
+    check_ray_options(workers, cpus, gpus)
     ray = require_ray()
 
     def results(jobs):

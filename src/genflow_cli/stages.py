@@ -18,6 +18,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from .errors import InputError
 from .geometry.poses import pose_matrix
 from .io.detections import Detection  # read from BOP/CNOS files there, its mask decoded on demand
 from .io.meshes import ObjectModel
@@ -160,6 +161,20 @@ class Pose:
     t: np.ndarray  # (3,) mm
     score: float = 1.0
 
+    def __post_init__(self) -> None:
+        """Checked (and R, t made float arrays) where a user makes a pose: an obj_id "1" would be
+        looked up as a mesh that is not there, and an R or t of another shape fail deep in the
+        refiner as a numpy reshape error."""
+        if isinstance(self.obj_id, bool) or not isinstance(self.obj_id, (int, np.integer)):
+            raise TypeError(f"Pose's obj_id must be an integer, not {self.obj_id!r}")
+        R, t = self._numbers(self.R, "R", "a 3x3 rotation matrix"), self._numbers(self.t, "t", "3 numbers (mm)")
+        if R.shape != (3, 3):
+            raise InputError(None, f"Pose's R must be a 3x3 rotation matrix, is of shape {R.shape}")
+        if t.size != 3:  # a column too, as OpenCV gives it
+            raise InputError(None, f"Pose's t must be 3 numbers (mm), is of shape {t.shape}")
+        for name, value in (("obj_id", int(self.obj_id)), ("R", R), ("t", t.reshape(3))):
+            object.__setattr__(self, name, value)
+
     @property
     def matrix(self) -> np.ndarray:
         """(4, 4) model-to-camera."""
@@ -171,5 +186,15 @@ class Pose:
 
     @classmethod
     def from_matrix(cls, obj_id: int, matrix: np.ndarray, score: float = 1.0) -> "Pose":
-        matrix = np.asarray(matrix, np.float64)
-        return cls(int(obj_id), matrix[:3, :3].copy(), matrix[:3, 3].copy(), float(score))
+        matrix = cls._numbers(matrix, "matrix", "a 4x4 model-to-camera matrix")
+        if matrix.shape not in ((4, 4), (3, 4)):
+            raise InputError(None, f"Pose's matrix must be a 4x4 model-to-camera matrix, is of shape {matrix.shape}")
+        return cls(obj_id, matrix[:3, :3].copy(), matrix[:3, 3].copy(), float(score))
+
+    @staticmethod
+    def _numbers(value, name: str, what: str) -> np.ndarray:
+        """A Pose field as a float array, or a TypeError that names the field and what it takes."""
+        try:
+            return np.asarray(value, np.float64)
+        except (TypeError, ValueError):
+            raise TypeError(f"Pose's {name} must be {what}, not {value!r}") from None

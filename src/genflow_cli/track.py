@@ -29,6 +29,7 @@ from .io.detections import Detection
 from .io.images import check_depth, check_image, depth_image_for, list_images, read_depth, read_rgb
 from .io.meshes import MeshLibrary
 from .io.outputs import check_not_input
+from .io.results import read_result_rows
 from .viz import colour_for, draw_contours, object_masks, write_picture
 
 ITERATIONS = 2  # outer iterations per frame
@@ -118,6 +119,9 @@ def folder_frames(images: Path, camera: Path, depth: Path | None = None) -> Fram
     depth image 16-bit and of its image's size."""
     cameras, camera = read_camera_file(camera), Path(camera)
     if Path(images).suffix.lower() in VIDEO_SUFFIXES:
+        if depth is not None:
+            raise InputError(images, "is a video, which has no depth frames to pair with --depth: leave out --depth, "
+                                     "or give the frames as a folder of images")
         check_image_size(Path(images), _video_size(Path(images)), camera_of(cameras, 0, camera), camera)
         return _video_frames(Path(images), cameras, camera)
     paths = list_images(images)
@@ -240,11 +244,40 @@ class Tracker:
         return found[0] if found else None
 
 
+def read_init(init: Path, scene_id: int | None = None) -> list:
+    """--init's rows (those of scene `scene_id`, where the frames are a dataset's scene), checked
+    before any work: a file of no rows, or of another scene's, has no pose to start from, and a
+    row that repeats another (the same object at the same pose) would track one object twice."""
+    numbered = read_result_rows(init, in_front=True)
+    if not numbered:
+        raise InputError(init, "holds no rows: give the first frame's poses (scene_id,im_id,obj_id,score,R,t,time)")
+    mine = [(n, r) for n, r in numbered if scene_id is None or r.scene_id == scene_id]
+    if not mine:
+        scenes = ", ".join(str(s) for s in sorted({r.scene_id for _, r in numbered}))
+        raise InputError(init, f"its rows are for scene {scenes}, not the tracked scene {scene_id} (--scene)")
+    _refuse_repeated_rows(init, mine)
+    return [r for _, r in mine]
+
+
+def _refuse_repeated_rows(init: Path, numbered) -> None:
+    """Two rows of one image with the same obj_id and the same pose are one instance written twice
+    (two instances of an object are rows with different poses, and are both tracked)."""
+    seen = {}
+    for n, r in numbered:
+        key = (r.scene_id, r.im_id, r.obj_id, r.R.tobytes(), r.t.tobytes())
+        if key in seen:
+            raise InputError(init, f"line {n} repeats line {seen[key]} (obj_id {r.obj_id} at the same pose): "
+                                   "the object would be tracked twice; remove one")
+        seen[key] = n
+
+
 def first_frame_poses(init: Path, rows, im_id: int) -> list[tuple[int, np.ndarray]]:
     """The initial poses: the rows of the first frame's im_id, or all rows where they name one
-    image only (a CSV made for that frame under another id)."""
+    image only (a CSV made for that frame under another id, which a warning says)."""
     mine = [r for r in rows if r.im_id == im_id]
     if not mine and len({(r.scene_id, r.im_id) for r in rows}) == 1:
+        log.warning("%s: its rows are for im_id %d, the first frame is im_id %d: they are taken as its poses",
+                    init, rows[0].im_id, im_id)
         mine = rows
     if not mine:
         raise InputError(init, f"no pose for the first frame (im_id {im_id}); its rows are for im_id "

@@ -4,9 +4,10 @@ A run that computes for an hour and then finds its output folder unwritable, or 
 results over the detections it reads, loses the hour or the input. So every output path is checked
 first (`check_output_file`, `check_output_folder`): not a folder where a file is wanted, its parent a
 folder that can be written, and not one of the run's inputs (compared as files, so that a symlink or
-another spelling of the same path is caught too). Whole files (`write_atomic`) go to a temporary
-name beside the target and are renamed onto it when complete: a crash, a full disk or Ctrl-C leaves
-the previous file or the complete new one, never a part.
+another spelling of the same path is caught too). Whole files (`write_atomic`, or `write_atomic_with`
+for a writer that streams) go to a temporary name beside the target and are renamed onto it when
+complete: a crash, a full disk or Ctrl-C leaves the previous file or the complete new one, never a
+part, and no temporary.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from __future__ import annotations
 import os
 import tempfile
 from pathlib import Path
-from typing import Iterable, Mapping
+from typing import BinaryIO, Callable, Iterable, Mapping
 
 from ..errors import InputError
 
@@ -70,10 +71,10 @@ def check_output_file(path: str | Path, inputs: Inputs | None = None, suffixes: 
     """A file that will be written: not a folder nor a device, not an input, with a known suffix
     (when `suffixes` are given), in a folder that exists (made if absent) and can be written."""
     path = Path(path)
+    if path.is_dir():  # first: a folder's name would have the wrong suffix too, and this says why
+        raise InputError(path, "is a folder: give a file name")
     if suffixes is not None and path.suffix.lower() not in suffixes:
         raise InputError(path, f"output needs a file name ending in {' or '.join(suffixes)}")
-    if path.is_dir():
-        raise InputError(path, "is a folder: give a file name")
     if path.exists() and not path.is_file():
         raise InputError(path, "is not a regular file")
     check_not_input(path, inputs or {})
@@ -93,24 +94,32 @@ def new_file_mode(path: Path) -> int:
 
 
 def write_atomic(path: str | Path, data: bytes | str) -> Path:
-    """Write a whole file: to a temporary name beside `path` (its folder made if absent), synced,
-    then renamed onto it. Any failure (a full disk, a path through a file) is an InputError naming
-    `path`, which is left as it was."""
-    path = Path(path)
+    """Write a whole file (`write_atomic_with`) that holds `data`."""
     if isinstance(data, str):
         data = data.encode("utf-8")
+    return write_atomic_with(path, lambda f: f.write(data))
+
+
+def write_atomic_with(path: str | Path, write: Callable[[BinaryIO], object]) -> Path:
+    """Write a whole file by `write(f)` (for a writer that streams, such as torch.save): to a
+    temporary name beside `path` (its folder made if absent), synced, then renamed onto it. Any
+    failure (a full disk, a path through a file) is an InputError naming `path`, which is left as it
+    was; the temporary goes however the write ends (Ctrl-C included), so none is ever left behind."""
+    path = Path(path)
     tmp = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, new_file_mode(path))
         os.replace(tmp, path)
+        tmp = None
     except OSError as exc:
+        raise InputError(path, f"cannot write: {exc.strerror or exc} (the file is left as it was)") from None
+    finally:
         if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
-        raise InputError(path, f"cannot write: {exc.strerror or exc} (the file is left as it was)") from None
     return path

@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import InputError
 from ..io.bop import CameraInfo, GtInstance, Target, targets_from_gt
 from ..io.bop_write import write_camera, write_models_info, write_targets
-from ..io.meshes import MeshLibrary, ObjectModel
+from ..io.meshes import DEFAULT_UNITS, MeshLibrary, ObjectModel
 from ..render import get_renderer
 from .capture import DEPTH_SCALE, capture
 from .gt_info import instance_truth, ray_lengths
@@ -69,7 +69,7 @@ def rng_for(seed: int, *key: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), *key])
 
 
-def load_objects(meshes: Path | None, procedural: int, seed: int, units: str = "mm") -> list[ObjectModel]:
+def load_objects(meshes: Path | None, procedural: int, seed: int, units: str = DEFAULT_UNITS) -> list[ObjectModel]:
     """The dataset's objects: every mesh of the folder (one that fails to load is reported and
     skipped), then `procedural` new ones numbered after the highest mesh id."""
     objects: list[ObjectModel] = []
@@ -97,13 +97,17 @@ def check_output_dir(out_dir: Path) -> None:
 
 
 def prepare(out_dir: Path, config: SynthConfig, meshes: Path | None = None, procedural: int = 0,
-            units: str = "mm") -> list[ObjectModel]:
-    """`genflow synth` before any file is written: check the options, load or make the objects."""
+            units: str | None = None) -> list[ObjectModel]:
+    """`genflow synth` before any file is written: check the options, load or make the objects.
+    `units` is the --meshes files' (None: DEFAULT_UNITS); procedural objects are made in mm, so
+    units without meshes would be an option that does nothing, and are refused."""
     config.check()
     if procedural < 0:
         raise InputError(None, "--procedural must be 0 or more")
+    if units is not None and meshes is None:
+        raise InputError(None, "--mesh-units needs --meshes (it is the unit of their files; procedural objects are made in mm)")
     check_output_dir(out_dir)
-    return load_objects(meshes, procedural, config.seed, units)
+    return load_objects(meshes, procedural, config.seed, DEFAULT_UNITS if units is None else units)
 
 
 def generate_dataset(out_dir: Path, objects: list[ObjectModel], config: SynthConfig,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import BinaryIO
 
 import torch.nn.functional as F
 from rich.console import Console
@@ -35,8 +36,8 @@ class CoarseTrainConfig:
     weight_decay: float = 1e-4
     warmup: int = 200
     decay_fraction: float = 0.2
-    blocks: int = ALL_BLOCKS  # network size for a new run (a resumed one keeps its own)
-    input_size: int | None = None  # 224 for a new run; with start_from, the checkpoint's unless given
+    blocks: int | None = None  # network size for a new run (None: CoarseNetConfig's, all); a resumed or --from run keeps its own
+    input_size: int | None = None  # for a new run (None: CoarseNetConfig's, 224); with start_from, the checkpoint's unless given
     objects: int = 256
     seed: int = 0
     without: str = ""  # world features turned off (synth/world.py), comma-separated
@@ -52,7 +53,7 @@ def train_coarse(out: Path, config: CoarseTrainConfig, resume: bool = False, dev
                  console: Console | None = None, start_from: Path | None = None) -> dict:
     """Train (or resume) and return the last validation scores. `start_from`: a coarse checkpoint to
     start from instead of ImageNet, with a fresh optimizer and step 0."""
-    if not 1 <= config.blocks <= ALL_BLOCKS:
+    if config.blocks is not None and not 1 <= config.blocks <= ALL_BLOCKS:
         raise InputError(None, f"--blocks must be 1 .. {ALL_BLOCKS}")
     if config.input_size is not None and (config.input_size < 32 or config.input_size % 32):
         raise InputError(None, "--input-size must be a multiple of 32 (Lite0's stride)")
@@ -67,15 +68,23 @@ class _CoarseRun(TrainingRun):
     def __init__(self, out: Path, config: CoarseTrainConfig, resume: bool, place: Distributed, console: Console,
                  start_from: Path | None = None):
         super().__init__(out, config, place, console)
-        self.start(CoarseNet, read_checkpoint, CoarseNetConfig(blocks=config.blocks, input_size=config.input_size or CoarseNetConfig.input_size),
-                   resume, start_from)
+        new = CoarseNetConfig(blocks=config.blocks or CoarseNetConfig.blocks, input_size=config.input_size or CoarseNetConfig.input_size)
+        self.start(CoarseNet, read_checkpoint, new, resume, start_from)
         if place.main:  # what the samples hold, once the run is known to start
             console.print(World.without(config.without).describe())
         if start_from is not None and not resume and config.input_size:
             # the network pools its features: a checkpoint fine-tunes at another crop size as it is
             self.net.config = replace(self.net.config, input_size=config.input_size)
+        # train_config: the network trained
+        self.config = replace(config, blocks=self.net.config.blocks, input_size=self.net.config.input_size)
         self.validation = (CoarseValidationSet.make(config.val_size, self.net.config.input_size, config.seed,
                                                     config.hypotheses) if place.main else None)
+
+    def network_options(self, kept: CoarseNetConfig, resumed: bool) -> dict[str, tuple]:
+        options = {"--blocks": (self.config.blocks, kept.blocks)}
+        if resumed:  # from a checkpoint, a new run may take another crop size: the network pools its features
+            options["--input-size"] = (self.config.input_size, kept.input_size)
+        return options
 
     def batches(self):
         c = self.config
@@ -99,5 +108,5 @@ class _CoarseRun(TrainingRun):
     def validate(self) -> dict[str, float]:
         return validate_coarse(self.net, self.validation, self.place.device)
 
-    def save_network(self, path: Path, **extra) -> None:
-        save_checkpoint(path, self.net, **extra)
+    def save_network(self, f: BinaryIO, **extra) -> None:
+        save_checkpoint(f, self.net, **extra)

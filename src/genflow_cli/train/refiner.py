@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import BinaryIO
 
 import torch
 from rich.console import Console
@@ -22,12 +23,14 @@ from rich.console import Console
 from ..config import DEFAULT_DEVICE
 from ..errors import InputError
 from ..features.encoder import images_to_tensor
-from ..refine.network import PRESETS, GenFlowNet, read_checkpoint, save_checkpoint
+from ..refine.network import PRESETS, GenFlowConfig, GenFlowNet, read_checkpoint, save_checkpoint
 from ..synth.world import World
 from .data import DataConfig, ValidationSet, sample_loader
 from .loop import Distributed, TrainingRun, learning_rate, train
 from .losses import refiner_loss
 from .validation import validate
+
+NEW_PRESET = "small"  # a new run's network where --preset does not name one
 
 
 @dataclass(frozen=True)
@@ -40,7 +43,7 @@ class TrainConfig:
     decay_fraction: float = 0.2
     pose_start: int = 2000  # steps without the pose term, then as many to ramp it in
     pose_weight: float = 10.0  # per diameter
-    preset: str = "small"
+    preset: str | None = None  # a new run's network (None: NEW_PRESET); a resumed or --from run keeps its own
     objects: int = 256
     seed: int = 0
     without: str = ""  # world features turned off (synth/world.py), comma-separated
@@ -58,11 +61,18 @@ def pose_weight(c: TrainConfig, step: int) -> float:
     return c.pose_weight * min(1.0, max(0.0, (step - c.pose_start) / max(1, c.pose_start)))
 
 
+def preset_of(config: GenFlowConfig) -> str:
+    """The PRESETS name of a network's config, its mask band aside (--mask-band sets that), else
+    "custom": what --preset is compared with on a run from a checkpoint, and what the run records."""
+    return next((name for name, preset in PRESETS.items() if replace(config, mask_band_px=preset.mask_band_px) == preset),
+                "custom")
+
+
 def train_refiner(out: Path, config: TrainConfig, resume: bool = False, device: str = DEFAULT_DEVICE,
                   console: Console | None = None, start_from: Path | None = None) -> dict:
     """Train (or resume) and return the last validation scores. `start_from`: a network checkpoint
     (e.g. the shipped one) to start from instead of ImageNet, with a fresh optimizer and step 0."""
-    if config.preset not in PRESETS:
+    if config.preset is not None and config.preset not in PRESETS:
         raise InputError(None, f"unknown preset {config.preset!r}: use one of {', '.join(PRESETS)}")
     return train(_Run, out, config, resume, device, console, start_from)
 
@@ -73,12 +83,16 @@ class _Run(TrainingRun):
     def __init__(self, out: Path, config: TrainConfig, resume: bool, place: Distributed, console: Console,
                  start_from: Path | None = None):
         super().__init__(out, config, place, console)
-        self.start(GenFlowNet, read_checkpoint, PRESETS[config.preset], resume, start_from)
+        self.start(GenFlowNet, read_checkpoint, PRESETS[config.preset or NEW_PRESET], resume, start_from)
         if config.mask_band is not None:  # the band is part of what the network is trained to see
             self.net.config = replace(self.net.config, mask_band_px=config.mask_band)
+        self.config = replace(config, preset=preset_of(self.net.config))  # train_config: the network trained
         if place.main:  # what the samples hold, once the run is known to start
             console.print(self.world().describe())
         self.validation = ValidationSet.make(config.val_size, self.net.config.crop_size, config.seed) if place.main else None
+
+    def network_options(self, kept: GenFlowConfig, resumed: bool) -> dict[str, tuple]:
+        return {"--preset": (self.config.preset, preset_of(kept))}
 
     def world(self) -> World:
         """The samples' world: `--without`'s, masked as the network is trained to see a detection."""
@@ -111,5 +125,5 @@ class _Run(TrainingRun):
     def validate(self) -> dict[str, float]:
         return validate(self.net, self.validation, self.config.val_iterations, self.place.device)
 
-    def save_network(self, path: Path, **extra) -> None:
-        save_checkpoint(path, self.net, **extra)
+    def save_network(self, f: BinaryIO, **extra) -> None:
+        save_checkpoint(f, self.net, **extra)
