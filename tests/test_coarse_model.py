@@ -137,11 +137,11 @@ def test_a_refiner_checkpoint_is_named_as_one_not_as_unknown_keys(tmp_path):
 
     save_refiner(tmp_path / "g.pt", GenFlowNet(PRESETS["small"]))
     for read in (load_checkpoint, read_checkpoint):
-        with pytest.raises(InputError, match="a GenFlow refiner checkpoint, not a coarse model's: give it to --checkpoint") as info:
+        with pytest.raises(InputError, match="a GenFlow refiner checkpoint, not a coarse-model one: give it to --checkpoint") as info:
             read(tmp_path / "g.pt")
         assert info.value.path == tmp_path / "g.pt"
     assert_one_line_error(genflow_here("train", "coarse", "--out", tmp_path / "c.pt", "--from", tmp_path / "g.pt", *TRAIN),
-                          "g.pt: a GenFlow refiner checkpoint, not a coarse model's")
+                          "g.pt: a GenFlow refiner checkpoint, not a coarse-model one")
 
 
 def test_estimator_crops_and_renders_at_the_scorers_size(data):

@@ -327,7 +327,7 @@ def test_a_coarse_model_checkpoint_is_named_as_one_not_as_unknown_keys(tmp_path)
 
     save_coarse(tmp_path / "c.pt", CoarseNet(CoarseNetConfig(blocks=1, input_size=32, hidden=8)))
     for read in (load_checkpoint, network.read_checkpoint):
-        with pytest.raises(InputError, match="a coarse-model checkpoint, not a GenFlow refiner's: give it to --coarse-checkpoint") as info:
+        with pytest.raises(InputError, match="a coarse-model checkpoint, not a GenFlow refiner one: give it to --coarse-checkpoint") as info:
             read(tmp_path / "c.pt")
         assert info.value.path == tmp_path / "c.pt"
 

@@ -145,7 +145,7 @@ def test_a_run_from_a_checkpoint_refuses_a_preset_that_is_not_its_networks(tmp_p
 
 def test_a_coarse_checkpoint_given_to_the_refiner_trainer_is_named_as_one(tmp_path):
     assert_one_line_error(genflow_here("train", "refiner", "--out", tmp_path / "g.pt", "--from", SHIPPED_COARSE, *TINY),
-                          "coarse.pt: a coarse-model checkpoint, not a GenFlow refiner's", "--coarse-checkpoint")
+                          "coarse.pt: a coarse-model checkpoint, not a GenFlow refiner one", "--coarse-checkpoint")
     assert not any(tmp_path.iterdir())
 
 

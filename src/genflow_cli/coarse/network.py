@@ -24,7 +24,6 @@ from typing import BinaryIO
 import torch
 from torch import nn
 
-from ..errors import InputError
 from ..io import checkpoints
 from ..features.encoder import (
     HEAD_CHANNELS,
@@ -109,43 +108,11 @@ def save_checkpoint(path: str | Path | BinaryIO, net: CoarseNet, **extra) -> Non
     checkpoints.save_checkpoint(path, CHECKPOINT_FORMAT, net.config, net, **extra)
 
 
-def _read(path: str | Path) -> dict:
-    return checkpoints.read_checkpoint(path, CoarseNetConfig, CHECKPOINT_FORMAT, "coarse model")
-
-
-def is_checkpoint(path: str | Path) -> bool:
-    """Whether `path` reads as a coarse-model checkpoint: the refiner's loaders ask, to tell a user
-    who gave one to their option where it goes."""
-    try:
-        _read(path)
-    except InputError:
-        return False
-    return True
-
-
-def _refuse_a_refiner_checkpoint(path: str | Path) -> None:
-    """InputError saying so where `path`, which is no coarse-model checkpoint, is a GenFlow refiner's:
-    the two are easily given to each other's option, and "unknown keys" would not say which one it is."""
-    from ..refine.network import is_checkpoint as is_refiner_checkpoint  # here: that module imports this one
-
-    if is_refiner_checkpoint(path):
-        raise InputError(path, "a GenFlow refiner checkpoint, not a coarse model's: give it to --checkpoint "
-                               "(or to `genflow train refiner`)") from None
-
-
 def read_checkpoint(path: str | Path) -> dict:
     """The checkpoint dict, its format checked; InputError naming the file for anything else."""
-    try:
-        return _read(path)
-    except InputError:
-        _refuse_a_refiner_checkpoint(path)
-        raise
+    return checkpoints.read_checkpoint(path, CoarseNetConfig, CHECKPOINT_FORMAT, "coarse model")
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> CoarseNet:
     """The network a checkpoint holds, on `device`, in eval mode."""
-    try:
-        return checkpoints.load_network(path, CoarseNet, CoarseNetConfig, CHECKPOINT_FORMAT, "coarse model", device)
-    except InputError:
-        _refuse_a_refiner_checkpoint(path)
-        raise
+    return checkpoints.load_network(path, CoarseNet, CoarseNetConfig, CHECKPOINT_FORMAT, "coarse model", device)

@@ -39,8 +39,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..coarse.network import is_checkpoint as is_coarse_checkpoint
-from ..errors import InputError
 from ..geometry.flow import lift, pixel_grid, project_points
 from ..geometry.pnp import solve_pnp_differentiable
 from ..io import checkpoints
@@ -231,41 +229,11 @@ def save_checkpoint(path: str | Path | BinaryIO, net: GenFlowNet, **extra) -> No
     checkpoints.save_checkpoint(path, CHECKPOINT_FORMAT, net.config, net, **extra)
 
 
-def _read(path: str | Path) -> dict:
-    return checkpoints.read_checkpoint(path, GenFlowConfig, CHECKPOINT_FORMAT, "GenFlow")
-
-
-def is_checkpoint(path: str | Path) -> bool:
-    """Whether `path` reads as a GenFlow checkpoint: the coarse model's loaders ask, to tell a user
-    who gave one to their option where it goes."""
-    try:
-        _read(path)
-    except InputError:
-        return False
-    return True
-
-
-def _refuse_a_coarse_checkpoint(path: str | Path) -> None:
-    """InputError saying so where `path`, which is no GenFlow checkpoint, is a coarse model's: the
-    two are easily given to each other's option, and "unknown keys" would not say which one it is."""
-    if is_coarse_checkpoint(path):
-        raise InputError(path, "a coarse-model checkpoint, not a GenFlow refiner's: give it to --coarse-checkpoint "
-                               "(or to `genflow train coarse`)") from None
-
-
 def read_checkpoint(path: str | Path) -> dict:
     """The checkpoint dict, its format checked; InputError naming the file for anything else."""
-    try:
-        return _read(path)
-    except InputError:
-        _refuse_a_coarse_checkpoint(path)
-        raise
+    return checkpoints.read_checkpoint(path, GenFlowConfig, CHECKPOINT_FORMAT, "GenFlow")
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> GenFlowNet:
     """The network a checkpoint holds, on `device`, in eval mode."""
-    try:
-        return checkpoints.load_network(path, GenFlowNet, GenFlowConfig, CHECKPOINT_FORMAT, "GenFlow", device)
-    except InputError:
-        _refuse_a_coarse_checkpoint(path)
-        raise
+    return checkpoints.load_network(path, GenFlowNet, GenFlowConfig, CHECKPOINT_FORMAT, "GenFlow", device)
