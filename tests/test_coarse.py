@@ -329,6 +329,30 @@ def test_when_neither_scorer_nor_backend_can_choose_the_silhouette_that_splits_t
     assert kept == (int(np.argmax(iou)) if region_weight else 0)
 
 
+class _LargestScorer:
+    """A scorer that prefers the largest silhouette (a stand-in for one that can tell poses apart)."""
+
+    def score(self, view, renders):
+        area = renders.mask.sum((1, 2)).astype(float)
+        return area / area.max()
+
+
+@pytest.mark.parametrize("second_weight", [SelectionConfig.box_second_weight, 0.0])
+def test_a_box_with_a_second_scorer_is_picked_by_its_score_too(scene, second_weight):
+    """`--scorer auto` for a box alone: the first scorer (the coarse model) rates the coarse stage's
+    renders, not refined poses; the second's score then chooses among them as well."""
+    model, pose, rgb, depth, mask = scene
+    detection = Detection(None, None, 1, Detection.from_mask(mask, 1).bbox)
+    coarse = CoarseEstimator(_FlatScorer(), _n_hypotheses(6), box_second=_LargestScorer())
+    starts = coarse.best(rgb, K, model, detection.bbox).poses
+    area = get_renderer().render(model, starts, K, W, H).mask.sum((1, 2))
+    assert int(np.argmax(area)) != 0
+    found = PoseEstimator(coarse, Refiner(_EvenBackend(), RefineConfig(iterations=2)),
+                          SelectionConfig(region_weight=0.0, box_second_weight=second_weight)).estimate(rgb, K, [detection], _Library(model))
+    kept = int(np.argmin([np.abs(found[0].pose - s).max() for s in starts]))
+    assert kept == (int(np.argmax(area)) if second_weight else 0)
+
+
 def test_with_depth_the_colours_are_not_a_cue(scene):
     """Beside the sensor's depth the region cue cost held-out objects (docs/benchmarks.md, section 2)."""
     model, pose, rgb, depth, mask = scene

@@ -162,6 +162,12 @@ class SelectionConfig:
     # colours (features/region.py), at this share of the other cues' weight (0: not at all; at 1 it
     # cost held-out objects within rough masks: docs/benchmarks.md, section 2)
     region_weight: float = 0.5
+    # without depth, a box alone whose coarse stage has a second scorer (`--scorer auto`: the coarse
+    # model first, the weights-free scorer second) is picked by that second score too, at this
+    # weight beside the first score's and the certainty's 1 (in place of the region's share above,
+    # which that score holds): the sum of its cues' weights, as if each were a cue of the pick (the
+    # model's probability alone tells refined poses apart no better than chance; docs/benchmarks.md, section 6)
+    box_second_weight: float = 2.5
 
 
 DEFAULT_DEVICE = "auto"  # `--device` of every command: CUDA where torch sees it (device.resolve_device)

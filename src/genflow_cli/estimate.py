@@ -15,7 +15,10 @@ poses that share a silhouette. Without depth the alignment score is edges only, 
 worse poses; there it is how well the pose's silhouette splits the colours of the detection's box
 (`features/region.py`: no mask needed, and it tells apart poses whose silhouettes a mask rates
 alike), at half the others' weight: at their full weight it cost held-out objects within rough
-masks, and beside the depth it added nothing and cost some (docs/benchmarks.md, section 2).
+masks, and beside the depth it added nothing and cost some (docs/benchmarks.md, section 2). A box
+alone scored by the coarse model (`--scorer auto`) is picked by the weights-free scorer's score as
+well (edges, colour and the region): the model ranks the coarse stage's renders, not refined poses,
+which it tells apart no better than chance (section 6).
 
 Where a detection has a mask, the refiner sees the image blanked outside it (`refine_in_mask`): the
 clutter around an object misleads its flow most (section 4; a mask grown by a few pixels lets much
@@ -99,6 +102,9 @@ class PoseEstimator:
             if depth is not None:
                 cues.append(np.clip(result.scores[mine], 0, 1))
                 weights.append(1.0)
+            elif masks[i] is None and self.coarse.box_second is not None and self.config.box_second_weight > 0:
+                cues.append(self.coarse.score_poses(view, renders, self.coarse.box_second))
+                weights.append(self.config.box_second_weight)
             elif self.config.region_weight > 0:
                 cues.append(box_separation(view.rgb, renders.mask, view.box))
                 weights.append(self.config.region_weight)
