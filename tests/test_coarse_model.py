@@ -131,17 +131,17 @@ def test_checkpoint_round_trip_and_bad_files(tmp_path, data):
         load_checkpoint(tmp_path / "mismatch.pt")
 
 
-def test_a_refiner_checkpoint_is_named_as_one_not_as_unknown_keys(tmp_path):
+def test_a_refiner_checkpoint_is_sent_where_it_goes(tmp_path):
     """The two kinds of checkpoint are easily given to each other's option: the error says where it goes."""
     from genflow_cli.refine.network import PRESETS, GenFlowNet, save_checkpoint as save_refiner
 
     save_refiner(tmp_path / "g.pt", GenFlowNet(PRESETS["small"]))
     for read in (load_checkpoint, read_checkpoint):
-        with pytest.raises(InputError, match="a GenFlow refiner checkpoint, not a coarse-model one: give it to --checkpoint") as info:
+        with pytest.raises(InputError, match="not a coarse model checkpoint: .*a GenFlow refiner's goes to --checkpoint") as info:
             read(tmp_path / "g.pt")
         assert info.value.path == tmp_path / "g.pt"
     assert_one_line_error(genflow_here("train", "coarse", "--out", tmp_path / "c.pt", "--from", tmp_path / "g.pt", *TRAIN),
-                          "g.pt: a GenFlow refiner checkpoint, not a coarse-model one")
+                          "g.pt: not a coarse model checkpoint", "--checkpoint")
 
 
 def test_estimator_crops_and_renders_at_the_scorers_size(data):

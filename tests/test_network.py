@@ -317,17 +317,17 @@ def test_bad_checkpoints_are_input_errors_naming_the_file(tmp_path):
     with pytest.raises(InputError, match="do not fit"):
         load_checkpoint(tmp_path / "mismatch.pt")
     torch.save({**checkpoint, "config": {"depth_of_field": 3}}, tmp_path / "unknown.pt")
-    with pytest.raises(InputError, match="unknown keys"):
+    with pytest.raises(InputError, match=r"not a GenFlow checkpoint: its config has keys a GenFlow's has not \(depth_of_field\)"):
         load_checkpoint(tmp_path / "unknown.pt")
 
 
-def test_a_coarse_model_checkpoint_is_named_as_one_not_as_unknown_keys(tmp_path):
+def test_a_coarse_model_checkpoint_is_sent_where_it_goes(tmp_path):
     """The two kinds of checkpoint are easily given to each other's option: the error says where it goes."""
     from genflow_cli.coarse.network import CoarseNet, CoarseNetConfig, save_checkpoint as save_coarse
 
     save_coarse(tmp_path / "c.pt", CoarseNet(CoarseNetConfig(blocks=1, input_size=32, hidden=8)))
     for read in (load_checkpoint, network.read_checkpoint):
-        with pytest.raises(InputError, match="a coarse-model checkpoint, not a GenFlow refiner one: give it to --coarse-checkpoint") as info:
+        with pytest.raises(InputError, match=r"not a GenFlow checkpoint: .*\(blocks, hidden, input_size\); .*a coarse model's to --coarse-checkpoint") as info:
             read(tmp_path / "c.pt")
         assert info.value.path == tmp_path / "c.pt"
 

@@ -143,9 +143,9 @@ def test_a_run_from_a_checkpoint_refuses_a_preset_that_is_not_its_networks(tmp_p
     assert sorted(p.name for p in tmp_path.iterdir()) == ["g.train.pt"]
 
 
-def test_a_coarse_checkpoint_given_to_the_refiner_trainer_is_named_as_one(tmp_path):
+def test_a_coarse_checkpoint_given_to_the_refiner_trainer_is_sent_where_it_goes(tmp_path):
     assert_one_line_error(genflow_here("train", "refiner", "--out", tmp_path / "g.pt", "--from", SHIPPED_COARSE, *TINY),
-                          "coarse.pt: a coarse-model checkpoint, not a GenFlow refiner one", "--coarse-checkpoint")
+                          "coarse.pt: not a GenFlow checkpoint", "a coarse model's to --coarse-checkpoint")
     assert not any(tmp_path.iterdir())
 
 

@@ -22,24 +22,9 @@ def save_checkpoint(path: str | Path, format_version: int, config, net: nn.Modul
     torch.save({"format_version": format_version, "config": asdict(config), "state_dict": net.state_dict(), **extra}, path)
 
 
-def _kinds() -> dict[str, tuple[type, str, str]]:
-    """genflow's networks by `kind`: their config's type, how messages name their checkpoints, and
-    what takes them (imported here: both network modules import this one)."""
-    from ..coarse.network import CoarseNetConfig
-    from ..refine.network import GenFlowConfig
-
-    return {"GenFlow": (GenFlowConfig, "a GenFlow refiner", "--checkpoint (or to `genflow train refiner`)"),
-            "coarse model": (CoarseNetConfig, "a coarse-model", "--coarse-checkpoint (or to `genflow train coarse`)")}
-
-
-def _another_kind(config: dict, kind: str) -> str | None:
-    """What to say of a config that is not `kind`'s but fits another network's: the two checkpoints
-    are easily given to each other's option, and "unknown keys" would not say which one it is."""
-    kinds = _kinds()
-    for other, (config_type, named, takes) in kinds.items():
-        if other != kind and config.keys() <= {f.name for f in fields(config_type)}:
-            return f"{named} checkpoint, not {kinds[kind][1] if kind in kinds else 'a ' + kind} one: give it to {takes}"
-    return None
+# what takes each of genflow's checkpoints: said when one is given where the other belongs (the two
+# are easily swapped, and a list of unknown keys would not say which one the file is)
+WHERE_CHECKPOINTS_GO = "a GenFlow refiner's goes to --checkpoint, a coarse model's to --coarse-checkpoint"
 
 
 def read_checkpoint(path: str | Path, config_type: type, format_version: int, kind: str) -> dict:
@@ -58,7 +43,8 @@ def read_checkpoint(path: str | Path, config_type: type, format_version: int, ki
     if not isinstance(config, dict):
         raise InputError(path, "checkpoint config is not a dict")
     if not config.keys() <= known:
-        raise InputError(path, _another_kind(config, kind) or f"checkpoint config has unknown keys: {sorted(set(config) - known)}")
+        raise InputError(path, f"not a {kind} checkpoint: its config has keys a {kind}'s has not "
+                               f"({', '.join(sorted(set(config) - known))}); {WHERE_CHECKPOINTS_GO}")
     if checkpoint["format_version"] != format_version:
         raise InputError(path, f"checkpoint format {checkpoint['format_version']!r}, this genflow reads {format_version}")
     return checkpoint
