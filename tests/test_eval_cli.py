@@ -227,7 +227,7 @@ def test_a_translation_beyond_any_camera_is_refused(dataset, tmp_path):
     far = tmp_path / "far_lmo-test.csv"  # numpy's overflow warnings, and a score, where a line belongs
     far.write_text("\n".join(_gt_lines()[:2] + ["2,3,5,1.0,1 0 0 0 1 0 0 0 1,0 0 1e300,-1"]) + "\n")
     assert_one_line_error(genflow_here("eval", far, "--dataset", dataset, "--no-vsd"),
-                          "far_lmo-test.csv", "line 3 (scene 2, image 3, obj 5)", "beyond 1e+07 mm")
+                          "far_lmo-test.csv", "line 3: t (0 0 1e+300) lies beyond 1e+07 mm")
 
 
 def test_a_dataset_or_split_that_names_no_dataset_folder_is_one_line(dataset, tmp_path):
