@@ -28,7 +28,7 @@ from .config import DEFAULT_DEVICE, PipelineConfig
 from .errors import InputError
 from .io.bop import check_in_pixels, check_intrinsics, read_camera
 from .io.detections import Detection, check_box, check_score, load_detections, usable_detections
-from .io.images import METRES_BELOW_MM, read_rgb as read_image
+from .io.images import depth_in_mm, read_rgb as read_image
 from .io.meshes import DEFAULT_UNITS, MESH_OBJECTS, MeshLibrary
 from .io.validate import pose_problem
 from .stages import Pose
@@ -68,12 +68,9 @@ def _check_depth(depth: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray
         raise InputError(None, f"depth is {depth.shape}, the image {shape}: they must be the same size")
     if not (np.issubdtype(depth.dtype, np.integer) or np.issubdtype(depth.dtype, np.floating)):
         raise InputError(None, f"depth must be numbers (mm), is {depth.dtype}")
-    depth = depth.astype(np.float32)
-    depth[~np.isfinite(depth)] = 0
+    depth = depth_in_mm(depth, None, "multiply by 1000")
     if (depth < 0).any():
         raise InputError(None, f"depth holds negative values (down to {depth.min():g}); depth is in mm, 0 = no reading")
-    if 0 < depth.max() < METRES_BELOW_MM:
-        raise InputError(None, f"depth's largest value is {depth.max():g}: depth must be in mm, not metres (multiply by 1000)")
     if not depth.any():  # a depth given is meant to be used: say that it cannot be
         log.warning("depth holds no reading (every pixel 0, NaN or infinite): the poses are fitted to the image alone")
     return depth

@@ -132,11 +132,18 @@ def read_depth(path: str | Path, depth_scale: float = 1.0) -> np.ndarray:
         raise InputError(path, f"depth image must have one channel, has shape {depth.shape}")
     if depth.dtype not in (np.uint16, np.float32):
         raise InputError(path, f"depth image must be 16-bit, is {depth.dtype}")
-    depth = depth.astype(np.float32) * np.float32(depth_scale)
+    return depth_in_mm(depth.astype(np.float32) * np.float32(depth_scale), path,
+                       "write it in mm, or set depth_scale in the camera file: 1000 for metres")
+
+
+def depth_in_mm(depth: np.ndarray, source: Path | None, fix: str) -> np.ndarray:
+    """Depth as genflow takes it, from a file or an array: float32 mm, NaN and infinities 0 (no
+    reading). One whose largest reading is under METRES_BELOW_MM is in metres (no object is within
+    a centimetre of a camera that sees it), and is refused, saying `fix`."""
+    depth = np.asarray(depth, np.float32).copy()
     depth[~np.isfinite(depth)] = 0
     if 0 < depth.max() < METRES_BELOW_MM:
-        raise InputError(path, f"depth's largest value is {depth.max():g} mm: depth must be in mm, not metres (write it "
-                               "in mm, or set depth_scale in the camera file: 1000 for metres)")
+        raise InputError(source, f"depth's largest value is {depth.max():g} mm: depth must be in mm, not metres ({fix})")
     return depth
 
 
