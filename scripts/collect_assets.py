@@ -3,7 +3,8 @@
 Installs Debian packages that carry them (as root, with apt-get; skipped with --no-install) and writes
 the folder that synth/assets.py reads ($GENFLOW_ASSETS, else ~/.cache/genflow/assets):
 photos/ (wallpapers, resized to at most 1024 px a side), textures/ (OpenArena's material textures,
-MyPaint's paper backgrounds), meshes/ (Sweet Home 3D's textured furniture, each baked to one PLY with
+MyPaint's paper backgrounds), cutouts/ (Tux Paint's stamps that are photographs of things, cut out
+along their outline: RGBA PNG, at most 512 px a side), meshes/ (Sweet Home 3D's textured furniture, each baked to one PLY with
 vertex colours, scaled to a 100 mm diameter) and manifest.json, which names each file's package,
 source path and licence (from the package's DEP-5 copyright file, the last matching paragraph).
 
@@ -18,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import fnmatch
-import io
 import json
 import os
 import re
@@ -33,12 +33,13 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-from genflow_cli.synth.assets import MANIFEST, asset_folder  # noqa: E402
+from genflow_cli.synth.assets import KINDS, MANIFEST, asset_folder  # noqa: E402
 
 PHOTO_PACKAGES = ("gnome-backgrounds", "plasma-workspace-wallpapers", "mate-backgrounds", "ukui-wallpapers",
                   "sway-backgrounds")
 TEXTURE_PACKAGES = ("openarena-081-textures", "mypaint-data-extras")
 MESH_PACKAGES = ("sweethome3d-furniture",)
+CUTOUT_PACKAGES = ("tuxpaint-stamps-default",)
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp")
 MAX_SIDE = 1024
 MIN_TEXTURE_SIDE = 128
@@ -46,6 +47,9 @@ MAX_FACES = 60_000
 MESH_DIAMETER_MM = 100.0
 JPEG_QUALITY = 92
 MIN_STD = 12.0  # 8-bit levels: plain fills (blank wallpapers, icons' masks) teach nothing
+CUTOUT_MAX_SIDE = 512
+CUTOUT_MIN_PIXELS = 2000  # opaque pixels
+CUTOUT_MIN_COLOURS = 0.3  # distinct colours per opaque pixel: a photograph has many, a drawing few
 
 
 def install(packages) -> None:
@@ -98,7 +102,7 @@ class Collector:
     def __init__(self, out: Path):
         self.out = out
         self.entries: list[dict] = []
-        for kind in ("photos", "textures", "meshes"):
+        for kind in KINDS:
             (out / kind).mkdir(parents=True, exist_ok=True)
 
     def add_image(self, kind: str, image: np.ndarray, package: str, source: str, licence: str) -> None:
@@ -143,6 +147,19 @@ class Collector:
             return  # icons, masks and flat fills teach nothing
         self.add_image("textures", image, package, source, licence)
 
+    def cutouts(self, package: str) -> None:
+        rules = licences(package)
+        for path in package_files(package):
+            p = Path(path)
+            if p.suffix.lower() != ".png" or not p.is_file():
+                continue
+            image = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            if is_photo_cutout(image):
+                name = f"cutouts/{sum(e['kind'] == 'cutouts' for e in self.entries):05d}.png"
+                cv2.imwrite(str(self.out / name), resized(image, CUTOUT_MAX_SIDE))
+                self.entries.append({"file": name, "kind": "cutouts", "package": package, "source": str(p),
+                                     "licence": licence_of(rules, str(p))})
+
     def meshes(self, package: str, max_meshes: int) -> None:
         import trimesh
 
@@ -170,9 +187,21 @@ class Collector:
                                  "licence": licence_of(rules, f"{catalogue.stem}/{inner.split('/', 1)[-1]}")})
 
     def write_manifest(self) -> None:
-        counts = {k: sum(e["kind"] == k for e in self.entries) for k in ("photos", "textures", "meshes")}
+        counts = {k: sum(e["kind"] == k for e in self.entries) for k in KINDS}
         (self.out / MANIFEST).write_text(json.dumps({"counts": counts, "files": self.entries}, indent=1))
         print(f"{self.out}: " + ", ".join(f"{n} {k}" for k, n in counts.items()))
+
+
+def is_photo_cutout(image: np.ndarray | None) -> bool:
+    """A BGRA image of one photographed thing on transparency: enough opaque pixels, and many
+    distinct colours among them (drawings, letters and symbols have few)."""
+    if image is None or image.ndim != 3 or image.shape[2] != 4:
+        return False
+    opaque = image[..., 3] > 128
+    if opaque.sum() < CUTOUT_MIN_PIXELS:
+        return False
+    colours = np.unique(image[..., :3][opaque].astype(np.int32) @ np.array([1, 256, 65536]))
+    return len(colours) >= CUTOUT_MIN_COLOURS * opaque.sum()
 
 
 def vertex_colours(geometry) -> np.ndarray:
@@ -214,7 +243,7 @@ def bake(scene) -> "trimesh.Trimesh | None":
     return mesh
 
 
-LITE = {"photos": (40, 640), "textures": (300, 256), "meshes": (60, None)}  # kind: (files, longest side)
+LITE = {"photos": (40, 640), "textures": (300, 256), "meshes": (60, None), "cutouts": (100, None)}  # kind: (files, longest side)
 
 
 def lite(source: Path, out: Path) -> None:
@@ -253,7 +282,7 @@ def main() -> None:
     if not args.no_install:
         if shutil.which("apt-get") is None:
             sys.exit("collect_assets: apt-get not found (a Debian-based machine is needed to install the packages)")
-        install(PHOTO_PACKAGES + TEXTURE_PACKAGES + MESH_PACKAGES)
+        install(PHOTO_PACKAGES + TEXTURE_PACKAGES + MESH_PACKAGES + CUTOUT_PACKAGES)
     staging = out.with_name(out.name + ".partial")
     shutil.rmtree(staging, ignore_errors=True)
     collector = Collector(staging)
@@ -263,6 +292,8 @@ def main() -> None:
         collector.textures(package)
     for package in MESH_PACKAGES:
         collector.meshes(package, args.max_meshes)
+    for package in CUTOUT_PACKAGES:
+        collector.cutouts(package)
     collector.write_manifest()
     shutil.rmtree(out, ignore_errors=True)
     os.replace(staging, out)  # a collection stopped half-way never replaces a complete one

@@ -16,6 +16,7 @@ import trimesh
 from genflow_cli.errors import InputError
 from genflow_cli.render import Light, Lighting, Material, get_renderer
 from genflow_cli.synth import assets
+from genflow_cli.synth.cutouts import paste_cutouts
 from genflow_cli.synth.samples import SampleGenerator
 from genflow_cli.synth.sensor import SensorEffects, with_camera_effects
 from genflow_cli.synth.textures import background_image
@@ -25,6 +26,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 import collect_assets  # noqa: E402
 
 MAGENTA = (200, 30, 220)
+CYAN = (20, 230, 230)
+
+
+def cyan_cutout(folder: Path) -> None:
+    """A cyan disc on transparency (BGRA), as collect_assets writes cut-outs."""
+    (folder / "cutouts").mkdir(exist_ok=True)
+    disc = np.zeros((60, 60, 4), np.uint8)
+    cv2.circle(disc, (30, 30), 25, (*CYAN[::-1], 255), -1)
+    cv2.imwrite(str(folder / "cutouts" / "00000.png"), disc)
 
 
 @pytest.fixture
@@ -165,6 +175,61 @@ def test_camera_effects_vignette_and_jpeg():
                         jpeg_prob=1.0, jpeg_quality=(20, 20))
     pattern = np.random.default_rng(1).integers(0, 255, (64, 64, 3)).astype(np.uint8)
     assert np.abs(jpeg_only.apply_rgb(np.random.default_rng(0), pattern).astype(int) - pattern).mean() > 10
+
+
+def test_cutouts_are_pasted_around_the_target_and_over_it_only_as_occluders(tmp_path, monkeypatch):
+    """Behind the target a cut-out covers only what is not the target; one in front takes the
+    target's pixels (instance -1) and comes nearer than it; far from the target nothing changes."""
+    cyan_cutout(tmp_path)
+    monkeypatch.setenv(assets.ASSETS_ENV, str(tmp_path))
+    assets.asset_files.cache_clear()
+    try:
+        covered, occluded = 0, 0
+        for seed in range(12):
+            rgb = np.full((200, 200, 3), 90, np.uint8)
+            depth = np.full((200, 200), 900.0, np.float32)
+            instance = np.full((200, 200), -1, np.int16)
+            instance[80:120, 80:120], depth[80:120, 80:120] = 0, 500.0
+            before_rgb, target = rgb.copy(), instance == 0
+            paste_cutouts(np.random.default_rng(seed), rgb, depth, instance, 0)
+            cyan = np.abs(rgb.astype(int) - CYAN).max(-1) < 80  # lit by a random gain and tint
+            covered += int(cyan.sum() > 0)
+            hidden = target & (instance != 0)
+            occluded += int(hidden.sum() > 0)
+            assert not (cyan & (instance == 0)).any()  # no cut-out pixel is still the target
+            assert ((depth[hidden] >= 0.7 * 500.0) & (depth[hidden] < 500.0)).all()  # an occluder is nearer than the target
+            assert (rgb[:20, :20] == before_rgb[:20, :20]).all()  # the corner: far from the target
+        assert covered >= 10 and 2 <= occluded <= 10  # in front about half the time
+    finally:
+        assets.asset_files.cache_clear()
+
+
+def test_a_world_with_cutouts_shows_them_and_the_procedural_world_is_unchanged(asset_dir):
+    cyan_cutout(asset_dir)
+    assets.asset_files.cache_clear()
+    world = replace(World.procedural(), cutouts=True)
+    shown = sum(int((np.abs(SampleGenerator(n_procedural=3, seed=0, sensor=None, world=world).sample(
+        np.random.default_rng(seed)).rgb.astype(int) - CYAN).max(-1) < 80).sum() > 20) for seed in range(4))
+    assert shown >= 2
+    procedural = SampleGenerator(n_procedural=3, seed=0, sensor=None).sample(np.random.default_rng(0))
+    assets.asset_files.cache_clear()
+    (asset_dir / "cutouts" / "00000.png").unlink()
+    without = SampleGenerator(n_procedural=3, seed=0, sensor=None).sample(np.random.default_rng(0))
+    assert (procedural.rgb == without.rgb).all()  # the feature off draws nothing: validation sets stay as they were
+
+
+def test_only_photographs_of_things_are_taken_as_cutouts():
+    rng = np.random.default_rng(0)
+    photo = np.zeros((80, 80, 4), np.uint8)
+    photo[..., :3] = rng.integers(0, 255, (80, 80, 3))
+    cv2.circle(photo, (40, 40), 35, (0, 0, 0, 255), -1)
+    photo[..., :3] = rng.integers(0, 255, (80, 80, 3))  # many colours inside the disc
+    drawing = photo.copy()
+    drawing[..., :3] = (40, 200, 90)
+    assert collect_assets.is_photo_cutout(photo)
+    assert not collect_assets.is_photo_cutout(drawing)  # one flat colour
+    assert not collect_assets.is_photo_cutout(photo[..., :3])  # no transparency
+    assert not collect_assets.is_photo_cutout(photo[:30, :30])  # too small
 
 
 def test_licence_of_takes_the_last_matching_paragraph():

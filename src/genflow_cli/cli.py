@@ -30,11 +30,15 @@ from .io.bop import BopDataset
 from .io.meshes import DEFAULT_UNITS, MeshLibrary
 from .io.poses_json import FORMAT, FORMAT_HELP, FORMATS, check_format
 from .pipeline import prepare_jobs
+from .synth.world import FEATURES
 from .terminal import note, set_quiet, stderr
 from .track import ITERATIONS as TRACK_ITERATIONS, LOST_CERTAINTY
 from .train.coarse import CoarseTrainConfig
 from .train.refiner import TrainConfig
 from .viz import draw_poses
+
+WITHOUT_HELP = (f"World features to leave out of the training samples, comma-separated: {', '.join(FEATURES)} (masked: "
+                "refiner samples only; photos, meshes and cutouts need `make assets`).")
 
 EXIT_INPUT_ERROR = 2
 log = logging.getLogger("genflow")
@@ -494,7 +498,7 @@ def train_refiner_command(
     device: str = typer.Option(DEFAULT_DEVICE, "--device", help="cpu, cuda, cuda:N or auto."),
     workers: int = typer.Option(TrainConfig.workers, "--workers", help="Processes making samples."),
     objects: int = typer.Option(TrainConfig.objects, "--objects", help="Procedural training objects."),
-    without: str = typer.Option(TrainConfig.without, "--without", help="World features to leave out of the training samples, comma-separated: photos, meshes, lighting, camera, clutter, grey-cad, masked (refiner samples only; photos and meshes need `make assets`)."),
+    without: str = typer.Option(TrainConfig.without, "--without", help=WITHOUT_HELP),
     seed: int = typer.Option(TrainConfig.seed, "--seed"),
     val_every: int = typer.Option(TrainConfig.val_every, "--val-every", help="Steps between validations (and checkpoints)."),
     val_size: int = typer.Option(TrainConfig.val_size, "--val-size", help="Validation samples (held-out procedural objects)."),
@@ -538,7 +542,7 @@ def train_coarse_command(
     device: str = typer.Option(DEFAULT_DEVICE, "--device", help="cpu, cuda, cuda:N or auto."),
     workers: int = typer.Option(CoarseTrainConfig.workers, "--workers", help="Processes making samples."),
     objects: int = typer.Option(CoarseTrainConfig.objects, "--objects", help="Procedural training objects."),
-    without: str = typer.Option(CoarseTrainConfig.without, "--without", help="World features to leave out of the training samples, comma-separated: photos, meshes, lighting, camera, clutter, grey-cad, masked (refiner samples only; photos and meshes need `make assets`)."),
+    without: str = typer.Option(CoarseTrainConfig.without, "--without", help=WITHOUT_HELP),
     seed: int = typer.Option(CoarseTrainConfig.seed, "--seed"),
     val_every: int = typer.Option(CoarseTrainConfig.val_every, "--val-every", help="Steps between validations (and checkpoints)."),
     val_size: int = typer.Option(CoarseTrainConfig.val_size, "--val-size", help="Validation detections (held-out procedural objects), each ranked over its 2M hypotheses."),

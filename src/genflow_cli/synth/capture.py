@@ -8,6 +8,7 @@ format's range dropped to 0, and returned in mm exactly as a reader of the PNG g
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -29,11 +30,13 @@ class Capture:
 
 def capture(renderer: Renderer, scene: Scene, view: View, background: np.ndarray, rng: np.random.Generator,
             sensor: SensorEffects | None = None, depth_scale: float = DEPTH_SCALE,
-            window: tuple[int, int, int, int] | None = None) -> Capture:
+            window: tuple[int, int, int, int] | None = None,
+            retouch: Callable[[np.ndarray, np.ndarray, np.ndarray], None] | None = None) -> Capture:
     """Render the scene (its objects and floor) from `view` and apply sensor effects if given, to
     the whole image or, where a caller uses only that part, inside `window` (x0, y0, x1, y1) alone:
     only the window is rendered then (a whole render's pixels to within rounding, at a fraction of the cost),
-    and the rest of the image is the background, with no depth and no instance."""
+    and the rest of the image is the background, with no depth and no instance. `retouch(rgb, depth,
+    instance)` edits the rendered window in place before the sensor sees it (cutouts.py's pasting)."""
     models = [p.model for p in scene.placements] + [scene.floor]
     world = np.stack([p.pose for p in scene.placements] + [np.eye(4)])
     poses = view.world_to_camera @ world
@@ -51,6 +54,8 @@ def capture(renderer: Renderer, scene: Scene, view: View, background: np.ndarray
                                     lighting=view.lighting, materials=materials, casters=casters)
         rgb[y0:y1, x0:x1], depth[y0:y1, x0:x1] = out.rgb, out.depth
         instance[y0:y1, x0:x1] = np.where(out.instance == len(scene.placements), -1, out.instance)
+        if retouch is not None:
+            retouch(rgb[y0:y1, x0:x1], depth[y0:y1, x0:x1], instance[y0:y1, x0:x1])
         if sensor is not None:
             rgb[y0:y1, x0:x1] = sensor.apply_rgb(rng, rgb[y0:y1, x0:x1], (x0, y0), (view.width, view.height))
             depth[y0:y1, x0:x1] = sensor.apply_depth(rng, depth[y0:y1, x0:x1])

@@ -17,6 +17,7 @@ DataLoader worker builds its own (give each worker its own Generator).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
@@ -28,6 +29,7 @@ from ..refine.network import GenFlowConfig
 from ..render import Light, get_renderer
 from .assets import asset_files
 from .capture import Capture, capture
+from .cutouts import paste_cutouts
 from .detector_masks import detector_like
 from .objects import procedural_object
 from .scenes import CLUTTER_GAP_MM, CLUTTER_PACKING, FOOTPRINT_GAP_MM, PACKING, Scene, View, floor_model, make_scene, random_view
@@ -186,14 +188,20 @@ class SampleGenerator:
         return Staged(index, model, scene, target, view, view.world_to_camera @ scene.placements[target].pose)
 
     def photograph(self, rng: np.random.Generator, staged: Staged, crop) -> Capture:
-        """The staged scene's image over a background, sensor effects spent only where `crop` reads."""
+        """The staged scene's image over a background, sensor effects spent only where `crop` reads;
+        in a world with `cutouts`, cut-out photographs pasted around the target first."""
         if self.world.photos and asset_files("photos"):
             background = background_image(np.random.default_rng(rng.integers(2**63)), self.width, self.height, photos=True)
         else:
             background = self._pooled(self._backgrounds, N_BACKGROUNDS,
                                       lambda r: background_image(r, self.width, self.height), rng, STREAM_BACKGROUND)
         sensor_rng = np.random.default_rng(rng.integers(2**63))  # drawn either way: the scenes stay the same
-        return capture(get_renderer(), staged.scene, staged.view, background, sensor_rng, self.sensor, window=self._window(crop))
+        retouch = None
+        if self.world.cutouts and asset_files("cutouts"):  # drawn only then: the procedural world's samples stay as they were
+            cutout_rng = np.random.default_rng(rng.integers(2**63))
+            retouch = functools.partial(paste_cutouts, cutout_rng, target=staged.target)
+        return capture(get_renderer(), staged.scene, staged.view, background, sensor_rng, self.sensor, window=self._window(crop),
+                       retouch=retouch)
 
     def _try(self, rng: np.random.Generator) -> RefinerSample | None:
         size = self.crop_size

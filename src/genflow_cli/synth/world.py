@@ -11,6 +11,8 @@ figures stay comparable across runs. The default world adds, where each is avail
             their plain headlight, as at test time)
   camera    the camera's vignetting, white balance, gamma and JPEG, beyond blur, noise and jitter
   clutter   tabletop clutter: many distractors close together, the camera more often behind one
+  cutouts   the collected cut-out photographs of things pasted around the target and sometimes over
+            it (cutouts.py): real clutter, which rendered distractors only stand in for
   grey-cad  a share of samples whose rendered model is untextured grey while the observed object
             is printed (users' CAD often has no colour)
   masked    a share of samples whose observed crop is blanked outside a detector-like mask of the
@@ -26,7 +28,7 @@ from dataclasses import dataclass, replace
 
 from ..errors import InputError
 
-FEATURES = ("photos", "meshes", "lighting", "camera", "clutter", "grey-cad", "masked")
+FEATURES = ("photos", "meshes", "lighting", "camera", "clutter", "cutouts", "grey-cad", "masked")
 SHARES = ("grey-cad", "masked")  # features that are a share of the samples, not on or off
 GREY_CAD_SHARE = 0.2
 MASKED_SHARE = 0.5
@@ -39,22 +41,23 @@ class World:
     lighting: bool = True
     camera: bool = True
     clutter: bool = True
+    cutouts: bool = True
     grey_cad: float = GREY_CAD_SHARE  # share of samples
     masked: float = MASKED_SHARE  # share of samples
     mask_band_px: int = 0  # the masked samples' detector-like mask grown by this before the blanking (the network's own)
 
     @classmethod
     def procedural(cls) -> "World":
-        return cls(photos=False, meshes=False, lighting=False, camera=False, clutter=False, grey_cad=0.0, masked=0.0)
+        return cls(photos=False, meshes=False, lighting=False, camera=False, clutter=False, cutouts=False, grey_cad=0.0, masked=0.0)
 
     def describe(self) -> str:
         """One line for a training log: the features on, and what the asset folder holds."""
-        from .assets import asset_files, asset_folder
+        from .assets import KINDS, asset_files, asset_folder
 
         on = [n for n in FEATURES if getattr(self, n.replace("-", "_"))]
         if self.masked and self.mask_band_px:
             on[on.index("masked")] += f" (band {self.mask_band_px} px)"
-        counts = {k: len(asset_files(k)) for k in ("photos", "textures", "meshes")}
+        counts = {k: len(asset_files(k)) for k in KINDS}
         held = ", ".join(f"{n} {k}" for k, n in counts.items()) if any(counts.values()) else "nothing (`make assets` collects them)"
         return f"training world: {', '.join(on) or 'procedural'}; {asset_folder()} holds {held}"
 
