@@ -261,6 +261,16 @@ def test_masked_samples_are_blanked_outside_a_mask_a_few_pixels_off_the_visible_
     assert World.without("masked").masked == 0.0 and World.procedural().masked == 0.0
 
 
+def test_without_mask_error_the_masked_samples_are_blanked_outside_the_visible_mask_itself():
+    exact = SampleGenerator(n_procedural=4, seed=0, world=replace(World.procedural(), masked=1.0, mask_error=False))
+    for seed in range(3):
+        sample = exact.sample(np.random.default_rng(seed))
+        shown = sample.rgb.any(-1)
+        assert not (shown & ~sample.mask_visib).any()  # black outside the visible mask
+        assert (shown & sample.mask_visib).sum() >= 0.98 * sample.mask_visib.sum()  # (a few texels are black)
+    assert World.without("mask-error").masked > 0 and not World.without("mask-error").mask_error
+
+
 def test_with_a_mask_band_the_masked_samples_show_the_target_whole_and_a_ring_of_its_surroundings():
     """`mask_band_px`: the detector-like mask grown by the band before the blanking, as the refiner
     blanks a detection's crop for a network trained so: a mask up to 3 px too small hides nothing of

@@ -235,16 +235,17 @@ class SampleGenerator:
         )
 
     def _observed(self, crop, shot: Capture, target: int, rng: np.random.Generator) -> np.ndarray:
-        """The observed crop; in `world.masked` of the samples blanked outside a detector-like mask
-        of the target's visible pixels (drawn in a world that has the feature only: the procedural
-        world's samples, the validation sets', stay what they were)."""
+        """The observed crop; in `world.masked` of the samples blanked outside a mask of the target's
+        visible pixels, detector-like with `world.mask_error`, else exact (drawn in a world that has
+        the feature only: the procedural world's samples, the validation sets', stay what they were)."""
         observed = crop.apply(shot.rgb)
         if self.world.masked <= 0:
             return observed
         mask_rng = np.random.default_rng(rng.integers(2**63))
         if mask_rng.random() >= self.world.masked:
             return observed
-        mask = grown(detector_like(shot.instance == target, mask_rng), self.world.mask_band_px)
+        visible = shot.instance == target
+        mask = grown(detector_like(visible, mask_rng) if self.world.mask_error else visible, self.world.mask_band_px)
         return blank_outside(observed, crop.apply(mask, nearest=True))
 
     def _view(self, rng: np.random.Generator, scene, target: int, model: ObjectModel):

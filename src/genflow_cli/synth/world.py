@@ -19,6 +19,8 @@ figures stay comparable across runs. The default world adds, where each is avail
             target (synth/detector_masks.py: a few pixels off), as the refiner sees a masked
             detection at test time; a network trained with a band (`train refiner --mask-band`)
             sees the mask grown by it, so that the blank edge lies outside the object's outline
+  mask-error  the masked samples' masks a few pixels off as a detector's are (without it: the
+            target's exact visible mask, as ground-truth masks are)
 `--without a,b` on `genflow train` turns features off, for the ablation.
 """
 
@@ -28,7 +30,7 @@ from dataclasses import dataclass, replace
 
 from ..errors import InputError
 
-FEATURES = ("photos", "meshes", "lighting", "camera", "clutter", "cutouts", "grey-cad", "masked")
+FEATURES = ("photos", "meshes", "lighting", "camera", "clutter", "cutouts", "grey-cad", "masked", "mask-error")
 SHARES = ("grey-cad", "masked")  # features that are a share of the samples, not on or off
 GREY_CAD_SHARE = 0.2
 MASKED_SHARE = 0.5
@@ -44,6 +46,7 @@ class World:
     cutouts: bool = True
     grey_cad: float = GREY_CAD_SHARE  # share of samples
     masked: float = MASKED_SHARE  # share of samples
+    mask_error: bool = True  # the masked samples' masks detector-like, else exact
     mask_band_px: int = 0  # the masked samples' detector-like mask grown by this before the blanking (the network's own)
 
     @classmethod
