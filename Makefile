@@ -35,7 +35,7 @@ test: setup
 bench: setup
 	$(BIN)/python benchmarks/table.py
 
-# Real photographs, material textures and household meshes for training (Debian packages, as root;
+# Real photographs, cut-out photos, material textures and household meshes for training (Debian packages, as root;
 # into $GENFLOW_ASSETS or ~/.cache/genflow/assets). Training uses them when present; nothing else needs them.
 assets: setup
 	$(BIN)/python scripts/collect_assets.py
