@@ -15,12 +15,11 @@ figures stay comparable across runs. The default world adds, where each is avail
             it (cutouts.py): real clutter, which rendered distractors only stand in for
   grey-cad  a share of samples whose rendered model is untextured grey while the observed object
             is printed (users' CAD often has no colour)
-  masked    a share of samples whose observed crop is blanked outside a detector-like mask of the
-            target (synth/detector_masks.py: a few pixels off), as the refiner sees a masked
-            detection at test time; a network trained with a band (`train refiner --mask-band`)
+  masked    a share of samples whose observed crop is blanked outside a mask of the target, as
+            the refiner sees a masked detection at test time; a network trained with a band (`train refiner --mask-band`)
             sees the mask grown by it, so that the blank edge lies outside the object's outline
-  mask-error  the masked samples' masks a few pixels off as a detector's are (without it: the
-            target's exact visible mask, as ground-truth masks are)
+  mask-error  the masked samples' masks a few pixels off as a detector's are (synth/detector_masks.py;
+            without it the target's exact visible mask, as ground-truth masks are)
 `--without a,b` on `genflow train` turns features off, for the ablation.
 """
 
