@@ -27,7 +27,7 @@ BATCH=${BATCH:-32}
 WORKERS=${WORKERS:-14}
 # each network's run as training/README.md gives it: its file, world, learning rate and options
 case "$NETWORK" in
-    refiner) NAME=genflow; WITHOUT=${WITHOUT-clutter,mask-error}; LR=${LR:-5e-5}; OPTIONS=(--pose-start 0); SHIPPED=refine ;;
+    refiner) NAME=genflow; WITHOUT=${WITHOUT-clutter,cutouts,mask-error}; LR=${LR:-5e-5}; OPTIONS=(--pose-start 0); SHIPPED=refine ;;
     coarse) NAME=coarse; WITHOUT=${WITHOUT-cutouts}; LR=${LR:-1e-4}; OPTIONS=(--hypotheses 16); SHIPPED=coarse ;;
     *) echo "gpu_burst.sh: NETWORK is refiner or coarse, not $NETWORK" >&2; exit 2 ;;
 esac
