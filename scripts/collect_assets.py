@@ -106,8 +106,11 @@ class Collector:
             (out / kind).mkdir(parents=True, exist_ok=True)
 
     def add_image(self, kind: str, image: np.ndarray, package: str, source: str, licence: str) -> None:
-        name = f"{kind}/{len([e for e in self.entries if e['kind'] == kind]):05d}.jpg"
-        cv2.imwrite(str(self.out / name), resized(image), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        """Write the image as the kind's next file: a JPEG, or for cut-outs a PNG that keeps the alpha."""
+        cutout = kind == "cutouts"
+        name = f"{kind}/{len([e for e in self.entries if e['kind'] == kind]):05d}.{'png' if cutout else 'jpg'}"
+        cv2.imwrite(str(self.out / name), resized(image, CUTOUT_MAX_SIDE if cutout else MAX_SIDE),
+                    [] if cutout else [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
         self.entries.append({"file": name, "kind": kind, "package": package, "source": source, "licence": licence})
 
     def photos(self, package: str) -> None:
@@ -155,10 +158,7 @@ class Collector:
                 continue
             image = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
             if is_photo_cutout(image):
-                name = f"cutouts/{sum(e['kind'] == 'cutouts' for e in self.entries):05d}.png"
-                cv2.imwrite(str(self.out / name), resized(image, CUTOUT_MAX_SIDE))
-                self.entries.append({"file": name, "kind": "cutouts", "package": package, "source": str(p),
-                                     "licence": licence_of(rules, str(p))})
+                self.add_image("cutouts", image, package, str(p), licence_of(rules, str(p)))
 
     def meshes(self, package: str, max_meshes: int) -> None:
         import trimesh

@@ -37,8 +37,8 @@ from .train.coarse import CoarseTrainConfig
 from .train.refiner import TrainConfig
 from .viz import draw_poses
 
-WITHOUT_HELP = (f"World features to leave out of the training samples, comma-separated: {', '.join(FEATURES)} (masked: "
-                "refiner samples only; photos, meshes and cutouts need `make assets`).")
+WITHOUT_HELP = (f"World features to leave out of the training samples, comma-separated: {', '.join(FEATURES)} (masked and "
+                "mask-error: refiner samples only; photos, meshes and cutouts need `make assets`).")
 
 EXIT_INPUT_ERROR = 2
 log = logging.getLogger("genflow")

@@ -140,8 +140,7 @@ def depth_in_mm(depth: np.ndarray, source: Path | None, fix: str) -> np.ndarray:
     """Depth as genflow takes it, from a file or an array: float32 mm, NaN and infinities 0 (no
     reading). One whose largest reading is under METRES_BELOW_MM is in metres (no object is within
     a centimetre of a camera that sees it), and is refused, saying `fix`."""
-    depth = np.asarray(depth, np.float32).copy()
-    depth[~np.isfinite(depth)] = 0
+    depth = np.where(np.isfinite(depth), depth, 0).astype(np.float32, copy=False)  # a new array: the caller's stays
     if 0 < depth.max() < METRES_BELOW_MM:
         raise InputError(source, f"depth's largest value is {depth.max():g} mm: depth must be in mm, not metres ({fix})")
     return depth

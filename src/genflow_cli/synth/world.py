@@ -16,8 +16,9 @@ figures stay comparable across runs. The default world adds, where each is avail
   grey-cad  a share of samples whose rendered model is untextured grey while the observed object
             is printed (users' CAD often has no colour)
   masked    a share of samples whose observed crop is blanked outside a mask of the target, as
-            the refiner sees a masked detection at test time; a network trained with a band (`train refiner --mask-band`)
-            sees the mask grown by it, so that the blank edge lies outside the object's outline
+            the refiner sees a masked detection at test time; a network trained with a band
+            (`train refiner --mask-band`) sees the mask grown by it, so that the blank edge lies
+            outside the object's outline
   mask-error  the masked samples' masks a few pixels off as a detector's are (synth/detector_masks.py;
             without it the target's exact visible mask, as ground-truth masks are)
 `--without a,b` on `genflow train` turns features off, for the ablation.
@@ -46,7 +47,7 @@ class World:
     grey_cad: float = GREY_CAD_SHARE  # share of samples
     masked: float = MASKED_SHARE  # share of samples
     mask_error: bool = True  # the masked samples' masks detector-like, else exact
-    mask_band_px: int = 0  # the masked samples' detector-like mask grown by this before the blanking (the network's own)
+    mask_band_px: int = 0  # the masked samples' mask grown by this before the blanking (the network's own)
 
     @classmethod
     def procedural(cls) -> "World":
