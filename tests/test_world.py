@@ -29,10 +29,12 @@ MAGENTA = (200, 30, 220)
 CYAN = (20, 230, 230)
 
 
-def cyan_cutout(folder: Path) -> None:
-    """A cyan disc on transparency (BGRA), as collect_assets writes cut-outs."""
+def cyan_cutout(folder: Path, hidden_bgr: tuple[int, int, int] = (0, 0, 0)) -> None:
+    """A cyan disc on transparency (BGRA), as collect_assets writes cut-outs; the transparent pixels
+    carry the colour `hidden_bgr`."""
     (folder / "cutouts").mkdir(exist_ok=True)
     disc = np.zeros((60, 60, 4), np.uint8)
+    disc[..., :3] = hidden_bgr
     cv2.circle(disc, (30, 30), 25, (*CYAN[::-1], 255), -1)
     cv2.imwrite(str(folder / "cutouts" / "00000.png"), disc)
 
@@ -200,6 +202,24 @@ def test_cutouts_are_pasted_around_the_target_and_over_it_only_as_occluders(tmp_
             assert ((depth[hidden] >= 0.7 * 500.0) & (depth[hidden] < 500.0)).all()  # an occluder is nearer than the target
             assert (rgb[:20, :20] == before_rgb[:20, :20]).all()  # the corner: far from the target
         assert covered >= 10 and 2 <= occluded <= 10  # in front about half the time
+    finally:
+        assets.asset_files.cache_clear()
+
+
+def test_the_colour_of_a_cutouts_transparent_pixels_never_shows(tmp_path, monkeypatch):
+    """Resized and turned, the outline's pixels mix the cut-out's colour with what lies behind it,
+    not with the colour its transparent pixels happen to hold (here red, in no pasted pixel)."""
+    cyan_cutout(tmp_path, hidden_bgr=(0, 0, 255))
+    monkeypatch.setenv(assets.ASSETS_ENV, str(tmp_path))
+    assets.asset_files.cache_clear()
+    try:
+        for seed in range(6):
+            rgb = np.full((200, 200, 3), 90, np.uint8)
+            instance = np.full((200, 200), -1, np.int16)
+            instance[80:120, 80:120] = 0
+            paste_cutouts(np.random.default_rng(seed), rgb, np.full((200, 200), 900.0, np.float32), instance, 0)
+            assert (rgb != 90).any()
+            assert rgb[..., 0].max() <= 90  # red: the grey's 90 and the cyan's 20 (lit up to 1.3x) only
     finally:
         assets.asset_files.cache_clear()
 

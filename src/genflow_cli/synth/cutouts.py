@@ -48,10 +48,15 @@ def paste_cutouts(rng: np.random.Generator, rgb: np.ndarray, depth: np.ndarray, 
 
 
 def _transformed(rng: np.random.Generator, rgba: np.ndarray, size: float) -> np.ndarray:
-    """The cut-out at `size` px on its longer side, turned, maybe mirrored, lit (float32 RGBA, alpha 0-1)."""
+    """The cut-out at `size` px on its longer side, turned, maybe mirrored, lit (float32 RGBA, alpha
+    0-1, the colour premultiplied by it: resampled straight, the colour of the transparent pixels
+    around the outline would bleed into it as a fringe)."""
     scale = max(size, 4.0) / max(rgba.shape[:2])
     h, w = max(2, int(round(rgba.shape[0] * scale))), max(2, int(round(rgba.shape[1] * scale)))
-    image = cv2.resize(rgba, (w, h), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR).astype(np.float32)
+    image = rgba.astype(np.float32)
+    image[..., 3] /= 255.0
+    image[..., :3] *= image[..., 3:]
+    image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
     if rng.random() < 0.5:
         image = image[:, ::-1]
     turn = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), rng.uniform(-ROTATION_DEG, ROTATION_DEG), 1.0)
@@ -59,7 +64,6 @@ def _transformed(rng: np.random.Generator, rgba: np.ndarray, size: float) -> np.
     turn[:, 2] += ((side - w) / 2, (side - h) / 2)
     image = cv2.warpAffine(np.ascontiguousarray(image), turn, (side, side), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0, 0))
     image[..., :3] *= rng.uniform(*GAIN) * rng.uniform(1 - TINT, 1 + TINT, 3)
-    image[..., 3] /= 255.0
     return image
 
 
@@ -73,11 +77,12 @@ def _paste(cutout: np.ndarray, left: int, top: int, rgb, depth, instance, target
     if a1 <= a0 or b1 <= b0:
         return
     piece = cutout[a0 - top:a1 - top, b0 - left:b1 - left]
-    alpha = piece[..., 3:]
+    colour, alpha = piece[..., :3], piece[..., 3:]  # colour premultiplied by alpha
     if front_mm is None:
-        alpha = alpha * (instance[a0:a1, b0:b1] != target)[..., None]
+        keep = (instance[a0:a1, b0:b1] != target)[..., None]
+        colour, alpha = colour * keep, alpha * keep
     region = rgb[a0:a1, b0:b1].astype(np.float32)
-    rgb[a0:a1, b0:b1] = np.clip(alpha * piece[..., :3] + (1 - alpha) * region, 0, 255).astype(np.uint8)
+    rgb[a0:a1, b0:b1] = np.clip(colour + (1 - alpha) * region, 0, 255).astype(np.uint8)
     if front_mm is not None:
         opaque = alpha[..., 0] > 0.5
         depth[a0:a1, b0:b1][opaque] = front_mm
