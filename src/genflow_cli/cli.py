@@ -131,6 +131,18 @@ def _output_format(fmt: Optional[str], out: Path) -> str:
     return fmt
 
 
+def _one_source(what: str, inputs: Optional[Path], dataset: Optional[Path], camera: Optional[Path], depth: Optional[Path]) -> None:
+    """InputError unless exactly one of the image-folder input (`what`) and --dataset is given, and
+    --camera / --depth, which only the folder mode reads, come without --dataset (not ignored in silence)."""
+    if (inputs is None) == (dataset is None):
+        raise InputError(None, f"give either {what} (with --meshes and --camera) or --dataset")
+    if dataset is not None:
+        for option, given, own in (("--camera", camera, "cameras are its scene_camera.json"),
+                                   ("--depth", depth, "depth is its own (--no-depth leaves it out)")):
+            if given is not None:
+                raise InputError(given, f"{option} is for {what}: a --dataset's {own}")
+
+
 @app.command()
 def estimate(
     images: Path = ImagesArg,
@@ -206,8 +218,7 @@ def refine(
     """
     from .pipeline import prepare_refine_dataset, prepare_refine_folder, run_refine
 
-    if (images is None) == (dataset is None):
-        raise InputError(None, "give either IMAGES (with --meshes and --camera) or --dataset")
+    _one_source("IMAGES", images, dataset, camera, depth)
     fmt = _output_format(fmt, out)
     refiner = make_refiner(PipelineConfig.from_options(backend=backend, iterations=iterations, checkpoint=checkpoint, starts=starts, device=device))
     if dataset is not None:
@@ -405,16 +416,13 @@ def track(
     from .track import Overlays, Tracker, TrackConfig, dataset_frames, first_frame_poses, folder_frames, read_init, scene_of
     from .track import number_in as _frame_number
 
-    if (frames is None) == (dataset is None):
-        raise InputError(None, "give either FRAMES (with --meshes and --camera) or --dataset")
+    _one_source("FRAMES", frames, dataset, camera, depth)
     if init is None and detections is None:
         raise InputError(None, "give --init (the first frame's poses) or --detections (to estimate them)")
     if iterations < 1 or not 0 <= lost_certainty <= 1:
         raise InputError(None, "--iterations must be at least 1 and --lost-certainty within 0..1")
     if backend == "oracle":
         raise InputError(None, "the oracle backend needs ground truth: it is for `genflow refine --dataset` only")
-    if dataset is not None and depth is not None:
-        raise InputError(depth, "--depth is for FRAMES: a --dataset's depth is its own (--no-depth leaves it out)")
     rows_in = read_init(init, scene if dataset is not None else None) if init is not None else None
     if dataset is not None:
         bop = BopDataset(dataset)
