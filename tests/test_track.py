@@ -387,6 +387,19 @@ def test_a_track_that_skipped_a_frame_exits_1(world, tmp_path):
     assert genflow_here(*track_args(world, tmp_path / "o.csv")).returncode == 1
 
 
+def test_a_dataset_frame_that_fails_when_read_is_skipped_as_a_folders_is(world, tmp_path):
+    from cli_helpers import damage_png_pixels, genflow_here
+
+    bad = world["bop"] / "test" / "000002" / "rgb" / "000004.png"
+    damage_png_pixels(bad)
+    out = tmp_path / "o.csv"
+    result = genflow_here("track", "--dataset", world["bop"], "--scene", "2", "--init", world["init"], "--out", out,
+                          "--backend", "classical", "--iterations", "1")
+    (line,) = [line for line in result.stderr.splitlines() if "skipped" in line]
+    assert line.startswith(f"frame 000004.png skipped: {bad}: cannot decode image"), line
+    assert result.returncode == 1 and [r.im_id for r in read_results(out)] == [3, 5]
+
+
 def test_a_first_frame_that_fails_when_read_leaves_the_next_to_start_the_tracks(world, tmp_path):
     """The init is frame 3's (the only image it names): the tracks start from it at frame 4."""
     from cli_helpers import damage_png_pixels, genflow_here

@@ -486,7 +486,7 @@ def track(
     n = len({r.im_id for r in rows})
     note(f"wrote {out}: {n} frames, {objects} object-frames ({lost} lost), {n / max(elapsed, 1e-9):.2f} frames/s, "
          f"{elapsed / max(objects, 1):.3f} s per object and frame")
-    if getattr(sequence, "skipped", 0):  # a folder's frames that could not be read, each reported (a video's stop the run)
+    if getattr(sequence, "skipped", 0):  # a folder's or a dataset's frames that could not be read, each reported (a video's stop the run)
         raise typer.Exit(1)
 
 

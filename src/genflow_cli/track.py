@@ -182,13 +182,18 @@ def _video_frames(video: Path, cameras, camera_path: Path) -> Iterator[Frame]:
         raise InputError(video, "the video has no frames OpenCV can decode")
 
 
-def dataset_frames(dataset: BopDataset, scene_id: int, use_depth: bool = True) -> Iterator[Frame]:
-    """A BOP scene's images in id order (a `genflow synth --sequence` scene is a video)."""
-    for index, im_id in enumerate(dataset.im_ids(scene_id)):
-        info = dataset.image_camera(scene_id, im_id)
-        depth = dataset.load_depth(scene_id, im_id) if use_depth and dataset.has_depth(scene_id, im_id) else None
-        path = dataset.image_path(scene_id, im_id)
-        yield Frame(index, im_id, path.name, read_rgb(path), info.K, depth)
+def dataset_frames(dataset: BopDataset, scene_id: int, use_depth: bool = True) -> Frames:
+    """A BOP scene's images in id order (a `genflow synth --sequence` scene is a video), as `Frames`:
+    an image or depth image that cannot be read is reported and skipped."""
+    return Frames(dataset.root, [(dataset.image_path(scene_id, im_id).name, partial(_dataset_frame, dataset, scene_id, im_id, use_depth))
+                                 for im_id in dataset.im_ids(scene_id)])
+
+
+def _dataset_frame(dataset: BopDataset, scene_id: int, im_id: int, use_depth: bool, index: int) -> Frame:
+    info = dataset.image_camera(scene_id, im_id)
+    depth = dataset.load_depth(scene_id, im_id) if use_depth and dataset.has_depth(scene_id, im_id) else None
+    path = dataset.image_path(scene_id, im_id)
+    return Frame(index, im_id, path.name, read_rgb(path), info.K, depth)
 
 
 def predicted(track: Track, velocity: bool) -> np.ndarray:
