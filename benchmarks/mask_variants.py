@@ -12,7 +12,7 @@ target order: the first few images). Variants: base (today's blanking), feather:
 the mask grown A crop px, ramping over W), blur:A:W:S (a Gaussian-blurred image, sigma S, instead
 of black), meanfill:A:W, interior:A:R (blank outside the mask grown A crop px; PnP only on rendered
 pixels R px inside the silhouette), snap:RATIO (the mask eroded/dilated by the offset whose boundary
-the image's edges favour, if RATIO times stronger than at the given boundary), renderband:D (no
+the image's edges favour, if RATIO times stronger than at the given boundary), smooth:S (the mask blurred with sigma S px and cut at one half), renderband:D (no
 mask: the crop blanked outside the current render grown by D crop px). AR is over all the
 dataset's targets: with --limit compare rows, not absolute values; ADD and median t are over the
 refined objects.
@@ -161,6 +161,12 @@ def install(name):
     elif kind == "grabcut":  # the mask redrawn by GrabCut, seeded by it: sure inside/outside B px from its edge
         b, iters = int(params[0]), int(params[1])
         masks_redrawn(lambda image, m: grabcut_mask(image, m, b, iters))
+    elif kind == "smooth":  # the mask's boundary smoothed: blurred with sigma S px, then cut at one half
+        sigma, = params
+        def smoothed(image, m):
+            out = cv2.GaussianBlur(m.astype(np.float32), (0, 0), sigma) > 0.5
+            return out if out.any() else m
+        masks_redrawn(smoothed)
     elif kind == "polish":  # then N more iterations in the whole crop (no mask)
         n, = params
         orig_refine = refmod.Refiner.refine
