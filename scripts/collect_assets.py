@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 from genflow_cli.synth.assets import KINDS, MANIFEST, asset_folder  # noqa: E402
 
 PHOTO_PACKAGES = ("gnome-backgrounds", "plasma-workspace-wallpapers", "mate-backgrounds", "ukui-wallpapers",
-                  "sway-backgrounds")
+                  "sway-backgrounds", "lomiri-wallpapers-16.04", "lomiri-wallpapers-20.04")
 TEXTURE_PACKAGES = ("openarena-081-textures", "mypaint-data-extras")
 MESH_PACKAGES = ("sweethome3d-furniture",)
 CUTOUT_PACKAGES = ("tuxpaint-stamps-default",)
