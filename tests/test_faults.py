@@ -62,9 +62,9 @@ def bop_csv(w, tmp, bop=None, detections=None, out_dir=None):
     return ["bop-csv", bop, "--detections", detections or bop / "detections.json", "--out-dir", out_dir or tmp / "sub", *FAST]
 
 
-def render(w, tmp, out=None, poses=None, image=None, pose=None):
+def render(w, tmp, out=None, poses=None, image=None, pose=None, meshes=None):
     what = ["--poses", poses or w["init"]] if pose is None else ["--obj-id", 1, "--pose", pose]
-    return ["render", image or w["image"], "--meshes", w["models"], "--camera", w["camera"], *what, "--out", out or tmp / "o.png"]
+    return ["render", image or w["image"], "--meshes", meshes or w["models"], "--camera", w["camera"], *what, "--out", out or tmp / "o.png"]
 
 
 def evaluate(w, tmp, results=None, json_out=None, dataset=None):
@@ -403,6 +403,21 @@ def a_file(tmp):
     return text_file(tmp, "a_file", "I am a file")
 
 
+def textured_obj(tmp):
+    """A mesh folder of obj 1 as an OBJ whose material file and texture lie beside it."""
+    import trimesh
+
+    folder = tmp / "in" / "texm"
+    folder.mkdir(parents=True)
+    box = trimesh.creation.box((60.0, 40.0, 30.0))
+    lines = ["mtllib m.mtl", "usemtl skin", *(f"v {x} {y} {z}" for x, y, z in box.vertices), "vt 0 0", "vt 1 0", "vt 0 1",
+             *(f"f {a + 1}/1 {b + 1}/2 {c + 1}/3" for a, b, c in box.faces)]
+    (folder / "obj_000001.obj").write_text("\n".join(lines) + "\n")
+    (folder / "m.mtl").write_text("newmtl skin\nmap_Kd skin.png\n")
+    cv2.imwrite(str(folder / "skin.png"), np.full((8, 8, 3), 128, np.uint8))
+    return folder
+
+
 def symlink_to(tmp, target):
     (tmp / "link.csv").symlink_to(target)
     return tmp / "link.csv"
@@ -435,6 +450,12 @@ OUTPUT_CASES = [
     Case("estimate viz unwritable", lambda w, t: estimate(w, t, viz=UNWRITABLE), ("genflow-faults", "cannot make this folder")),
     Case("estimate viz in a file", lambda w, t: estimate(w, t, viz=a_file(t) / "viz"), ("a part of its path is a file",)),
     Case("estimate viz = out", lambda w, t: estimate(w, t, viz=t / "out.csv"), ("out.csv", "is also --out")),
+    Case("estimate viz = the images", lambda w, t: estimate(w, t, images=copy_of(w, t, "rgb"), viz=t / "in" / "rgb"),
+         ("rgb", "a folder of this run's inputs")),
+    Case("estimate viz in the meshes", lambda w, t: estimate(w, t, meshes=textured_obj(t), viz=t / "in" / "texm" / "pictures"),
+         ("pictures", "is inside", "texm", "a folder of this run's inputs")),
+    Case("estimate out = an OBJ's material", lambda w, t: estimate(w, t, meshes=textured_obj(t), out=t / "in" / "texm" / "m.mtl")
+         + ["--format", "csv"], ("m.mtl", "is an input file")),
     Case("refine out = the init", lambda w, t: refine(w, t, init=copy_of(w, t, "init"), out=t / "in" / "init.csv"),
          ("init.csv", "is an input file", "never overwrites")),
     Case("refine out = the detections", lambda w, t: refine(w, t, detections=copy_of(w, t, "detections"), out=t / "in" / "detections.json"),
@@ -443,6 +464,10 @@ OUTPUT_CASES = [
     Case("dataset refine out = its scene_gt", lambda w, t: refine_dataset(w, t, w["init"], bop=copy_of(w, t, "bop"),
                                                                          out=t / "in" / "bop" / "test" / "000002" / "scene_gt.json"),
          ("scene_gt.json", "is an input file")),
+    Case("dataset refine viz in a scene folder", lambda w, t: refine_dataset(w, t, w["init"], bop=copy_of(w, t, "bop"))
+         + ["--viz", t / "in" / "bop" / "test" / "000002" / "mask_visib"], ("mask_visib", "is inside", "000002")),
+    Case("render out = an OBJ's texture", lambda w, t: render(w, t, meshes=textured_obj(t), out=t / "in" / "texm" / "skin.png"),
+         ("skin.png", "is an input file")),
     Case("render out without a suffix", lambda w, t: render(w, t, out=t / "overlay"), ("overlay", "ending in .png")),
     Case("render out .txt", lambda w, t: render(w, t, out=t / "overlay.txt"), ("overlay.txt", ".png or .jpg")),
     Case("render out = the image", lambda w, t: render(w, t, image=copy_of(w, t, "image"), out=t / "in" / "000003.png"), ("is an input file",)),

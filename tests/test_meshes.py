@@ -250,7 +250,7 @@ def test_a_single_mesh_file_is_the_one_object_its_bop_name_numbers(tmp_path):
     with pytest.raises(InputError, match=r"must be named obj_NNNNNN\{\.ply,.*obj_000005.ply is 5\): rename it, or give its folder") as err:
         MeshLibrary(ape)
     assert err.value.path == ape
-    assert lib.side_files == [EXAMPLE_MODELS / "models_info.json", EXAMPLE_MODELS / "objects.json"]  # no output may be these
+    assert {EXAMPLE_MODELS / "models_info.json", EXAMPLE_MODELS / "objects.json", EXAMPLE_MODELS / "obj_000005.ply"} <= set(lib.side_files)
 
 
 def test_the_cli_takes_a_single_mesh_file_and_refuses_one_without_an_obj_id_in_one_line(tmp_path):
@@ -292,3 +292,23 @@ def test_meshes_in_memory_keep_textures_and_are_checked_as_files_are():
         MeshLibrary({"2": box})
     with pytest.raises(InputError, match="meshes is empty"):
         MeshLibrary({})
+
+
+def test_two_meshes_for_one_obj_id_are_named_and_the_first_is_used(tmp_path, caplog):
+    shutil.copy(EXAMPLE_MODELS / "obj_000001.ply", tmp_path / "obj_000001.ply")
+    trimesh.creation.box((10.0, 10.0, 10.0)).export(tmp_path / "obj_000001.stl")
+    with caplog.at_level(logging.WARNING, logger="genflow"):
+        library = MeshLibrary(tmp_path)
+    assert library.paths[1].name == "obj_000001.ply"
+    assert any("obj_id 1 has two meshes, obj_000001.ply and obj_000001.stl" in r.getMessage() for r in caplog.records)
+
+
+def test_the_files_beside_a_mesh_are_inputs_an_output_may_not_overwrite(tmp_path):
+    """An OBJ's material and texture, beside it or a folder down, are among `side_files`."""
+    (tmp_path / "tex").mkdir()
+    for name in ("obj_000001.obj", "m.mtl", "tex/skin.png"):
+        (tmp_path / name).write_text("x")
+    (tmp_path / "tex" / "deeper").mkdir()
+    (tmp_path / "tex" / "deeper" / "far.png").write_text("x")
+    assert {p.relative_to(tmp_path).as_posix() for p in MeshLibrary(tmp_path).side_files} == {
+        "obj_000001.obj", "m.mtl", "tex/skin.png", "models_info.json", "objects.json"}

@@ -207,7 +207,7 @@ def test_track_refuses_pictures_into_its_frames_and_an_empty_start(sequence, tmp
     before = sorted(p.stat().st_mtime_ns for p in frames.iterdir())
     result = CliRunner().invoke(app, ["track", str(frames), "--meshes", str(sequence / "models"), "--camera", str(camera),
                                       "--init", str(init), "--out", str(tmp_path / "o.csv"), "--viz", str(frames)])
-    assert isinstance(result.exception, InputError) and "is an input folder" in str(result.exception)
+    assert isinstance(result.exception, InputError) and "a folder of this run's inputs" in str(result.exception)
     assert sorted(p.stat().st_mtime_ns for p in frames.iterdir()) == before
     empty = tmp_path / "empty.json"
     empty.write_text(json.dumps([{"scene_id": 0, "image_id": 5, "category_id": 1, "score": 1.0, "bbox": [1, 1, 9, 9]}]))

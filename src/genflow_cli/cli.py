@@ -410,7 +410,7 @@ def track(
     from .io.detections import load_detections, usable_detections
     import json
 
-    from .io.outputs import check_output_file, check_output_folder, write_atomic
+    from .io.outputs import check_output_file, check_output_folder, check_outside, write_atomic
     from .io.results import PoseEstimate, write_results
     from .pipeline import image_names_path
     from .track import Overlays, Tracker, TrackConfig, dataset_frames, first_frame_poses, folder_frames, read_init, scene_of
@@ -433,11 +433,11 @@ def track(
             raise InputError(None, "FRAMES needs --meshes and --camera")
         library = MeshLibrary(meshes, mesh_units)
         sequence, scene_id, inputs = folder_frames(frames, camera, depth), scene_of(rows_in or []), [frames, camera, depth]
-    check_output_file(out, {"an input": [*inputs, init, detections, meshes]}, (".csv",))
-    check_output_file(image_names_path(out), {"an input": [*inputs, init, detections, meshes]})
+    files = {"an input": [*inputs, init, detections, *library.paths.values(), *library.side_files]}
+    check_output_file(out, files, (".csv",))
+    check_output_file(image_names_path(out), files)
     if viz is not None:
-        if any(p is not None and Path(p).is_dir() and Path(p).resolve() == Path(viz).resolve() for p in inputs):
-            raise InputError(viz, "is an input folder: the pictures would overwrite it; give --viz a folder of its own")
+        check_outside(viz, [*inputs, *library.folders])
         check_output_folder(viz)
     if video is not None:
         check_output_file(video, {"an input": inputs}, (".mp4",))

@@ -348,6 +348,24 @@ def _given_entries(meshes: Mapping[int, Any]) -> tuple[dict[int, Path], dict[int
     return paths, in_memory
 
 
+def _files_near(folder: Path) -> list[Path]:
+    """The files in `folder` and in its folders (not deeper)."""
+    files = []
+    for entry in _entries(folder):
+        if entry.is_file():
+            files.append(entry)
+        elif entry.is_dir():
+            files += [f for f in _entries(entry) if f.is_file()]
+    return files
+
+
+def _entries(folder: Path) -> list[Path]:
+    try:
+        return list(folder.iterdir())
+    except OSError:  # unreadable: nothing in it can be read as an input either
+        return []
+
+
 class MeshLibrary:
     """The meshes of one folder, of one mesh file, or of a mapping {obj_id: trimesh mesh or mesh
     file} (the Python API's), indexed by obj_id and loaded on first use, all in `units`. `folder`
@@ -396,6 +414,9 @@ class MeshLibrary:
         for file in sorted(self.folder.iterdir()):
             obj_id = _bop_id(file)
             if obj_id is not None:
+                if obj_id in paths:
+                    log.warning("%s: obj_id %d has two meshes, %s and %s: %s is used", self.folder, obj_id,
+                                paths[obj_id].name, file.name, paths[obj_id].name)
                 paths.setdefault(obj_id, file)
         mapping_path = self.folder / MAPPING_FILE
         if mapping_path.is_file():
@@ -412,10 +433,21 @@ class MeshLibrary:
         return paths, names
 
     @property
+    def folders(self) -> list[Path]:
+        """The folders the meshes lie in: the one they were given in, and each mesh file's own."""
+        if self.folder is None:
+            return sorted({p.parent for p in self.paths.values()})
+        return sorted({self._home(), *(p.parent for p in self.paths.values())})
+
+    @property
     def side_files(self) -> list[Path]:
-        """The files read beside the meshes (models_info.json, objects.json), where they would be:
-        inputs that no output may overwrite."""
-        return [] if self.folder is None else [self._home() / "models_info.json", self._home() / MAPPING_FILE]
+        """The files beside the meshes, in their folders and one folder down, and where
+        models_info.json and objects.json would be: what a mesh reads besides itself (an OBJ's
+        materials and textures) is among them, and no output may overwrite any of it."""
+        around = {f for folder in self.folders for f in _files_near(folder)}
+        if self.folder is not None:
+            around |= {self._home() / "models_info.json", self._home() / MAPPING_FILE}
+        return sorted(around)
 
     def _home(self) -> Path:
         """The folder the meshes were given in (a single file's own folder)."""
