@@ -280,15 +280,48 @@ def small_depth(w, tmp):
     return {"depth": w["depth"]}, ("000004.png", "depth image is 320x240 but its RGB image is 640x480")
 
 
-@pytest.mark.parametrize("case", [small_frames, small_video, small_depth])
-def test_track_checks_every_frame_and_depth_image_against_the_camera(world, tmp_path, no_work, case):
-    """As `estimate` does, before any work: an image folder's every image, a video's stream, each
-    depth image (the camera is 640x480)."""
+def test_track_checks_a_videos_stream_against_the_camera_before_any_work(world, tmp_path, no_work):
     from cli_helpers import assert_one_line_error, genflow_here
 
-    given, words = case(world, tmp_path)
+    given, words = small_video(world, tmp_path)
     out = tmp_path / "o.csv"
     assert_one_line_error(genflow_here(*track_args(world, out, **given)), *words)
+    assert not out.exists()
+
+
+def cut_short(w, tmp):
+    """Frame 4's file cut short: found before work, as `estimate` finds it."""
+    data = (w["rgb"] / "000004.png").read_bytes()
+    (w["rgb"] / "000004.png").write_bytes(data[:2000])
+    return {}, ("000004.png", "damaged")
+
+
+@pytest.mark.parametrize("case", [small_frames, small_depth, cut_short])
+def test_a_frame_that_fails_the_checks_before_work_is_skipped_as_estimate_skips_it(world, tmp_path, case):
+    """Each image and depth image is checked against the camera before any work (the camera is
+    640x480); one that fails costs its frame alone: one line, the tracks go on, exit 1."""
+    from cli_helpers import genflow_here
+
+    given, (name, words) = case(world, tmp_path)
+    out = tmp_path / "o.csv"
+    result = genflow_here(*track_args(world, out, **given))
+    (line,) = [line for line in result.stderr.splitlines() if "skipped" in line]
+    assert line.startswith("frame 000004.png skipped: ") and name in line and words in line, line
+    assert result.returncode == 1 and [r.im_id for r in read_results(out)] == [3, 5]
+
+
+def test_a_folder_none_of_whose_frames_fits_the_camera_is_refused_before_any_work(world, tmp_path, no_work):
+    import cv2
+
+    from cli_helpers import genflow_here
+
+    for frame in world["rgb"].iterdir():
+        cv2.imwrite(str(frame), cv2.resize(cv2.imread(str(frame)), (320, 240)))
+    out = tmp_path / "o.csv"
+    result = genflow_here(*track_args(world, out))
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.splitlines()[-1] == f"genflow: error: {world['rgb']}: none of the 3 frames can be run (the lines above say why)"
+    assert sum("is 320x240 but the camera" in line for line in result.stderr.splitlines()) == 3
     assert not out.exists()
 
 
@@ -480,15 +513,15 @@ def test_track_takes_the_depth_image_not_a_file_beside_it(world, monkeypatch):
     assert all(np.array_equal(f.depth, read_depth(world["depth"] / f"{f.im_id:06d}.png")) for f in frames)
 
 
-def test_track_names_the_depth_image_it_expects(world, tmp_path, no_work):
-    from cli_helpers import assert_one_line_error, genflow_here
+def test_track_names_the_depth_image_it_expects(world, tmp_path):
+    from cli_helpers import genflow_here
 
     (world["depth"] / "000004.png").unlink()
     (world["depth"] / "000004.txt").write_text("notes")
     out = tmp_path / "o.csv"
-    assert_one_line_error(genflow_here(*track_args(world, out, depth=world["depth"])),
-                          f"{world['depth']}: no depth image for 000004.png (expected 000004.png, .tif or .tiff)")
-    assert not out.exists()
+    result = genflow_here(*track_args(world, out, depth=world["depth"]))
+    assert f"frame 000004.png skipped: {world['depth']}: no depth image for 000004.png (expected 000004.png, .tif or .tiff)" in result.stderr
+    assert result.returncode == 1 and [r.im_id for r in read_results(out)] == [3, 5]
 
 
 # ----------------------------------------------------------------------------------------------

@@ -116,7 +116,8 @@ def folder_frames(images: Path, camera: Path, depth: Path | None = None) -> Fram
     camera (one camera.json, or a scene_camera.json keyed by the frames' numbers) and its depth image
     (`depth_image_for`). All is checked now, as `estimate` checks it, and read as the frames are
     iterated: every image whole and of its camera's size (a video: its stream's frame size), every
-    depth image 16-bit and of its image's size."""
+    depth image 16-bit and of its image's size. As in `estimate`, a frame that fails is reported and
+    skipped when its turn comes; a folder none of whose frames passes is refused now."""
     cameras, camera = read_camera_file(camera), Path(camera)
     if Path(images).suffix.lower() in VIDEO_SUFFIXES:
         if depth is not None:
@@ -129,10 +130,25 @@ def folder_frames(images: Path, camera: Path, depth: Path | None = None) -> Fram
     if len(set(ids)) < len(ids):
         twice = next(p for p, i in zip(paths, ids) if ids.count(i) > 1)
         raise InputError(twice, f"another frame has its number {number_in(twice.name)}: name the frames uniquely")
-    infos = [camera_of(cameras, number_in(p.name), camera) for p in paths]
-    depths = [_checked_files(p, info, camera, depth) for p, info in zip(paths, infos)]
-    return Frames(Path(images), [(p.name, partial(_read_frame, p, im_id, info, d))
-                                 for p, im_id, info, d in zip(paths, ids, infos, depths)])
+    reads, faults = [], []
+    for path, im_id in zip(paths, ids):
+        try:
+            info = camera_of(cameras, number_in(path.name), camera)
+            reads.append((path.name, partial(_read_frame, path, im_id, info, _checked_files(path, info, camera, depth))))
+        except InputError as fault:  # this frame's alone: reported and skipped at its turn, as a frame that will not read
+            reads.append((path.name, partial(_refused, fault)))
+            faults.append(fault)
+    if len(faults) == len(paths) > 1:  # nothing to track: refused now, before any work
+        for fault in faults:
+            log.error("%s", fault)
+        raise InputError(Path(images), f"none of the {len(paths)} frames can be run (the lines above say why)")
+    if len(paths) == 1 and faults:
+        raise faults[0]
+    return Frames(Path(images), reads)
+
+
+def _refused(fault: InputError, index: int) -> Frame:
+    raise fault
 
 
 def _checked_files(image: Path, info: CameraInfo, camera: Path, depth: Path | None) -> Path | None:
