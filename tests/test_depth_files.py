@@ -50,6 +50,14 @@ def test_read_depth_refuses_depth_in_metres_and_takes_it_with_its_depth_scale(tm
     assert read_depth(path, 1000.0).max() == pytest.approx(1804, abs=0.01)
 
 
+def test_read_depth_refuses_a_float_file_with_negative_readings(tmp_path):
+    """As the Python API refuses such an array: fitted as mm, it would spoil every pose."""
+    path = metres_tiff(tmp_path / "000003.tif", scale=-1000.0)
+    with pytest.raises(InputError) as error:
+        read_depth(path, 1.0)
+    assert str(error.value) == f"{path}: depth holds negative values (down to -1804); depth is in mm, 0 = no reading"
+
+
 def test_a_depth_image_without_a_reading_is_not_taken_for_metres(tmp_path):
     """All 0 (the sensor saw nothing) is no reading, in any unit: the image runs on its RGB."""
     path = tmp_path / "000003.png"

@@ -59,8 +59,8 @@ def _check_image(rgb: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 def _check_depth(depth: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray | None:
     """(H, W) float32 mm, 0 = no reading, as `read_depth` gives the CLI a depth image (NaN and
-    infinities, how RGB-D SDKs mark a pixel without a reading, become 0). Depth in metres or
-    negative would be fitted as mm and spoil every pose silently, so it is refused."""
+    infinities, how RGB-D SDKs mark a pixel without a reading, become 0); depth in metres or
+    negative is refused (`depth_in_mm`)."""
     if depth is None:
         return None
     depth = np.asarray(depth)
@@ -69,8 +69,6 @@ def _check_depth(depth: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray
     if not (np.issubdtype(depth.dtype, np.integer) or np.issubdtype(depth.dtype, np.floating)):
         raise InputError(None, f"depth must be numbers (mm), is {depth.dtype}")
     depth = depth_in_mm(depth, None, "multiply by 1000")
-    if (depth < 0).any():
-        raise InputError(None, f"depth holds negative values (down to {depth.min():g}); depth is in mm, 0 = no reading")
     if not depth.any():  # a depth given is meant to be used: say that it cannot be
         log.warning("depth holds no reading (every pixel 0, NaN or infinite): the poses are fitted to the image alone")
     return depth

@@ -139,10 +139,13 @@ def read_depth(path: str | Path, depth_scale: float = 1.0) -> np.ndarray:
 def depth_in_mm(depth: np.ndarray, source: Path | None, fix: str) -> np.ndarray:
     """Depth as genflow takes it, from a file or an array: float32 mm, NaN and infinities 0 (no
     reading). One whose largest reading is under METRES_BELOW_MM is in metres (no object is within
-    a centimetre of a camera that sees it), and is refused, saying `fix`."""
+    a centimetre of a camera that sees it), and is refused, saying `fix`; so is one with negative
+    readings (a float file's sign flipped), which would be fitted as mm and spoil every pose."""
     depth = np.where(np.isfinite(depth), depth, 0).astype(np.float32, copy=False)  # a new array: the caller's stays
     if 0 < depth.max() < METRES_BELOW_MM:
         raise InputError(source, f"depth's largest value is {depth.max():g} mm: depth must be in mm, not metres ({fix})")
+    if depth.min() < 0:
+        raise InputError(source, f"depth holds negative values (down to {depth.min():g}); depth is in mm, 0 = no reading")
     return depth
 
 
