@@ -282,14 +282,28 @@ def _check_faces(where: Path | str, faces: np.ndarray, n_vertices: int) -> None:
                                f"(0 to {n_vertices - 1})")
 
 
+def _check_whole_ply(path: Path, mesh) -> None:
+    """A PLY cut short in its faces still loads (trimesh reads the faces that are there) and would
+    render with holes: its header's counts say what it should hold."""
+    declared = getattr(mesh, "metadata", {}).get("_ply_raw") or {}
+    for element, have in (("vertex", len(getattr(mesh, "vertices", ()))), ("face", len(getattr(mesh, "faces", ())))):
+        info = declared.get(element)
+        should = info.get("length") if isinstance(info, dict) else None
+        if should is not None and have < should:
+            raise InputError(path, f"the file is cut short: its header declares {should} {element} entries, it holds {have}")
+
+
 def _parse(path: Path, units: str) -> dict:
     """A mesh file's `_prepare`d arrays."""
     try:
-        mesh = _flatten(trimesh.load(path, process=False), path)
+        loaded = trimesh.load(path, process=False)
+        _check_whole_ply(path, loaded)
+        mesh = _flatten(loaded, path)
     except InputError:
         raise
-    except Exception as exc:  # trimesh raises many types for broken files
-        raise InputError(path, f"cannot load mesh: {exc}") from None
+    except Exception as exc:  # trimesh raises many types for broken files, in words about its own code
+        raise InputError(path, f"cannot load mesh: the file is damaged, cut short or not a {path.suffix.lstrip('.').upper() or 'mesh'} "
+                               f"file ({type(exc).__name__}: {exc})") from None
     arrays = _prepare(mesh, units, path)
     if arrays["texture"] is None and path.suffix.lower() == ".obj":
         _warn_unread_textures(path)
