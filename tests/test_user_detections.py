@@ -63,6 +63,18 @@ def test_cnos_image_id_0_is_taken_for_the_one_input_image(tmp_path, caplog):
     assert "all are for one image (image_id 0): taken for it" in caplog.text
 
 
+def test_an_image_without_a_number_takes_the_image_id_of_the_detections_taken_for_it(tmp_path):
+    """Its rows then say the image the detector said (a numbered image keeps its own number)."""
+    dets = tmp_path / "d.json"
+    dets.write_text(json.dumps(_entries(image_id=3)))
+    jobs = prepare_jobs(_folder(tmp_path, "000002_000003.png"), EX / "camera.json", dets, MeshLibrary(EX / "models"))
+    assert [(len(j.detections), j.im_id) for j in jobs] == [(2, 3)]
+    dets.write_text(json.dumps(_entries(image_id=0)))
+    (tmp_path / "numbered").mkdir()
+    jobs = prepare_jobs(_folder(tmp_path / "numbered", "000007.png"), EX / "camera.json", dets, MeshLibrary(EX / "models"))
+    assert [(len(j.detections), j.im_id) for j in jobs] == [(2, 7)]
+
+
 def test_no_match_says_how_images_are_matched(tmp_path):
     dets = tmp_path / "d.json"
     dets.write_text(json.dumps(_entries(image_id=99)))

@@ -231,13 +231,17 @@ def prepare_jobs(
     cameras = read_camera_file(camera_path)
     all_detections = load_detections(detections_path)
     matched, unmatched = match_images(all_detections, image_paths)
+    im_ids = _image_ids(image_paths)
     if (not matched and len(image_paths) == 1 and len({d.image_key for d in all_detections}) == 1
             and all_detections[0].image is None):
         # a detector run on one user image (CNOS writes image_id 0): detections that name no file
-        # and are all for one image can only be for it
+        # and are all for one image can only be for it; an image without a number of its own takes
+        # theirs, so that the rows say the image the detector said
         log.warning("%s: no detection matches %s by its number, but all are for one image (image_id %d): "
                     "taken for it", detections_path, image_paths[0].name, all_detections[0].im_id)
         matched, unmatched = {image_paths[0]: list(all_detections)}, []
+        if _im_id(image_paths[0]) is None:
+            im_ids = [all_detections[0].im_id]
     if not matched:
         named = sorted({d.image for d in all_detections if d.image is not None})
         wanted = f"images {', '.join(named[:4])}" if named else f"image_ids {_ids(d.im_id for d in all_detections)}"
@@ -255,7 +259,7 @@ def prepare_jobs(
 
     jobs = [_folder_job(image, scene_id, im_id, cameras, camera_path, depth_dir, matched.get(image, []),
                         sources=(camera_path, detections_path))
-            for image, im_id in zip(image_paths, _image_ids(image_paths))]
+            for image, im_id in zip(image_paths, im_ids)]
     _no_fit_images(Path(images), jobs)
     _no_usable_detections(detections_path, jobs)
     return jobs
