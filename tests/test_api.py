@@ -135,6 +135,7 @@ def test_masks_must_be_one_per_pose_of_the_image_size(cheap, masks, match):
     (lambda p: genflow.Pose(p.obj_id, 2 * p.R, p.t), "not a rotation"),
     (lambda p: genflow.Pose(p.obj_id, p.R, -p.t), "in front of the camera"),
     (lambda p: genflow.Pose(p.obj_id, p.R, p.t * np.nan), "non-finite"),
+    (lambda p: genflow.Pose(p.obj_id, p.R, p.t / 1000), "look like metres"),
 ])
 def test_poses_to_refine_are_checked_as_init_rows_are(cheap, change, match):
     est, rgb, cam, init = cheap

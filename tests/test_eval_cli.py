@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -237,3 +238,12 @@ def test_a_dataset_or_split_that_names_no_dataset_folder_is_one_line(dataset, tm
     for path in ("../lmo/test", ".", str(dataset / "test")):
         assert_one_line_error(genflow_here("eval", gt_csv, "--dataset", dataset, "--split", path),
                               f"split {path!r} is not a folder name")
+
+
+def test_eval_says_when_the_results_look_like_metres(dataset, tmp_path):
+    """They score 0, as poses that far off do; the warning says why."""
+    metres = tmp_path / "metres.csv"
+    write_results(metres, [replace(r, t=r.t / 1000) for r in read_results(EXAMPLE / "poses_gt.csv")])
+    result = genflow_here("eval", metres, "--dataset", dataset, "--no-vsd")
+    assert result.returncode == 0, result.stderr
+    assert "every pose's z is under 10 mm" in result.stderr and "look like metres" in result.stderr

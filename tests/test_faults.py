@@ -258,6 +258,8 @@ CASES = [
     Case("init t infinite", lambda w, t: refine(w, t, init=init_row(t, t=[0, np.inf, 900])), ("line 2", "non-finite")),
     Case("init t z 0", lambda w, t: refine(w, t, init=init_row(t, t=[0, 0, 0])), ("line 2", "in front of the camera")),
     Case("init t behind", lambda w, t: refine(w, t, init=init_row(t, t=[10, 20, -900])), ("line 2", "z > 0")),
+    Case("init t in metres", lambda w, t: refine(w, t, init=init_row(t, t=[0.16, -0.12, 1.13])),
+         ("init.csv", "every pose's z is under 10 mm (the largest 1.13)", "multiply t by 1000")),
     Case("init score NaN", lambda w, t: refine(w, t, init=init_row(t, score="nan")), ("line 2", "finite")),
     Case("init time cut", lambda w, t: refine(w, t, init=init_row(t, time="1.5e")), ("line 2", "time '1.5e'")),
     Case("init obj without mesh", lambda w, t: refine(w, t, init=text_file(t, "init.csv", GT_ROW.replace("2,3,1,", "2,3,7,", 1) + "\n")),

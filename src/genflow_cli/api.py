@@ -30,7 +30,7 @@ from .io.bop import check_in_pixels, check_intrinsics, read_camera
 from .io.detections import Detection, check_box, check_score, load_detections, usable_detections
 from .io.images import depth_in_mm, read_rgb as read_image
 from .io.meshes import DEFAULT_UNITS, MESH_OBJECTS, MeshLibrary
-from .io.validate import pose_problem
+from .io.validate import pose_problem, poses_in_metres
 from .stages import Pose
 
 __all__ = ["Estimator", "Pose", "PipelineConfig", "load_detections", "read_camera", "read_image"]
@@ -114,6 +114,9 @@ def _check_poses(poses: list[Pose]) -> None:
             problem = "t's z must be positive (the object in front of the camera)"
         if problem is not None:
             raise InputError(None, f"poses[{i}] (obj_id {p.obj_id}): {problem}")
+    metres = poses_in_metres(p.t[2] for p in poses)
+    if metres is not None:
+        raise InputError(None, f"poses: {metres}")
 
 
 def _check_detections(detections: list[Detection]) -> None:

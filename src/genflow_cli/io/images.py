@@ -9,6 +9,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from ..errors import InputError
+from .validate import METRES_BELOW_MM
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 
@@ -114,11 +115,6 @@ def read_rgb(path: str | Path) -> np.ndarray:
     if image.shape[2] == 1:
         return np.repeat(image, 3, axis=2)
     return cv2.cvtColor(image[..., :3], cv2.COLOR_BGR2RGB)
-
-
-# The largest reading, in mm, below which a depth image is taken to be in metres: 10 mm is closer
-# than any depth sensor measures, and a scene in metres reads at most a few tens.
-METRES_BELOW_MM = 10.0
 
 
 def read_depth(path: str | Path, depth_scale: float = 1.0) -> np.ndarray:

@@ -14,6 +14,7 @@ writes a whole file in one piece; a run writes its CSV image by image through `s
 
 from __future__ import annotations
 
+import logging
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +27,9 @@ from ..geometry.poses import pose_matrix
 from .bop import ArrayEq
 from .jsonfile import read_text
 from .outputs import write_atomic
-from .validate import pose_problem
+from .validate import pose_problem, poses_in_metres
+
+log = logging.getLogger("genflow")
 
 RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 
@@ -140,6 +143,11 @@ def read_result_rows(path: str | Path, in_front: bool = False) -> list[tuple[int
     for n, row in rows:
         if in_front and row.t[2] <= 0:
             raise InputError(path, f"line {n}: t's z is {row.t[2]:g} mm: the object must be in front of the camera (z > 0)")
+    metres = poses_in_metres(row.t[2] for _, row in rows)
+    if metres is not None and in_front:
+        raise InputError(path, metres)
+    if metres is not None:  # results to score: they score 0, and this says why
+        log.warning("%s: %s", path, metres)
     return rows
 
 

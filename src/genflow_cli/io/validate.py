@@ -24,6 +24,20 @@ ROTATION_TOLERANCE = 0.05
 # is asked to find (BOP's lie within 2.1 m). Past it a pose is a unit slip or garbage, and 1e300
 # overflows the pose errors' squares and the renderer's projection into inf and NaN.
 MAX_TRANSLATION_MM = 1e7
+# The distance, mm, nearer than which nothing a camera sees lies: 10 mm is closer than any depth
+# sensor measures, and a scene in metres reads at most a few tens. Depth whose largest reading, or
+# poses whose largest z, is under it is in metres.
+METRES_BELOW_MM = 10.0
+
+
+def poses_in_metres(zs) -> str | None:
+    """Why poses with these z (mm) must be in metres, or None: every one of them nearer than
+    METRES_BELOW_MM (one object so near could be a slip; all of them are a unit)."""
+    zs = np.asarray(list(zs), float)
+    if len(zs) and zs.max() < METRES_BELOW_MM:
+        return (f"every pose's z is under {METRES_BELOW_MM:g} mm (the largest {zs.max():g}): poses are in mm, "
+                "these look like metres (multiply t by 1000)")
+    return None
 
 
 def is_int(v: Any) -> bool:
