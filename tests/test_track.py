@@ -590,3 +590,18 @@ def test_an_init_for_another_image_is_taken_for_the_first_frame_with_a_warning(c
     with caplog.at_level("WARNING", logger="genflow"):
         assert [obj_id for obj_id, _ in first_frame_poses("init.csv", rows, 0)] == [1]
     assert "its rows are for im_id 5, the first frame is im_id 0" in caplog.text
+
+
+def test_a_video_that_cannot_be_opened_is_one_line_without_ffmpegs_own(world, tmp_path):
+    """FFmpeg writes its own complaint to the process's stderr, below Python's: the command says it once."""
+    import subprocess
+    import sys
+
+    from cli_helpers import assert_one_line_error
+
+    video = tmp_path / "clip.mp4"
+    video.write_bytes(b"")
+    env = {k: v for k, v in os.environ.items() if k != "OPENCV_FFMPEG_LOGLEVEL"}
+    result = subprocess.run([sys.executable, "-m", "genflow_cli", *map(str, track_args(world, tmp_path / "o.csv", frames=video))],
+                            capture_output=True, text=True, env=env)
+    assert_one_line_error(result, "clip.mp4")

@@ -10,6 +10,7 @@ the run went on past images it had to skip (each one reported).
 from __future__ import annotations
 
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import Optional
@@ -589,7 +590,9 @@ def group_flags_first(args: list[str]) -> list[str]:
 def main() -> None:
     """Console-script entry point: bad input (and a file the system will not read or write) becomes
     one line and exit code 2; Ctrl-C one line saying what was kept, and exit code 130 (128 + SIGINT),
-    as shells report a command stopped by it."""
+    as shells report a command stopped by it. FFmpeg, which OpenCV reads videos with, says nothing
+    of its own (its "moov atom not found" beside genflow's line about the same damaged video)."""
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET, read when OpenCV first opens a video
     try:
         app(args=group_flags_first(sys.argv[1:]))
     except InputError as exc:
