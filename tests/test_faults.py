@@ -217,6 +217,8 @@ CASES = [
     Case("camera fx a string", lambda w, t: estimate(w, t, camera=camera(t, fx="572")), ("'fx' must be a number",)),
     Case("camera without fy", lambda w, t: estimate(w, t, camera=json_variant(t, EXAMPLE / "camera.json", "camera.json",
                                                                            lambda d: {k: v for k, v in d.items() if k != "fy"})), ("missing key 'fy'",)),
+    Case("camera without fx", lambda w, t: estimate(w, t, camera=json_variant(t, EXAMPLE / "camera.json", "camera.json",
+                                                                           lambda d: {k: v for k, v in d.items() if k != "fx"})), ("missing key 'fx'",)),
     Case("camera a list", lambda w, t: estimate(w, t, camera=text_file(t, "camera.json", "[572.4, 573.5]")), ("not a camera file",)),
     Case("camera malformed", lambda w, t: estimate(w, t, camera=text_file(t, "camera.json", '{"fx": 572.4,')), ("malformed JSON", "line 1")),
     Case("camera empty", lambda w, t: estimate(w, t, camera=text_file(t, "camera.json", "")), ("camera.json", "malformed JSON")),

@@ -233,10 +233,10 @@ def read_camera_file(path: str | Path) -> CameraInfo | dict[int, CameraInfo]:
     """A BOP camera.json (one K for all images) or a scene_camera.json ({im_id: K})."""
     path = Path(path)
     data = read_json(path)
-    if isinstance(data, dict) and "fx" in data:
-        return _parse_camera(path, data)
     if isinstance(data, dict) and data and all(str(k).isdigit() for k in data):
         return _parse_scene_camera(path, data)
+    if isinstance(data, dict) and any(k in data for k in ("fx", "fy", "cx", "cy")):  # a camera.json, which says what it lacks
+        return _parse_camera(path, data)
     raise InputError(path, "not a camera file: expected a BOP camera.json (fx, fy, cx, cy, width, height) or scene_camera.json")
 
 
