@@ -362,6 +362,8 @@ CASES = [
     Case("objects.json a list", lambda w, t: estimate(w, t, meshes=models_with(t, mapping='["ape.ply"]')), ("objects.json", "expected an object")),
     Case("objects.json to a missing file", lambda w, t: estimate(w, t, meshes=models_with(t, mapping='{"1": "nothere.ply"}')),
          ("nothere.ply", "mesh file not found")),
+    Case("objects.json to a folder", lambda w, t: estimate(w, t, meshes=models_with(t, mapping='{"1": "."}')),
+         ("models", "is a folder, not a mesh file")),
     Case("mesh not a mesh", lambda w, t: estimate(w, t, meshes=models_with(t, mesh=b"ply\nformat nonsense\n")),
          ("obj_000001.ply", "cannot load mesh: the file is damaged, cut short or not a PLY file")),
     Case("mesh cut short", lambda w, t: estimate(w, t, meshes=models_with(t, mesh=(EXAMPLE / "models" / "obj_000001.ply").read_bytes()[:300_000])),

@@ -211,7 +211,7 @@ def load_mesh(path: str | Path, obj_id: int = 0, units: str = DEFAULT_UNITS,
     path = Path(path)
     _check_units(units)
     if not path.is_file():
-        raise InputError(path, "mesh file not found")
+        raise InputError(path, "is a folder, not a mesh file" if path.is_dir() else "mesh file not found")
     cache = _cache_file(path, units)
     arrays = read_arrays(cache) if cache is not None else None
     if arrays is None or not set(CACHED) <= arrays.keys():
