@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cli_helpers import assert_one_line_error, genflow
+from cli_helpers import assert_one_line_error, genflow, genflow_here
 from genflow_cli import __version__
 from genflow_cli.io.results import read_results
 
@@ -116,3 +116,13 @@ def test_render_bad_pose_string(tmp_path):
     result = genflow("render", "--meshes", EXAMPLE / "models", "--camera", EXAMPLE / "camera.json",
                      "--obj-id", 5, "--pose", "1 2 3", "--out", tmp_path / "x.png")
     assert_one_line_error(result, "--pose needs 12 numbers")
+    result = genflow_here("render", "--meshes", EXAMPLE / "models", "--camera", EXAMPLE / "camera.json",
+                          "--obj-id", 5, "--out", tmp_path / "x.png")
+    assert_one_line_error(result, '--obj-id needs --pose "r11')
+
+
+def test_synth_into_a_file_says_it_is_a_file(tmp_path):
+    (tmp_path / "afile").write_text("mine")
+    assert_one_line_error(genflow_here("synth", tmp_path / "afile", "--procedural", 1, "--scenes", 1, "--images-per-scene", 1),
+                          "afile", "is a file, not a folder")
+    assert (tmp_path / "afile").read_text() == "mine"

@@ -211,6 +211,8 @@ def _poses_to_draw(
             values = [float(v) for v in (pose or "").replace(",", " ").split()]
         except ValueError:
             values = []
+        if pose is None:
+            raise InputError(None, '--obj-id needs --pose "r11 r12 r13 r21 r22 r23 r31 r32 r33 tx ty tz" (row-major R, t in mm)')
         if len(values) != 12:
             raise InputError(None, '--pose needs 12 numbers: "r11 r12 r13 r21 r22 r23 r31 r32 r33 tx ty tz"')
         problem = pose_problem(np.reshape(values[:9], (3, 3)), values[9:])

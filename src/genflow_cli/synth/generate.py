@@ -92,7 +92,9 @@ def load_objects(meshes: Path | None, procedural: int, seed: int, units: str = D
 
 def check_output_dir(out_dir: Path) -> None:
     out_dir = Path(out_dir)
-    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(out_dir, "is a file, not a folder: give synth a new or empty folder")
+    if out_dir.exists() and any(out_dir.iterdir()):
         raise InputError(out_dir, "output folder exists and is not empty")
 
 
