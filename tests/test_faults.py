@@ -463,8 +463,8 @@ OUTPUT_CASES = [
     Case("estimate viz = out", lambda w, t: estimate(w, t, viz=t / "out.csv"), ("out.csv", "is also --out")),
     Case("estimate viz = the images", lambda w, t: estimate(w, t, images=copy_of(w, t, "rgb"), viz=t / "in" / "rgb"),
          ("rgb", "a folder of this run's inputs")),
-    Case("estimate viz in the meshes", lambda w, t: estimate(w, t, meshes=textured_obj(t), viz=t / "in" / "texm" / "pictures"),
-         ("pictures", "is inside", "texm", "a folder of this run's inputs")),
+    Case("estimate viz = the meshes", lambda w, t: estimate(w, t, meshes=textured_obj(t), viz=t / "in" / "texm"),
+         ("texm", "a folder of this run's inputs")),
     Case("estimate out = an OBJ's material", lambda w, t: estimate(w, t, meshes=textured_obj(t), out=t / "in" / "texm" / "m.mtl")
          + ["--format", "csv"], ("m.mtl", "is an input file")),
     Case("refine out = the init", lambda w, t: refine(w, t, init=copy_of(w, t, "init"), out=t / "in" / "init.csv"),
@@ -510,3 +510,12 @@ def test_bad_output_is_one_line_before_any_work_and_no_input_is_touched(world, t
     after = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file() and not p.is_symlink()}
     assert after == before  # nothing written, nothing overwritten
 
+
+
+def test_pictures_may_go_in_a_folder_inside_the_images_folder(world, tmp_path):
+    """`genflow estimate photo.png ... --viz viz` from the photo's own folder: only the image folder
+    itself (listed for images) and a BOP scene (its masks named as pictures) are refused."""
+    images = copy_of(world, tmp_path, "rgb")
+    result = genflow_here(*estimate(world, tmp_path, images=images, viz=images / "viz"))
+    assert result.returncode == 0, result.stderr
+    assert (images / "viz" / "000002_000003.png").is_file()

@@ -438,7 +438,7 @@ def track(
     check_output_file(out, files, (".csv",))
     check_output_file(image_names_path(out), files)
     if viz is not None:
-        check_outside(viz, [*inputs, *library.folders])
+        check_outside(viz, [frames, depth, *library.folders], [dataset])
         check_output_folder(viz)
     if video is not None:
         check_output_file(video, {"an input": inputs}, (".mp4",))

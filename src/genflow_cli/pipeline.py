@@ -438,8 +438,9 @@ def _check_outputs(jobs: list[ImageJob], meshes: MeshLibrary, out: Path, viz: st
     if viz is not None:
         if Path(viz).resolve() == out.resolve():
             raise InputError(viz, "is also --out: give the pictures a folder of their own")
+        scenes = {p.parent for j in jobs for p in j.sources if p.name == "scene_camera.json" and p.parent in j.path.parents}
         check_outside(viz, {j.path.parent for j in jobs} | {j.depth_path.parent for j in jobs if j.depth_path is not None}
-                      | {p.parent for j in jobs for p in j.sources if p.name == "scene_camera.json"} | set(meshes.folders))
+                      | set(meshes.folders), scenes)
         check_output_folder(viz)
         for job in jobs:
             check_not_input(viz_path(viz, job), inputs)

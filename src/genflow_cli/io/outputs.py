@@ -42,17 +42,18 @@ def check_not_input(path: str | Path, inputs: Inputs) -> None:
                 raise InputError(path, f"is {role} of this run; an output never overwrites an input: write elsewhere")
 
 
-def check_outside(folder: str | Path, input_folders: Iterable["str | Path | None"], option: str = "--viz") -> None:
-    """InputError if the output folder `folder` is, or lies inside, one of `input_folders` (those whose
-    files a run lists or reads by name: images, depth images, meshes, a BOP scene's): a picture
-    written there could overwrite a file of the same name (a BOP mask is named as a picture is) or
-    pass for an input on the next run."""
+def check_outside(folder: str | Path, input_folders: Iterable["str | Path | None"], datasets: Iterable["str | Path | None"] = (),
+                  option: str = "--viz") -> None:
+    """InputError if the output folder `folder` is one of `input_folders` (those whose files a run
+    lists or reads by name: images, depth images, meshes), where its files would be taken for inputs
+    on the next run or overwrite one of the same name, or lies within one of `datasets` (a BOP
+    dataset or scene, whose masks are named as the pictures are)."""
     here = Path(folder).resolve()
-    for given in input_folders:
+    for given, within in [*((f, False) for f in input_folders), *((d, True) for d in datasets)]:
         if given is None or not Path(given).is_dir():
             continue
         inputs = Path(given).resolve()
-        if here == inputs or inputs in here.parents:
+        if here == inputs or (within and inputs in here.parents):
             raise InputError(folder, f"is {'' if here == inputs else 'inside '}{given}, a folder of this run's inputs: "
                                      f"its files could be overwritten or taken for inputs; give {option} a folder of its own")
 
