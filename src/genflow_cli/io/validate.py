@@ -31,10 +31,11 @@ METRES_BELOW_MM = 10.0
 
 
 def poses_in_metres(zs) -> str | None:
-    """Why poses with these z (mm) must be in metres, or None: every one of them nearer than
-    METRES_BELOW_MM (one object so near could be a slip; all of them are a unit)."""
+    """Why poses with these z (mm) must be in metres, or None: every one of them in front of the
+    camera and nearer than METRES_BELOW_MM (one object so near could be a slip; all of them are a
+    unit; a z at or behind the camera is another fault, said where it is checked)."""
     zs = np.asarray(list(zs), float)
-    if len(zs) and zs.max() < METRES_BELOW_MM:
+    if len(zs) and zs.min() > 0 and zs.max() < METRES_BELOW_MM:
         return (f"every pose's z is under {METRES_BELOW_MM:g} mm (the largest {zs.max():g}): poses are in mm, "
                 "these look like metres (multiply t by 1000)")
     return None
