@@ -78,11 +78,17 @@ def licences(package: str) -> list[tuple[list[str], str]]:
 
 
 def licence_of(rules, name: str) -> str:
-    """The licence of the last paragraph whose glob matches the end of `name` (case-insensitive)."""
+    """The licence of the last paragraph (DEP-5: the last match wins) with a glob that matches the
+    end of `name` (case-insensitive), or whose file name matches the file's: a copyright file may
+    name the files by their place in the source tree (16.04/x.jpg), not where the package installs
+    them (backgrounds/x.jpg)."""
+    name = name.lower()
     found = "see the package's copyright file"
     for globs, licence in rules:
-        if any(g == "*" or fnmatch.fnmatch(name.lower(), "*" + g.lower()) for g in globs):
-            found = licence
+        for g in (g.lower() for g in globs):
+            literal = "/" in g and not any(c in g.rsplit("/", 1)[-1] for c in "*?[")  # a file named in a folder
+            if g == "*" or fnmatch.fnmatch(name, "*" + g) or (literal and name.rsplit("/", 1)[-1] == g.rsplit("/", 1)[-1]):
+                found = licence
     return found
 
 

@@ -119,6 +119,9 @@ def test_render_bad_pose_string(tmp_path):
     result = genflow_here("render", "--meshes", EXAMPLE / "models", "--camera", EXAMPLE / "camera.json",
                           "--obj-id", 5, "--out", tmp_path / "x.png")
     assert_one_line_error(result, '--obj-id needs --pose "r11')
+    result = genflow_here("render", "--meshes", EXAMPLE / "models", "--camera", EXAMPLE / "camera.json",
+                          "--obj-id", 5, "--pose", "1 0 0 0 1 0 0 0 1 0.1 0.2 0.9", "--out", tmp_path / "x.png")
+    assert_one_line_error(result, "--pose: every pose's z is under 10 mm", "look like metres")
 
 
 def test_synth_into_a_file_says_it_is_a_file(tmp_path):

@@ -55,7 +55,7 @@ def test_read_depth_refuses_a_float_file_with_negative_readings(tmp_path):
     path = metres_tiff(tmp_path / "000003.tif", scale=-1000.0)
     with pytest.raises(InputError) as error:
         read_depth(path, 1.0)
-    assert str(error.value) == f"{path}: depth holds negative values (down to -1804); depth is in mm, 0 = no reading"
+    assert str(error.value) == f"{path}: depth holds negative values (down to -1804); depth is in mm, 0 or NaN = no reading"
 
 
 def test_a_depth_image_without_a_reading_is_not_taken_for_metres(tmp_path):

@@ -519,3 +519,13 @@ def test_pictures_may_go_in_a_folder_inside_the_images_folder(world, tmp_path):
     result = genflow_here(*estimate(world, tmp_path, images=images, viz=images / "viz"))
     assert result.returncode == 0, result.stderr
     assert (images / "viz" / "000002_000003.png").is_file()
+
+
+def test_a_rerun_may_write_beside_the_meshes_again(world, tmp_path):
+    """The run's own outputs beside an OBJ are not among its inputs (its material and texture are)."""
+    models = textured_obj(tmp_path)
+    argv = estimate(world, tmp_path, meshes=models, out=models / "poses.csv", viz=models / "viz")
+    for _ in range(2):
+        result = genflow_here(*argv)
+        assert result.returncode == 0, result.stderr
+    assert (models / "viz" / "000002_000003.png").is_file() and (models / "skin.png").is_file()

@@ -250,7 +250,7 @@ def test_a_single_mesh_file_is_the_one_object_its_bop_name_numbers(tmp_path):
     with pytest.raises(InputError, match=r"must be named obj_NNNNNN\{\.ply,.*obj_000005.ply is 5\): rename it, or give its folder") as err:
         MeshLibrary(ape)
     assert err.value.path == ape
-    assert {EXAMPLE_MODELS / "models_info.json", EXAMPLE_MODELS / "objects.json", EXAMPLE_MODELS / "obj_000005.ply"} <= set(lib.side_files)
+    assert lib.side_files == [EXAMPLE_MODELS / "models_info.json", EXAMPLE_MODELS / "objects.json"]  # no output may be these
 
 
 def test_the_cli_takes_a_single_mesh_file_and_refuses_one_without_an_obj_id_in_one_line(tmp_path):
@@ -303,12 +303,23 @@ def test_two_meshes_for_one_obj_id_are_named_and_the_first_is_used(tmp_path, cap
     assert any("obj_id 1 has two meshes, obj_000001.ply and obj_000001.stl" in r.getMessage() for r in caplog.records)
 
 
-def test_the_files_beside_a_mesh_are_inputs_an_output_may_not_overwrite(tmp_path):
-    """An OBJ's material and texture, beside it or a folder down, are among `side_files`."""
+def test_the_files_a_mesh_names_are_inputs_and_the_rest_of_its_folder_is_not(tmp_path):
+    """An OBJ's material libraries and their textures (options before the name), a PLY's
+    TextureFile; a run's own outputs beside the mesh are not inputs (a rerun would be refused)."""
     (tmp_path / "tex").mkdir()
-    for name in ("obj_000001.obj", "m.mtl", "tex/skin.png"):
-        (tmp_path / name).write_text("x")
-    (tmp_path / "tex" / "deeper").mkdir()
-    (tmp_path / "tex" / "deeper" / "far.png").write_text("x")
+    (tmp_path / "obj_000001.obj").write_text("mtllib m.mtl\nusemtl skin\nv 0 0 0\n")
+    (tmp_path / "m.mtl").write_text("newmtl skin\nKd 1 1 1\nmap_Kd -s 1 1 1 tex/skin.png\nbump bumps.png\n")
+    (tmp_path / "obj_000002.ply").write_text("ply\nformat ascii 1.0\ncomment TextureFile wood.jpg\nelement vertex 0\nend_header\n")
+    (tmp_path / "poses.csv").write_text("mine")
     assert {p.relative_to(tmp_path).as_posix() for p in MeshLibrary(tmp_path).side_files} == {
-        "obj_000001.obj", "m.mtl", "tex/skin.png", "models_info.json", "objects.json"}
+        "m.mtl", "tex/skin.png", "bumps.png", "wood.jpg", "models_info.json", "objects.json"}
+
+
+def test_a_ply_of_quads_cut_short_is_refused(tmp_path):
+    """Triangulated, the 2 quads that are there make 4 triangles, more than the 3 faces declared."""
+    path = tmp_path / "obj_000001.ply"
+    path.write_text("ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+                    "element face 3\nproperty list uchar int vertex_indices\nend_header\n"
+                    "0 0 0\n10 0 0\n10 10 0\n0 10 0\n4 0 1 2 3\n4 0 1 2 3\n")
+    with pytest.raises(InputError, match="cut short: its header declares 3 face entries, it holds 2"):
+        load_mesh(path)

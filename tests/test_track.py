@@ -605,3 +605,16 @@ def test_a_video_that_cannot_be_opened_is_one_line_without_ffmpegs_own(world, tm
     result = subprocess.run([sys.executable, "-m", "genflow_cli", *map(str, track_args(world, tmp_path / "o.csv", frames=video))],
                             capture_output=True, text=True, env=env)
     assert_one_line_error(result, "clip.mp4")
+
+
+def test_track_refuses_pictures_into_the_bop_scene_its_frames_are_from(world, tmp_path, no_work):
+    """Frames given as a BOP scene's rgb/ with its scene_camera.json: the pictures, named as the
+    frames, would overwrite the scene's depth images or masks."""
+    from cli_helpers import assert_one_line_error, genflow_here
+
+    scene = world["bop"] / "test" / "000002"
+    before = (scene / "depth" / "000004.png").read_bytes()
+    assert_one_line_error(genflow_here("track", scene / "rgb", "--meshes", world["models"], "--camera", scene / "scene_camera.json",
+                                       "--init", world["init"], "--out", tmp_path / "o.csv", "--viz", scene / "depth"),
+                          "depth", "is inside", "a BOP dataset or scene")
+    assert (scene / "depth" / "000004.png").read_bytes() == before

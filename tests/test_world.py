@@ -258,6 +258,9 @@ def test_licence_of_takes_the_last_matching_paragraph():
     assert collect_assets.licence_of(rules, "/usr/share/backgrounds/mate/nature/Dune.jpg") == "GPL-2+"
     assert collect_assets.licence_of(rules, "scopia/wardrobe1/wardrobe1.obj") == "CC-BY-3.0"
     assert collect_assets.licence_of([], "x") == "see the package's copyright file"
+    lomiri = [(["16.04/Bridge_by_Sander_Klootwijk.jpg"], "CC-BY-SA-4.0"), (["debian/*"], "Expat")]  # source-tree places
+    assert collect_assets.licence_of(lomiri, "/usr/share/backgrounds/Bridge_by_Sander_Klootwijk.jpg") == "CC-BY-SA-4.0"
+    assert collect_assets.licence_of(lomiri, "/usr/share/backgrounds/other.jpg") == "see the package's copyright file"
 
 
 def test_masked_samples_are_blanked_outside_a_mask_a_few_pixels_off_the_visible_one():

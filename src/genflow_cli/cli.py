@@ -411,7 +411,7 @@ def track(
     from .io.detections import load_detections, usable_detections
     import json
 
-    from .io.outputs import check_output_file, check_output_folder, check_outside, write_atomic
+    from .io.outputs import check_output_file, check_output_folder, check_outside, scene_folder, write_atomic
     from .io.results import PoseEstimate, write_results
     from .pipeline import image_names_path
     from .track import Overlays, Tracker, TrackConfig, dataset_frames, first_frame_poses, folder_frames, read_init, scene_of
@@ -438,7 +438,7 @@ def track(
     check_output_file(out, files, (".csv",))
     check_output_file(image_names_path(out), files)
     if viz is not None:
-        check_outside(viz, [frames, depth, *library.folders], [dataset])
+        check_outside(viz, [frames, depth, *library.folders], [dataset, scene_folder(camera, frames)])
         check_output_folder(viz)
     if video is not None:
         check_output_file(video, {"an input": inputs}, (".mp4",))

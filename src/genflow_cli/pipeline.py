@@ -24,7 +24,7 @@ from .io.bop import BopDataset, CameraInfo, camera_of, check_image_size, read_ca
 from .io.detections import Detection, load_detections, match_images, usable_detections
 from .io.images import check_depth, check_image, depth_image_for, list_images, read_depth, read_rgb
 from .io.meshes import MeshLibrary
-from .io.outputs import check_not_input, check_output_file, check_output_folder, check_outside, write_atomic
+from .io.outputs import check_not_input, check_output_file, check_output_folder, check_outside, scene_folder, write_atomic
 from .io.poses_json import FORMAT, JsonLayout
 from .io.results import PoseEstimate, read_result_rows
 from .io.streaming import CSV, ResultsWriter, ResumableWriter
@@ -438,7 +438,7 @@ def _check_outputs(jobs: list[ImageJob], meshes: MeshLibrary, out: Path, viz: st
     if viz is not None:
         if Path(viz).resolve() == out.resolve():
             raise InputError(viz, "is also --out: give the pictures a folder of their own")
-        scenes = {p.parent for j in jobs for p in j.sources if p.name == "scene_camera.json" and p.parent in j.path.parents}
+        scenes = {scene_folder(p, j.path) for j in jobs for p in j.sources}
         check_outside(viz, {j.path.parent for j in jobs} | {j.depth_path.parent for j in jobs if j.depth_path is not None}
                       | set(meshes.folders), scenes)
         check_output_folder(viz)

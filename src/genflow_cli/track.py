@@ -86,10 +86,9 @@ def number_in(name: str) -> int | None:
 
 class Frames:
     """A sequence's frames, each read when its turn comes from `reads` ((name, read(index) -> Frame)
-    per frame). A frame whose files passed the checks made before work and still fail when read
-    (pixels that do not decode, depth in metres) is reported in one line and skipped: the tracks go
-    on from the frame before it to the next one that reads, for one bad frame must not cost the
-    rest. `skipped` counts them, for the run to exit 1. A lone frame's fault is the run's, in its
+    per frame). A frame that failed the checks made before work, or fails when read (pixels that do
+    not decode, depth in metres), is reported in one line and skipped: the tracks go on from the
+    frame before it to the next one that reads, for one bad frame must not cost the rest. `skipped` counts them, for the run to exit 1. A lone frame's fault is the run's, in its
     own words; so is a sequence none of whose frames reads."""
 
     def __init__(self, source: Path, reads: list[tuple[str, Callable[[int], Frame]]]):

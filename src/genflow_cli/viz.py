@@ -24,7 +24,7 @@ from .io.images import check_image, read_rgb
 from .io.meshes import MeshLibrary
 from .io.outputs import check_output_file, write_atomic
 from .io.results import read_result_rows
-from .io.validate import pose_problem
+from .io.validate import pose_problem, poses_in_metres
 
 IMAGE_OUT_SUFFIXES = (".png", ".jpg", ".jpeg")  # what --out of `genflow render` is encoded as, by its suffix
 
@@ -218,6 +218,7 @@ def _poses_to_draw(
         problem = pose_problem(np.reshape(values[:9], (3, 3)), values[9:])
         if problem is None and values[11] <= 0:
             problem = "t must have z > 0 (in front of the camera)"
+        problem = problem or poses_in_metres([values[11]])
         if problem is not None:
             raise InputError(None, f"--pose: {problem}")
         return [(obj_id, pose_matrix(np.reshape(values[:9], (3, 3)), values[9:]))]

@@ -141,7 +141,7 @@ def depth_in_mm(depth: np.ndarray, source: Path | None, fix: str) -> np.ndarray:
     if 0 < depth.max() < METRES_BELOW_MM:
         raise InputError(source, f"depth's largest value is {depth.max():g} mm: depth must be in mm, not metres ({fix})")
     if depth.min() < 0:
-        raise InputError(source, f"depth holds negative values (down to {depth.min():g}); depth is in mm, 0 = no reading")
+        raise InputError(source, f"depth holds negative values (down to {depth.min():g}); depth is in mm, 0 or NaN = no reading")
     return depth
 
 

@@ -283,14 +283,17 @@ def _check_faces(where: Path | str, faces: np.ndarray, n_vertices: int) -> None:
 
 
 def _check_whole_ply(path: Path, mesh) -> None:
-    """A PLY cut short in its faces still loads (trimesh reads the faces that are there) and would
-    render with holes: its header's counts say what it should hold."""
+    """A PLY cut short still loads (trimesh reads the entries that are there) and would render with
+    holes: each element's entries read against its header's count."""
     declared = getattr(mesh, "metadata", {}).get("_ply_raw") or {}
-    for element, have in (("vertex", len(getattr(mesh, "vertices", ()))), ("face", len(getattr(mesh, "faces", ())))):
+    for element in ("vertex", "face"):
         info = declared.get(element)
-        should = info.get("length") if isinstance(info, dict) else None
-        if should is not None and have < should:
-            raise InputError(path, f"the file is cut short: its header declares {should} {element} entries, it holds {have}")
+        columns = info.get("data") if isinstance(info, dict) else None
+        if not isinstance(columns, dict) or not columns or info.get("length") is None:
+            continue
+        have = min(len(column) for column in columns.values())
+        if have < info["length"]:
+            raise InputError(path, f"the file is cut short: its header declares {info['length']} {element} entries, it holds {have}")
 
 
 def _parse(path: Path, units: str) -> dict:
@@ -362,22 +365,38 @@ def _given_entries(meshes: Mapping[int, Any]) -> tuple[dict[int, Path], dict[int
     return paths, in_memory
 
 
-def _files_near(folder: Path) -> list[Path]:
-    """The files in `folder` and in its folders (not deeper)."""
-    files = []
-    for entry in _entries(folder):
-        if entry.is_file():
-            files.append(entry)
-        elif entry.is_dir():
-            files += [f for f in _entries(entry) if f.is_file()]
-    return files
+MTL_MAPS = ("map_Ka", "map_Kd", "map_Ks", "map_Ns", "map_d", "map_bump", "bump", "disp", "decal", "norm", "map_Pr", "map_Pm")
 
 
-def _entries(folder: Path) -> list[Path]:
+def referenced_files(mesh: Path) -> list[Path]:
+    """The files a mesh file names for its loader to read: an OBJ's material libraries and the
+    textures they name, a PLY's TextureFile comment. Inputs as much as the mesh is (an output that
+    overwrote a texture would strip the mesh of it the next run); unreadable ones name nothing."""
+    suffix = mesh.suffix.lower()
+    if suffix == ".obj":
+        libraries = [mesh.parent / name for line in _statements(mesh, ("mtllib",)) for name in line.split()]
+        return libraries + [lib.parent / line.split()[-1] for lib in libraries for line in _statements(lib, MTL_MAPS) if line]
+    if suffix == ".ply":
+        return [mesh.parent / line for line in _statements(mesh, ("comment TextureFile",), until="end_header") if line]
+    return []
+
+
+def _statements(path: Path, keywords: tuple[str, ...], until: str | None = None) -> list[str]:
+    """What follows each of `keywords` at the start of a line of the text file `path` (read up to a
+    line `until`, if given)."""
+    found = []
     try:
-        return list(folder.iterdir())
-    except OSError:  # unreadable: nothing in it can be read as an input either
+        with open(path, "rb") as f:
+            for raw in f:
+                line = raw.decode("utf-8", "replace").strip()
+                if until is not None and line == until:
+                    break
+                for keyword in keywords:
+                    if line.startswith(keyword + " "):
+                        found.append(line[len(keyword):].strip())
+    except OSError:
         return []
+    return found
 
 
 class MeshLibrary:
@@ -455,10 +474,10 @@ class MeshLibrary:
 
     @property
     def side_files(self) -> list[Path]:
-        """The files beside the meshes, in their folders and one folder down, and where
-        models_info.json and objects.json would be: what a mesh reads besides itself (an OBJ's
-        materials and textures) is among them, and no output may overwrite any of it."""
-        around = {f for folder in self.folders for f in _files_near(folder)}
+        """The files read besides the meshes: those the meshes name (`referenced_files`: an OBJ's
+        materials and textures), and models_info.json and objects.json where they would be. No
+        output may overwrite any of them."""
+        around = {f for mesh in self.paths.values() for f in referenced_files(mesh)}
         if self.folder is not None:
             around |= {self._home() / "models_info.json", self._home() / MAPPING_FILE}
         return sorted(around)

@@ -53,9 +53,21 @@ def check_outside(folder: str | Path, input_folders: Iterable["str | Path | None
         if given is None or not Path(given).is_dir():
             continue
         inputs = Path(given).resolve()
-        if here == inputs or (within and inputs in here.parents):
-            raise InputError(folder, f"is {'' if here == inputs else 'inside '}{given}, a folder of this run's inputs: "
-                                     f"its files could be overwritten or taken for inputs; give {option} a folder of its own")
+        if here == inputs:
+            raise InputError(folder, f"is a folder of this run's inputs: its files could be overwritten or taken for inputs; "
+                                     f"give {option} a folder of its own")
+        if within and inputs in here.parents:
+            raise InputError(folder, f"is inside {given}, a BOP dataset or scene this run reads, whose files are named as "
+                                     f"the pictures are; give {option} a folder outside it")
+
+
+def scene_folder(camera_file: str | Path | None, image: str | Path | None) -> Path | None:
+    """The BOP scene folder a run reads from, or None: that of a scene_camera.json above the image
+    (or image folder), whose rgb/, depth/ and mask_visib/ hold files named as a run's pictures."""
+    if camera_file is None or image is None or Path(camera_file).name != "scene_camera.json":
+        return None
+    scene = Path(camera_file).parent
+    return scene if scene.resolve() in Path(image).resolve().parents else None
 
 
 def _probe(folder: Path) -> None:

@@ -136,7 +136,8 @@ def _iter_result_lines(path: Path, text: str) -> Iterator[tuple[int, str]]:
 def read_result_rows(path: str | Path, in_front: bool = False) -> list[tuple[int, PoseEstimate]]:
     """(line number, row) of a BOP results CSV (header optional, as for the toolkit); a bad line is
     an InputError with its number. `in_front`: every t must also have z > 0 (poses to refine or
-    draw: an object at or behind the camera projects to nothing)."""
+    draw: an object at or behind the camera projects to nothing), and not all be in metres
+    (`poses_in_metres`), which results to score only get a warning for."""
     path = Path(path)
     text = read_text(path, missing="results file not found")
     rows = [(n, parse_result_line(line, path, n)) for n, line in _iter_result_lines(path, text)]
