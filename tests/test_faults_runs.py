@@ -51,7 +51,8 @@ class Stub:
         self.boxes += [tuple(d.bbox) for d in detections]
         self.depths.append(depth)
         pose = self.faults.get(self.images, lambda: GT_POSE)()
-        return [DetectionPose(d, pose, 0.5 * d.score, GT_POSE) for d in detections]
+        poses = pose if isinstance(pose, list) else [pose] * len(detections)  # a list: one per detection
+        return [DetectionPose(d, p, 0.5 * d.score, GT_POSE) for d, p in zip(detections, poses)]
 
 
 def raise_(exc):
@@ -364,6 +365,19 @@ def test_a_pose_gone_wrong_is_reported_and_skipped_never_written(world, tmp_path
     stub.faults.clear()
     assert bop_csv(world, out).returncode == 0  # the image skipped is tried again
     assert_whole(out / CSV)
+
+
+def test_one_pose_gone_wrong_is_left_out_and_the_images_other_poses_kept(world, tmp_path, stub):
+    """The image's second detection (another box of obj 1) comes out NaN: that row alone is missing."""
+    first = json.loads(world["detections"].read_text())[0]
+    detections = tmp_path / "two.json"
+    detections.write_text(json.dumps([first, dict(first, bbox=[first["bbox"][0] + 5, *first["bbox"][1:]])]))
+    stub.faults[1] = lambda: [GT_POSE, np.full((4, 4), np.nan)]
+    out = tmp_path / "poses.csv"
+    result = estimate(world, out, None, detections)
+    assert result.returncode == 0, result.stderr
+    assert "scene 2 image 3 (000003.png): the pose of obj_id 1 is left out: it came out wrong" in result.stderr
+    assert [(r.im_id, r.obj_id) for r in read_results(out)] == [(3, 1)]
 
 
 def test_an_image_that_does_not_decode_is_skipped_and_the_run_goes_on(world, tmp_path, stub):

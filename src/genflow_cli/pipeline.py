@@ -457,17 +457,21 @@ def _pose_problem(row: PoseEstimate) -> str | None:
 
 def process_job(job: ImageJob, work) -> list[PoseEstimate]:
     """One image's rows as a run writes them: its image and depth read, `work(job, image, depth)`
-    run, every pose checked, and time set to the image's wall seconds. Raises if any of it fails."""
+    run, every pose checked (one gone wrong is reported and left out), and time set to the image's
+    wall seconds. Raises if any of it fails, or if every pose went wrong."""
     import time
 
     start, before = time.perf_counter(), dict(stage.seconds)
     image = read_rgb(job.path)
     depth = None if job.depth_path is None else read_depth(job.depth_path, job.camera.depth_scale)
     rows = work(job, image, depth)
-    for row in rows:
-        problem = _pose_problem(row)
-        if problem is not None:
-            raise ValueError(f"the pose of obj_id {row.obj_id} came out wrong ({problem})")
+    wrong = [(row, problem) for row in rows if (problem := _pose_problem(row)) is not None]
+    if wrong and len(wrong) == len(rows):  # nothing to keep: the image is skipped (a bop-csv rerun tries it again)
+        raise ValueError(f"the pose of obj_id {wrong[0][0].obj_id} came out wrong ({wrong[0][1]})")
+    for row, problem in wrong:  # one object's fault must not cost the image's other poses
+        log.error("scene %d image %d (%s): the pose of obj_id %d is left out: it came out wrong (%s)",
+                  job.scene_id, job.im_id, job.path.name, row.obj_id, problem)
+    rows = [row for row in rows if all(row is not bad for bad, _ in wrong)]
     seconds = time.perf_counter() - start
     spent = ", ".join(f"{name} {s:.2f}" for name, s in sorted(stage.since(before).items()))
     log.debug("scene %d image %d (%s): %d objects, %d poses, %.2f s (%s)", job.scene_id, job.im_id, job.path.name,
