@@ -10,6 +10,7 @@ stages'), the same images and detections for every variant.
     .venv/bin/python benchmarks/pipeline_variants.py                                  # default, no-templates
     .venv/bin/python benchmarks/pipeline_variants.py --variants default h5 samples64 --dataset out/heldout202
     .venv/bin/python benchmarks/pipeline_variants.py --variants default no-region --dataset out/heldout202 --rgb   # without its depth
+    .venv/bin/python benchmarks/pipeline_variants.py --variants default screen-updates8 --checkpoint CKPT   # other weights
 
 Variants: "default" (PipelineConfig()); "no-templates" (the 2M, as before onboarding templates);
 "h5", "h3", "h10": hypotheses a detection (with and without templates); "samples64", "samples48":
@@ -109,9 +110,10 @@ def main() -> None:
     parser.add_argument("--boxes", action="store_true", help="GT boxes alone, no masks")
     parser.add_argument("--mask-margin", type=int, default=0, help="the masks grown by this many pixels (shrunk if negative)")
     parser.add_argument("--rough-masks", action="store_true", help="the masks given a rough boundary, 1-3 px off (estimate_benchmark's)")
+    parser.add_argument("--checkpoint", type=Path, default=None, help="GenFlow weights other than the shipped ones")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "pipeline_variants")
     args = parser.parse_args()
-    configs = {name: variant(name) for name in args.variants}
+    configs = {name: replace(variant(name), checkpoint=args.checkpoint) for name in args.variants}
     dataset = BopDataset(args.dataset)
     out = args.out / args.dataset.name
     library, jobs, targets = gt_jobs(dataset, out, args.images, not args.boxes, args.mask_margin, args.rough_masks)
