@@ -164,7 +164,7 @@ def install(name):
     elif kind == "smooth":  # the mask's boundary smoothed: blurred with sigma S px, then cut at one half
         sigma, = params
         def smoothed(image, m):
-            out = cv2.GaussianBlur(m.astype(np.float32), (0, 0), sigma) > 0.5
+            out = cv2.GaussianBlur(m.astype(np.float32), (0, 0), max(sigma, 1e-3)) > 0.5  # smooth:0 is the mask itself
             return out if out.any() else m
         masks_redrawn(smoothed)
     elif kind == "polish":  # then N more iterations in the whole crop (no mask)

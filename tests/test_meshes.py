@@ -301,6 +301,11 @@ def test_two_meshes_for_one_obj_id_are_named_and_the_first_is_used(tmp_path, cap
         library = MeshLibrary(tmp_path)
     assert library.paths[1].name == "obj_000001.ply"
     assert any("obj_id 1 has two meshes, obj_000001.ply and obj_000001.stl" in r.getMessage() for r in caplog.records)
+    caplog.clear()
+    (tmp_path / "objects.json").write_text('{"1": "obj_000001.stl"}')  # it says which: nothing to warn of
+    with caplog.at_level(logging.WARNING, logger="genflow"):
+        library = MeshLibrary(tmp_path)
+    assert library.paths[1].name == "obj_000001.stl" and not any("two meshes" in r.getMessage() for r in caplog.records)
 
 
 def test_the_files_a_mesh_names_are_inputs_and_the_rest_of_its_folder_is_not(tmp_path):

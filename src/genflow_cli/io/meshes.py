@@ -444,12 +444,12 @@ class MeshLibrary:
         maps: a name the user chose, which pictures show (BOP names say nothing more than the id)."""
         paths: dict[int, Path] = {}
         names: dict[int, str] = {}
+        twice: dict[int, Path] = {}  # obj_id -> a second BOP-named mesh of it
         for file in sorted(self.folder.iterdir()):
             obj_id = _bop_id(file)
             if obj_id is not None:
                 if obj_id in paths:
-                    log.warning("%s: obj_id %d has two meshes, %s and %s: %s is used", self.folder, obj_id,
-                                paths[obj_id].name, file.name, paths[obj_id].name)
+                    twice[obj_id] = file
                 paths.setdefault(obj_id, file)
         mapping_path = self.folder / MAPPING_FILE
         if mapping_path.is_file():
@@ -463,6 +463,10 @@ class MeshLibrary:
                 names[int(key)] = Path(name).stem
         if not paths:
             raise InputError(self.folder, f"no meshes found: expected {BOP_FILES} files or {MAPPING_FILE}")
+        for obj_id, other in twice.items():
+            if obj_id not in names:  # objects.json, which says which file, did not settle it
+                log.warning("%s: obj_id %d has two meshes, %s and %s: %s is used", self.folder, obj_id,
+                            paths[obj_id].name, other.name, paths[obj_id].name)
         return paths, names
 
     @property
