@@ -371,6 +371,8 @@ CASES = [
     Case("mesh cut short in its faces", lambda w, t: estimate(w, t, meshes=models_with(t, mesh=(EXAMPLE / "models" / "obj_000001.ply").read_bytes()[:500_000])),
          ("obj_000001.ply", "the file is cut short: its header declares 11678 face entries, it holds")),
     Case("dataset split missing", lambda w, t: bop_csv(w, t) + ["--split", "val"], ("val", "split folder 'val' not found")),
+    Case("refine --split without --dataset", lambda w, t: refine(w, t) + ["--split", "val"], ("--split is for --dataset",)),
+    Case("refine --no-depth without --dataset", lambda w, t: refine(w, t) + ["--no-depth"], ("--no-depth is for --dataset",)),
     Case("dataset refine with --camera", lambda w, t: refine_dataset(w, t, w["init"]) + ["--camera", w["camera"]],
          ("camera.json", "--camera is for IMAGES", "scene_camera.json")),
     Case("dataset refine with --depth", lambda w, t: refine_dataset(w, t, w["init"]) + ["--depth", w["bop"]],

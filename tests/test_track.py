@@ -545,6 +545,7 @@ def test_track_refuses_depth_with_a_video_or_a_dataset(world, tmp_path, no_work)
                           "clip.mp4", "is a video, which has no depth frames to pair with --depth")
     assert_one_line_error(genflow_here("track", "--dataset", world["bop"], "--init", world["init"], "--out", out,
                                        "--depth", world["depth"]), "--depth is for FRAMES")
+    assert_one_line_error(genflow_here(*track_args(world, out), "--scene", "2"), "--scene is for --dataset")
     assert not out.exists()
 
 

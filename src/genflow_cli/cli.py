@@ -132,9 +132,11 @@ def _output_format(fmt: Optional[str], out: Path) -> str:
     return fmt
 
 
-def _one_source(what: str, inputs: Optional[Path], dataset: Optional[Path], camera: Optional[Path], depth: Optional[Path]) -> None:
+def _one_source(what: str, inputs: Optional[Path], dataset: Optional[Path], camera: Optional[Path], depth: Optional[Path],
+                dataset_only: dict[str, bool]) -> None:
     """InputError unless exactly one of the image-folder input (`what`) and --dataset is given, and
-    --camera / --depth, which only the folder mode reads, come without --dataset (not ignored in silence)."""
+    the options that only one mode reads come with it (not ignored in silence): --camera and --depth
+    without --dataset, those of `dataset_only` ({option: given}) with it."""
     if (inputs is None) == (dataset is None):
         raise InputError(None, f"give either {what} (with --meshes and --camera) or --dataset")
     if dataset is not None:
@@ -142,6 +144,9 @@ def _one_source(what: str, inputs: Optional[Path], dataset: Optional[Path], came
                                    ("--depth", depth, "depth is its own (--no-depth leaves it out)")):
             if given is not None:
                 raise InputError(given, f"{option} is for {what}: a --dataset's {own}")
+    for option, given in dataset_only.items():
+        if given and dataset is None:
+            raise InputError(None, f"{option} is for --dataset: with {what} leave it out (their depth is --depth's, if given)")
 
 
 @app.command()
@@ -200,7 +205,7 @@ def refine(
     meshes: Optional[Path] = typer.Option(None, "--meshes", help="Folder of meshes, or one BOP-named mesh file (default with --dataset: its models/)."),
     camera: Optional[Path] = typer.Option(None, "--camera", help="camera.json or scene_camera.json (image-folder mode)."),
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="A BOP dataset folder instead of IMAGES."),
-    split: str = typer.Option("test", "--split", help="Dataset split folder (with --dataset)."),
+    split: Optional[str] = typer.Option(None, "--split", help="Dataset split folder (with --dataset; default test)."),
     depth: Optional[Path] = typer.Option(None, "--depth", help="Folder of depth PNGs, same names as the images (RGB-D)."),
     no_depth: bool = flag(False, "--no-depth", help="With --dataset: ignore the dataset's depth."),
     detections: Optional[Path] = typer.Option(None, "--detections", help="Detections with masks (BOP/CNOS JSON): each pose is refined within the mask of the detection of its object that its box overlaps most."),
@@ -219,11 +224,11 @@ def refine(
     """
     from .pipeline import prepare_refine_dataset, prepare_refine_folder, run_refine
 
-    _one_source("IMAGES", images, dataset, camera, depth)
+    _one_source("IMAGES", images, dataset, camera, depth, {"--split": split is not None, "--no-depth": no_depth})
     fmt = _output_format(fmt, out)
     refiner = make_refiner(PipelineConfig.from_options(backend=backend, iterations=iterations, checkpoint=checkpoint, starts=starts, device=device))
     if dataset is not None:
-        bop = BopDataset(dataset, split)
+        bop = BopDataset(dataset, split or "test")
         library = MeshLibrary(meshes or bop.models_dir(), mesh_units)
         jobs = prepare_refine_dataset(bop, init, library, use_depth=not no_depth, detections=detections)
     else:
@@ -386,7 +391,7 @@ def track(
     camera: Optional[Path] = typer.Option(None, "--camera", help="camera.json, or scene_camera.json keyed by frame number."),
     depth: Optional[Path] = typer.Option(None, "--depth", help="Folder of depth PNGs named as the frames (RGB-D)."),
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="A BOP dataset whose scene --scene is the sequence."),
-    scene: int = typer.Option(0, "--scene", help="With --dataset: the scene to track through."),
+    scene: Optional[int] = typer.Option(None, "--scene", help="With --dataset: the scene to track through (default 0)."),
     no_depth: bool = flag(False, "--no-depth", help="With --dataset: ignore the dataset's depth."),
     iterations: int = typer.Option(TRACK_ITERATIONS, "--iterations", help="Outer refinement iterations per frame."),
     lost_certainty: float = typer.Option(LOST_CERTAINTY, "--lost-certainty", help="An object whose mean certainty over its render falls below this is lost (held, then found again)."),
@@ -417,7 +422,8 @@ def track(
     from .track import Overlays, Tracker, TrackConfig, dataset_frames, first_frame_poses, folder_frames, read_init, scene_of
     from .track import number_in as _frame_number
 
-    _one_source("FRAMES", frames, dataset, camera, depth)
+    _one_source("FRAMES", frames, dataset, camera, depth, {"--scene": scene is not None, "--no-depth": no_depth})
+    scene = 0 if scene is None else scene
     if init is None and detections is None:
         raise InputError(None, "give --init (the first frame's poses) or --detections (to estimate them)")
     if iterations < 1 or not 0 <= lost_certainty <= 1:
