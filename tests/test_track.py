@@ -619,3 +619,15 @@ def test_track_refuses_pictures_into_the_bop_scene_its_frames_are_from(world, tm
                                        "--init", world["init"], "--out", tmp_path / "o.csv", "--viz", scene / "depth"),
                           "depth", "is inside", "a BOP dataset or scene")
     assert (scene / "depth" / "000004.png").read_bytes() == before
+
+
+def test_a_dataset_frame_whose_image_is_missing_is_skipped_as_a_damaged_one_is(world, tmp_path):
+    from cli_helpers import genflow_here
+
+    (world["bop"] / "test" / "000002" / "rgb" / "000004.png").unlink()
+    out = tmp_path / "o.csv"
+    result = genflow_here("track", "--dataset", world["bop"], "--scene", "2", "--init", world["init"], "--out", out,
+                          "--backend", "classical", "--iterations", "1")
+    (line,) = [line for line in result.stderr.splitlines() if "skipped" in line]
+    assert line.startswith("frame 000004 skipped: ") and "image 000004 not found" in line, line
+    assert result.returncode == 1 and [r.im_id for r in read_results(out)] == [3, 5]

@@ -200,8 +200,16 @@ def _video_frames(video: Path, cameras, camera_path: Path) -> Iterator[Frame]:
 def dataset_frames(dataset: BopDataset, scene_id: int, use_depth: bool = True) -> Frames:
     """A BOP scene's images in id order (a `genflow synth --sequence` scene is a video), as `Frames`:
     an image or depth image that cannot be read is reported and skipped."""
-    return Frames(dataset.root, [(dataset.image_path(scene_id, im_id).name, partial(_dataset_frame, dataset, scene_id, im_id, use_depth))
-                                 for im_id in dataset.im_ids(scene_id)])
+    return Frames(dataset.scene_dir(scene_id), [(_frame_name(dataset, scene_id, im_id), partial(_dataset_frame, dataset, scene_id, im_id, use_depth))
+                                                for im_id in dataset.im_ids(scene_id)])
+
+
+def _frame_name(dataset: BopDataset, scene_id: int, im_id: int) -> str:
+    """A scene image's file name, for the line that skips it; its number where the file is missing."""
+    try:
+        return dataset.image_path(scene_id, im_id).name
+    except InputError:
+        return f"{im_id:06d}"
 
 
 def _dataset_frame(dataset: BopDataset, scene_id: int, im_id: int, use_depth: bool, index: int) -> Frame:
