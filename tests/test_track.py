@@ -631,3 +631,11 @@ def test_a_dataset_frame_whose_image_is_missing_is_skipped_as_a_damaged_one_is(w
     (line,) = [line for line in result.stderr.splitlines() if "skipped" in line]
     assert line.startswith("frame 000004 skipped: ") and "image 000004 not found" in line, line
     assert result.returncode == 1 and [r.im_id for r in read_results(out)] == [3, 5]
+
+
+def test_a_dataset_whose_camera_file_is_broken_is_one_line_before_any_work(world, tmp_path, no_work):
+    from cli_helpers import assert_one_line_error, genflow_here
+
+    (world["bop"] / "camera.json").write_text('{"fx": 572.4,')
+    assert_one_line_error(genflow_here("track", "--dataset", world["bop"], "--scene", "2", "--init", world["init"],
+                                       "--out", tmp_path / "o.csv"), "camera.json", "malformed JSON")

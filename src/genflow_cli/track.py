@@ -199,7 +199,11 @@ def _video_frames(video: Path, cameras, camera_path: Path) -> Iterator[Frame]:
 
 def dataset_frames(dataset: BopDataset, scene_id: int, use_depth: bool = True) -> Frames:
     """A BOP scene's images in id order (a `genflow synth --sequence` scene is a video), as `Frames`:
-    an image or depth image that cannot be read is reported and skipped."""
+    an image or depth image that cannot be read is reported and skipped. The files every frame
+    reads (scene_camera.json, camera.json) are read now: their fault is the run's, before any work."""
+    dataset.scene_camera(scene_id)
+    if (dataset.root / "camera.json").is_file():
+        dataset.camera()
     return Frames(dataset.scene_dir(scene_id), [(_frame_name(dataset, scene_id, im_id), partial(_dataset_frame, dataset, scene_id, im_id, use_depth))
                                                 for im_id in dataset.im_ids(scene_id)])
 
