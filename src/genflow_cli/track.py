@@ -88,8 +88,9 @@ class Frames:
     """A sequence's frames, each read when its turn comes from `reads` ((name, read(index) -> Frame)
     per frame). A frame that failed the checks made before work, or fails when read (pixels that do
     not decode, depth in metres), is reported in one line and skipped: the tracks go on from the
-    frame before it to the next one that reads, for one bad frame must not cost the rest. `skipped` counts them, for the run to exit 1. A lone frame's fault is the run's, in its
-    own words; so is a sequence none of whose frames reads."""
+    frame before it to the next one that reads, for one bad frame must not cost the rest. `skipped`
+    counts them, for the run to exit 1. A lone frame's fault is the run's, in its own words; so is a
+    sequence none of whose frames reads."""
 
     def __init__(self, source: Path, reads: list[tuple[str, Callable[[int], Frame]]]):
         self.source, self.reads, self.skipped = source, reads, 0
@@ -204,7 +205,8 @@ def dataset_frames(dataset: BopDataset, scene_id: int, use_depth: bool = True) -
     dataset.scene_camera(scene_id)
     if (dataset.root / "camera.json").is_file():
         dataset.camera()
-    return Frames(dataset.scene_dir(scene_id), [(_frame_name(dataset, scene_id, im_id), partial(_dataset_frame, dataset, scene_id, im_id, use_depth))
+    return Frames(dataset.scene_dir(scene_id), [(_frame_name(dataset, scene_id, im_id),
+                                                 partial(_dataset_frame, dataset, scene_id, im_id, use_depth))
                                                 for im_id in dataset.im_ids(scene_id)])
 
 
