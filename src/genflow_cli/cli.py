@@ -133,10 +133,10 @@ def _output_format(fmt: Optional[str], out: Path) -> str:
 
 
 def _one_source(what: str, inputs: Optional[Path], dataset: Optional[Path], camera: Optional[Path], depth: Optional[Path],
-                dataset_only: dict[str, bool]) -> None:
+                dataset_only: dict[str, tuple[bool, str]]) -> None:
     """InputError unless exactly one of the image-folder input (`what`) and --dataset is given, and
     the options that only one mode reads come with it (not ignored in silence): --camera and --depth
-    without --dataset, those of `dataset_only` ({option: given}) with it."""
+    without --dataset, those of `dataset_only` ({option: (given, what to do instead)}) with it."""
     if (inputs is None) == (dataset is None):
         raise InputError(None, f"give either {what} (with --meshes and --camera) or --dataset")
     if dataset is not None:
@@ -144,9 +144,9 @@ def _one_source(what: str, inputs: Optional[Path], dataset: Optional[Path], came
                                    ("--depth", depth, "depth is its own (--no-depth leaves it out)")):
             if given is not None:
                 raise InputError(given, f"{option} is for {what}: a --dataset's {own}")
-    for option, given in dataset_only.items():
+    for option, (given, instead) in dataset_only.items():
         if given and dataset is None:
-            raise InputError(None, f"{option} is for --dataset: with {what} leave it out (their depth is --depth's, if given)")
+            raise InputError(None, f"{option} is for --dataset; with {what}, {instead}")
 
 
 @app.command()
@@ -224,7 +224,8 @@ def refine(
     """
     from .pipeline import prepare_refine_dataset, prepare_refine_folder, run_refine
 
-    _one_source("IMAGES", images, dataset, camera, depth, {"--split": split is not None, "--no-depth": no_depth})
+    _one_source("IMAGES", images, dataset, camera, depth, {"--split": (split is not None, "leave it out"),
+                                                            "--no-depth": (no_depth, "leave out --depth instead")})
     fmt = _output_format(fmt, out)
     refiner = make_refiner(PipelineConfig.from_options(backend=backend, iterations=iterations, checkpoint=checkpoint, starts=starts, device=device))
     if dataset is not None:
@@ -422,7 +423,8 @@ def track(
     from .track import Overlays, Tracker, TrackConfig, dataset_frames, first_frame_poses, folder_frames, read_init, scene_of
     from .track import number_in as _frame_number
 
-    _one_source("FRAMES", frames, dataset, camera, depth, {"--scene": scene is not None, "--no-depth": no_depth})
+    _one_source("FRAMES", frames, dataset, camera, depth, {"--scene": (scene is not None, "the --init rows give the scene"),
+                                                            "--no-depth": (no_depth, "leave out --depth instead")})
     scene = 0 if scene is None else scene
     if init is None and detections is None:
         raise InputError(None, "give --init (the first frame's poses) or --detections (to estimate them)")
