@@ -7,7 +7,10 @@ that no traceback reaches them.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
+
+log = logging.getLogger("genflow")
 
 
 class InputError(Exception):
@@ -23,3 +26,16 @@ class Interrupted(BaseException):
     """Ctrl-C (SIGINT) once it has left a command: the CLI's command group turns the KeyboardInterrupt
     into this, with its message (what the run kept), so that Typer, which would swallow a
     KeyboardInterrupt, lets it through to `cli.main`."""
+
+
+def none_can_run(path: str | Path, faults: list[InputError | None], what: str) -> None:
+    """A run none of whose items (`what`: images, frames) can be run fails before it starts: with
+    the item's own line where the run has one, else with a line after each item's. `faults`: each
+    item's, None where it can run."""
+    if not faults or any(fault is None for fault in faults):
+        return
+    if len(faults) == 1:
+        raise faults[0]
+    for fault in faults:
+        log.error("%s", fault)
+    raise InputError(path, f"none of the {len(faults)} {what} can be run (the lines above say why)")

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, none_can_run
 from .geometry.camera import box_iou, projected_box
 from .io.bop import BopDataset, CameraInfo, camera_of, check_image_size, read_camera_file, read_targets
 from .io.detections import Detection, load_detections, match_images, usable_detections
@@ -206,16 +206,8 @@ def _no_usable_detections(path: Path, jobs: list[ImageJob]) -> None:
 
 
 def _no_fit_images(path: Path, jobs: list[ImageJob]) -> None:
-    """A run none of whose images (of those it has work for) can be run fails before it starts: with
-    the image's own line where the run has one, else with a line after each image's."""
-    wanted = [j for j in jobs if j.objects]
-    if not wanted or any(j.fault is None for j in wanted):
-        return
-    if len(wanted) == 1:
-        raise wanted[0].fault
-    for job in wanted:
-        log.error("%s", job.fault)
-    raise InputError(path, f"none of the {len(wanted)} images can be run (the lines above say why)")
+    """A run none of whose images (of those it has work for) can be run fails before it starts."""
+    none_can_run(path, [j.fault for j in jobs if j.objects], "images")
 
 
 def prepare_jobs(

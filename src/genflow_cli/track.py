@@ -23,7 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, none_can_run
 from .io.bop import BopDataset, CameraInfo, camera_of, check_image_size, read_camera_file
 from .io.detections import Detection
 from .io.images import check_depth, check_image, depth_image_for, list_images, read_depth, read_rgb
@@ -135,15 +135,11 @@ def folder_frames(images: Path, camera: Path, depth: Path | None = None) -> Fram
         try:
             info = camera_of(cameras, number_in(path.name), camera)
             reads.append((path.name, partial(_read_frame, path, im_id, info, _checked_files(path, info, camera, depth))))
+            faults.append(None)
         except InputError as fault:  # this frame's alone: reported and skipped at its turn, as a frame that will not read
             reads.append((path.name, partial(_refused, fault)))
             faults.append(fault)
-    if len(faults) == len(paths) > 1:  # nothing to track: refused now, before any work
-        for fault in faults:
-            log.error("%s", fault)
-        raise InputError(Path(images), f"none of the {len(paths)} frames can be run (the lines above say why)")
-    if len(paths) == 1 and faults:
-        raise faults[0]
+    none_can_run(Path(images), faults, "frames")  # nothing to track: refused now, before any work
     return Frames(Path(images), reads)
 
 
