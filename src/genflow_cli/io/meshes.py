@@ -130,19 +130,38 @@ def _texture_of(mesh: trimesh.Trimesh) -> tuple[np.ndarray | None, np.ndarray | 
     return np.asarray(visual.uv, np.float32), texture, colour
 
 
+def _mtllib(path: Path) -> str | None:
+    """What an OBJ's first mtllib line names (the library trimesh reads), None where it has none or
+    cannot be read (a mesh file's own check says why, when it loads)."""
+    try:
+        library = re.search(r"^\s*mtllib\s+(.+?)\s*$", path.read_text(errors="replace"), re.MULTILINE)
+    except OSError:
+        return None
+    return None if library is None else library.group(1)
+
+
+def _library_text(path: Path, name: str) -> str:
+    """A material library's text, looked up as trimesh looks it up (its resolver, from the OBJ
+    `path`'s folder); "" where it cannot be read (it names no texture)."""
+    try:
+        return trimesh.resolvers.FilePathResolver(path).get(name).decode(errors="replace")
+    except (OSError, ValueError):
+        return ""
+
+
+def _texture_names(materials: str, keys: tuple[str, ...] = ("map_Kd",)) -> list[str]:
+    """What follows each of `keys` in a material library's text (a texture's name, as trimesh reads
+    map_Kd's: the rest of the line, options included)."""
+    return re.findall(rf"^\s*(?:{'|'.join(keys)})\s+(.+?)\s*$", materials, re.MULTILINE | re.IGNORECASE)
+
+
 def _warn_unread_textures(path: Path) -> None:
     """An OBJ whose material's texture (map_Kd) is missing or does not decode: trimesh drops the
     texture without a word and the mesh is drawn in its base colour, which its user should know of
     (once: a mesh loads once). The textures are looked up as trimesh looks them up, by its resolver
-    from the OBJ's folder, in the material library it reads (the first mtllib)."""
-    resolver = trimesh.resolvers.FilePathResolver(path)
-    library = re.search(r"^\s*mtllib\s+(.+?)\s*$", path.read_text(errors="replace"), re.MULTILINE)
-    try:
-        materials = resolver.get(library.group(1)).decode(errors="replace") if library else ""
-    except (OSError, ValueError):  # no library to read: it names no texture
-        return
-    names = re.findall(r"^\s*map_Kd\s+(.+?)\s*$", materials, re.MULTILINE | re.IGNORECASE)
-    unread = [name for name in names if not _decodes(resolver, name)]
+    from the OBJ's folder, in the material library it reads (`_mtllib`)."""
+    resolver, library = trimesh.resolvers.FilePathResolver(path), _mtllib(path)
+    unread = [name for name in _texture_names(_library_text(path, library) if library else "") if not _decodes(resolver, name)]
     if unread:
         log.warning("%s: texture %s (map_Kd) is missing or does not decode: drawn untextured, in its base colour",
                     path, ", ".join(unread))
@@ -369,34 +388,34 @@ MTL_MAPS = ("map_Ka", "map_Kd", "map_Ks", "map_Ns", "map_d", "map_bump", "bump",
 
 
 def referenced_files(mesh: Path) -> list[Path]:
-    """The files a mesh file names for its loader to read: an OBJ's material libraries and the
-    textures they name, a PLY's TextureFile comment. Inputs as much as the mesh is (an output that
-    overwrote a texture would strip the mesh of it the next run); unreadable ones name nothing."""
+    """The files a mesh file names for its loader to read: an OBJ's material libraries (its mtllib's
+    words) and the textures they name (the last word of each map line: the name after any options),
+    looked up from the OBJ's folder as trimesh looks them up, and a PLY's TextureFile comment. Inputs
+    as much as the mesh is (an output that overwrote a texture would strip the mesh of it the next run)."""
     suffix = mesh.suffix.lower()
     if suffix == ".obj":
-        libraries = [mesh.parent / name for line in _statements(mesh, ("mtllib",)) for name in line.split()]
-        return libraries + [lib.parent / line.split()[-1] for lib in libraries for line in _statements(lib, MTL_MAPS) if line]
+        libraries = (_mtllib(mesh) or "").split()
+        textures = [rest.split()[-1] for name in libraries for rest in _texture_names(_library_text(mesh, name), MTL_MAPS)]
+        return [mesh.parent / name for name in libraries + textures]
     if suffix == ".ply":
-        return [mesh.parent / line for line in _statements(mesh, ("comment TextureFile",), until="end_header") if line]
+        return [mesh.parent / name for name in _ply_texture_files(mesh)]
     return []
 
 
-def _statements(path: Path, keywords: tuple[str, ...], until: str | None = None) -> list[str]:
-    """What follows each of `keywords` at the start of a line of the text file `path` (read up to a
-    line `until`, if given)."""
-    found = []
+def _ply_texture_files(path: Path) -> list[str]:
+    """The files a PLY's header names in `comment TextureFile` lines (unreadable: none)."""
+    names = []
     try:
         with open(path, "rb") as f:
             for raw in f:
                 line = raw.decode("utf-8", "replace").strip()
-                if until is not None and line == until:
+                if line == "end_header":
                     break
-                for keyword in keywords:
-                    if line.startswith(keyword + " "):
-                        found.append(line[len(keyword):].strip())
+                if line.startswith("comment TextureFile "):
+                    names.append(line[len("comment TextureFile "):].strip())
     except OSError:
         return []
-    return found
+    return [name for name in names if name]
 
 
 class MeshLibrary:
