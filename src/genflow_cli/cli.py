@@ -442,7 +442,7 @@ def track(
             raise InputError(None, "FRAMES needs --meshes and --camera")
         library = MeshLibrary(meshes, mesh_units)
         sequence, scene_id, inputs = folder_frames(frames, camera, depth), scene_of(rows_in or []), [frames, camera, depth]
-    files = {"an input": [*inputs, init, detections, *library.paths.values(), *library.side_files]}
+    files = {"an input": [*inputs, init, detections, *library.input_files]}
     check_output_file(out, files, (".csv",))
     check_output_file(image_names_path(out), files)
     if viz is not None:

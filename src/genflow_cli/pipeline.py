@@ -418,11 +418,10 @@ def viz_path(viz: str | Path, job: ImageJob) -> Path:
 def _check_outputs(jobs: list[ImageJob], meshes: MeshLibrary, out: Path, viz: str | Path | None, names: bool) -> None:
     """Before any work: the results (with `names`, the image names beside them) and the pictures can
     be written, and none of them is an input."""
-    mesh_files = [*meshes.paths.values(), *meshes.side_files]
     inputs = {
         "an input image": [j.path for j in jobs],
         "a depth image": [j.depth_path for j in jobs],
-        "an input file": {p for j in jobs for p in j.sources} | set(mesh_files),
+        "an input file": {p for j in jobs for p in j.sources} | set(meshes.input_files),
     }
     check_output_file(out, inputs)
     if names:

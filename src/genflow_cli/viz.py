@@ -259,7 +259,7 @@ def draw_poses(
         width, height = cam.width, cam.height
     pairs = _poses_to_draw(poses_csv, im_id, obj_id, pose)
     models = [meshes.get(o) for o, _ in pairs]
-    inputs = [image, camera, poses_csv, *meshes.paths.values(), *meshes.side_files]
+    inputs = [image, camera, poses_csv, *meshes.input_files]
     check_output_file(out, {"an input file": inputs}, suffixes=IMAGE_OUT_SUFFIXES)
     scene = get_renderer().render_scene(models, np.stack([T for _, T in pairs]), cam.K, width, height)
     if image is None:

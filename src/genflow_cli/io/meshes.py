@@ -505,6 +505,11 @@ class MeshLibrary:
             around |= {self._home() / "models_info.json", self._home() / MAPPING_FILE}
         return sorted(around)
 
+    @property
+    def input_files(self) -> list[Path]:
+        """Every file the meshes are read from (the meshes and their `side_files`): no output may be one."""
+        return [*self.paths.values(), *self.side_files]
+
     def _home(self) -> Path:
         """The folder the meshes were given in (a single file's own folder)."""
         return self.folder if self.folder.is_dir() else self.folder.parent
