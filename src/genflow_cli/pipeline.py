@@ -456,13 +456,14 @@ def process_job(job: ImageJob, work) -> list[PoseEstimate]:
     image = read_rgb(job.path)
     depth = None if job.depth_path is None else read_depth(job.depth_path, job.camera.depth_scale)
     rows = work(job, image, depth)
-    wrong = [(row, problem) for row in rows if (problem := _pose_problem(row)) is not None]
+    checked = [(row, _pose_problem(row)) for row in rows]
+    wrong = [(row, problem) for row, problem in checked if problem is not None]
     if wrong and len(wrong) == len(rows):  # nothing to keep: the image is skipped (a bop-csv rerun tries it again)
         raise ValueError(f"the pose of obj_id {wrong[0][0].obj_id} came out wrong ({wrong[0][1]})")
     for row, problem in wrong:  # one object's fault must not cost the image's other poses
         log.error("scene %d image %d (%s): the pose of obj_id %d is left out: it came out wrong (%s)",
                   job.scene_id, job.im_id, job.path.name, row.obj_id, problem)
-    rows = [row for row in rows if all(row is not bad for bad, _ in wrong)]
+    rows = [row for row, problem in checked if problem is None]
     seconds = time.perf_counter() - start
     spent = ", ".join(f"{name} {s:.2f}" for name, s in sorted(stage.since(before).items()))
     log.debug("scene %d image %d (%s): %d objects, %d poses, %.2f s (%s)", job.scene_id, job.im_id, job.path.name,
